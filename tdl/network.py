@@ -1,0 +1,488 @@
+"""The TDL network: time-sensitive dual-resolution learning (paper Sec. 3.2-3.3).
+
+A SlowFast-R50 (Feichtenhofer et al. 2019, the paper's ref. [25]) adapted to regress one
+force: a scene pathway (SlowFast's Slow) sees few frames with many channels, an action
+pathway (SlowFast's Fast) sees many frames with few channels, lateral connections carry
+action features into the scene pathway, and a dropout + linear + sigmoid head predicts the
+normalised force of the clip's last frame.
+
+Notation (DESIGN.md): ``alpha`` is the scene-pathway frame interval (SlowFast's tau),
+``beta`` the frame-rate ratio of the two pathways and the lateral stride (SlowFast's
+alpha), ``gamma`` the action/scene channel ratio (SlowFast's 1/beta).
+
+What the paper leaves open, and what this module chooses:
+
+- Block layout, kernel sizes, strides and widths: those of SlowFast-R50 as the reference
+  implementation (pytorchvideo ``create_slowfast``) builds them; the parameter count
+  matches it exactly (33,560,521 for ``tdl_full``, 8,409,701 for ``tdl_simplified`` with
+  one output, T=32, 112x112).
+- The spatial stride of a bottleneck sits on its 1x3x3 conv (pytorchvideo), not on the
+  first 1x1 conv (original Caffe2 ResNet).
+- Lateral connection: 5x1x1 kernel as the paper (Sec. 3.2.2) and the SlowFast paper
+  state; the released SlowFast configurations use 7x1x1. ``lateral_kernel`` changes it.
+- Head: global average pooling of each pathway over (T, H, W), concatenation, dropout 0.5
+  (SlowFast's rate; the paper gives none), Linear(-> 1) with bias, sigmoid (Sec. 3.3).
+- BatchNorm: PyTorch's defaults, eps 1e-5 and momentum 0.1 (as pytorchvideo).
+- Weight init (ResNet style, as PySlowFast / pytorchvideo): convolutions Kaiming-normal
+  (fan_out, ReLU gain), BatchNorm weight 1 and bias 0, except the last BatchNorm of each
+  bottleneck, whose weight starts at 0 so every residual block starts as the identity
+  (``zero_init_residual``); the linear layer N(0, 0.01) with bias 0, so an untrained
+  network predicts 0.5 everywhere.
+- ``tdl_simplified`` halves every channel count (Sec. 3.2.2): stem 32, inner widths
+  32/64/128/256 on the scene pathway; the action pathway follows through ``gamma``.
+- ``width`` multiplies every channel count for reduced-scale profiles; channels are
+  rounded to the nearest whole number and never fall below 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn as nn
+
+from bench.registry import register_model
+
+PATHWAYS = ("both", "scene", "action")
+
+
+def pathway_indices(window: int, alpha: int, beta: int) -> tuple[list[int], list[int]]:
+    """Frame indices (0-based) each pathway takes from a window, paper Eq. 4-5.
+
+    Eq. 4 (scene pathway): frames 1, 1 + alpha, ..., 1 + window - alpha (1-based), i.e.
+    ``window / alpha`` frames. Eq. 5 (action pathway): every ``alpha / beta`` frames, i.e.
+    ``window * beta / alpha`` frames. Raises ValueError, naming the clashing numbers, when
+    a pathway would get no frame or the sampling is not uniform over the window.
+
+    >>> pathway_indices(32, 16, 8)
+    ([0, 16], [0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30])
+    """
+    for name, value in (("window", window), ("alpha", alpha), ("beta", beta)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if alpha % beta != 0:
+        raise ValueError(
+            f"alpha/beta = {alpha}/{beta} is not a whole number: the action pathway "
+            f"samples every alpha/beta frames (Eq. 5)"
+        )
+    action_interval = alpha // beta
+    if action_interval > window:
+        raise ValueError(
+            f"the action pathway gets no frame: alpha/beta = {alpha}/{beta} = "
+            f"{action_interval} > window = {window}"
+        )
+    if alpha > window:
+        raise ValueError(f"the scene pathway gets no frame: alpha = {alpha} > window = {window}")
+    if window % action_interval != 0:
+        raise ValueError(
+            f"window = {window} is not a multiple of alpha/beta = {alpha}/{beta} = "
+            f"{action_interval} (Eq. 5 samples the window uniformly)"
+        )
+    if window % alpha != 0:
+        raise ValueError(
+            f"window = {window} is not a multiple of alpha = {alpha} (Eq. 4 samples the "
+            f"window uniformly)"
+        )
+    return list(range(0, window, alpha)), list(range(0, window, action_interval))
+
+
+def _channels(value: float) -> int:
+    """A channel count from a scaled width: the nearest whole number, at least 1."""
+    return max(1, round(value))
+
+
+def _conv_output_length(length: int, kernel: int, stride: int, padding: int) -> int:
+    return (length + 2 * padding - kernel) // stride + 1
+
+
+class Stem(nn.Sequential):
+    """Conv3d (stride 1x2x2, 'same' padding), BatchNorm, ReLU, MaxPool 1x3x3 stride 1x2x2."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: Sequence[int]) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(
+            in_channels,
+            out_channels,
+            kernel_size=tuple(kernel),
+            stride=(1, 2, 2),
+            padding=tuple(k // 2 for k in kernel),
+            bias=False,
+        )
+        self.norm = nn.BatchNorm3d(out_channels)
+        self.act = nn.ReLU(inplace=True)
+        self.pool = nn.MaxPool3d(kernel_size=(1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1))
+
+
+class Bottleneck(nn.Module):
+    """ResNet bottleneck: Tx1x1 conv, 1x3x3 conv (spatial stride here), 1x1x1 conv, + shortcut.
+
+    The shortcut is a strided 1x1x1 conv with BatchNorm when the channel count or the
+    resolution changes, the identity otherwise. No temporal stride anywhere (SlowFast).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        inner_channels: int,
+        out_channels: int,
+        temporal_kernel: int,
+        spatial_stride: int,
+    ) -> None:
+        super().__init__()
+        self.conv_a = nn.Conv3d(
+            in_channels,
+            inner_channels,
+            kernel_size=(temporal_kernel, 1, 1),
+            padding=(temporal_kernel // 2, 0, 0),
+            bias=False,
+        )
+        self.norm_a = nn.BatchNorm3d(inner_channels)
+        self.conv_b = nn.Conv3d(
+            inner_channels,
+            inner_channels,
+            kernel_size=(1, 3, 3),
+            stride=(1, spatial_stride, spatial_stride),
+            padding=(0, 1, 1),
+            bias=False,
+        )
+        self.norm_b = nn.BatchNorm3d(inner_channels)
+        self.conv_c = nn.Conv3d(inner_channels, out_channels, kernel_size=1, bias=False)
+        self.norm_c = nn.BatchNorm3d(out_channels)
+        self.act = nn.ReLU(inplace=True)
+        self.shortcut: nn.Module
+        if in_channels != out_channels or spatial_stride != 1:
+            self.shortcut = nn.Sequential(
+                nn.Conv3d(
+                    in_channels,
+                    out_channels,
+                    kernel_size=1,
+                    stride=(1, spatial_stride, spatial_stride),
+                    bias=False,
+                ),
+                nn.BatchNorm3d(out_channels),
+            )
+        else:
+            self.shortcut = nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        residual = self.act(self.norm_a(self.conv_a(x)))
+        residual = self.act(self.norm_b(self.conv_b(residual)))
+        residual = self.norm_c(self.conv_c(residual))
+        return self.act(self.shortcut(x) + residual)
+
+
+class ResStage(nn.Sequential):
+    """``depth`` bottlenecks; the first changes channels and resolution, the rest keep them."""
+
+    def __init__(
+        self,
+        depth: int,
+        in_channels: int,
+        inner_channels: int,
+        out_channels: int,
+        temporal_kernel: int,
+        spatial_stride: int,
+    ) -> None:
+        super().__init__(
+            *(
+                Bottleneck(
+                    in_channels if index == 0 else out_channels,
+                    inner_channels,
+                    out_channels,
+                    temporal_kernel,
+                    spatial_stride if index == 0 else 1,
+                )
+                for index in range(depth)
+            )
+        )
+
+
+class Lateral(nn.Module):
+    """Lateral connection (Sec. 3.2.2): time-strided Conv3d on action features, BN, ReLU.
+
+    Its output has the scene pathway's frame count and is concatenated onto the scene
+    features by the network.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(
+            in_channels,
+            out_channels,
+            kernel_size=(kernel, 1, 1),
+            stride=(stride, 1, 1),
+            padding=(kernel // 2, 0, 0),
+            bias=False,
+        )
+        self.norm = nn.BatchNorm3d(out_channels)
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, action_features: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.conv(action_features)))
+
+
+class TDLNetwork(nn.Module):
+    """The dual-pathway network; build it with `create_tdl` (or the registered factories).
+
+    ``forward(clip)`` takes ``(B, C, window, H, W)`` and returns ``(B,)`` in (0, 1).
+    Either pathway may be absent (``pathways="scene"`` or ``"action"``), and then so are
+    the laterals.
+    """
+
+    def __init__(
+        self,
+        *,
+        window: int,
+        alpha: int,
+        beta: int,
+        in_channels: int,
+        scene_stem: Stem | None,
+        action_stem: Stem | None,
+        scene_stages: Sequence[ResStage] | None,
+        action_stages: Sequence[ResStage] | None,
+        laterals: Sequence[Lateral] | None,
+        head_features: int,
+        dropout: float,
+    ) -> None:
+        super().__init__()
+        self.window = window
+        self.in_channels = in_channels
+        self.scene_interval = alpha
+        self.action_interval = alpha // beta
+        self.scene_stem = scene_stem
+        self.action_stem = action_stem
+        self.scene_stages = nn.ModuleList(scene_stages) if scene_stages is not None else None
+        self.action_stages = nn.ModuleList(action_stages) if action_stages is not None else None
+        self.laterals = nn.ModuleList(laterals) if laterals is not None else None
+        self.dropout = nn.Dropout(dropout)
+        self.proj = nn.Linear(head_features, 1)
+
+    def sample_pathways(self, clip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Dual-resolution sampling, Eq. 4-5: (scene frames, action frames), as strided views."""
+        if clip.dim() != 5 or clip.shape[1] != self.in_channels or clip.shape[2] != self.window:
+            raise ValueError(
+                f"clip must have shape (B, {self.in_channels}, window={self.window}, H, W), "
+                f"got {tuple(clip.shape)}"
+            )
+        return clip[:, :, :: self.scene_interval], clip[:, :, :: self.action_interval]
+
+    def forward(self, clip: torch.Tensor) -> torch.Tensor:
+        scene_frames, action_frames = self.sample_pathways(clip)
+        pooled = []
+        scene = self.scene_stem(scene_frames) if self.scene_stem is not None else None
+        action = self.action_stem(action_frames) if self.action_stem is not None else None
+        if self.scene_stages is not None:
+            for index, stage in enumerate(self.scene_stages):
+                if self.laterals is not None:
+                    scene = torch.cat([scene, self.laterals[index](action)], dim=1)
+                scene = stage(scene)
+                if self.action_stages is not None:
+                    action = self.action_stages[index](action)
+            pooled.append(scene.mean(dim=(2, 3, 4)))
+        elif self.action_stages is not None:
+            for stage in self.action_stages:
+                action = stage(action)
+        if action is not None:
+            pooled.append(action.mean(dim=(2, 3, 4)))
+        features = torch.cat(pooled, dim=1)
+        return torch.sigmoid(self.proj(self.dropout(features))).squeeze(1)
+
+
+def _init_weights(model: nn.Module, zero_init_residual: bool) -> None:
+    """ResNet-style init (PySlowFast): Kaiming convs, unit BN, zero last BN per block."""
+    for module in model.modules():
+        if isinstance(module, nn.Conv3d):
+            nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(module, nn.BatchNorm3d):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.01)
+            nn.init.zeros_(module.bias)
+    if zero_init_residual:
+        for module in model.modules():
+            if isinstance(module, Bottleneck):
+                nn.init.zeros_(module.norm_c.weight)
+
+
+def create_tdl(
+    *,
+    window: int = 32,
+    image_size: int = 112,
+    alpha: int = 16,
+    beta: int = 8,
+    gamma: float = 1 / 8,
+    width: float = 1.0,
+    base_width: int = 64,
+    depths: Sequence[int] = (3, 4, 6, 3),
+    pathways: str = "both",
+    in_channels: int = 3,
+    scene_stem_kernel: Sequence[int] = (1, 7, 7),
+    action_stem_kernel: Sequence[int] = (5, 7, 7),
+    scene_temporal_kernels: Sequence[int] = (1, 1, 3, 3),
+    action_temporal_kernels: Sequence[int] = (3, 3, 3, 3),
+    spatial_strides: Sequence[int] = (1, 2, 2, 2),
+    lateral_kernel: int = 5,
+    lateral_stride: int | None = None,
+    lateral_ratio: float = 2.0,
+    dropout: float = 0.5,
+    zero_init_residual: bool = True,
+) -> TDLNetwork:
+    """Build a TDL network (paper Fig. 1, Sec. 3.2-3.3) with every design choice in sight.
+
+    ::
+
+                         clip (B, 3, window, H, W)
+                    Eq. 4 ↙                     ↘ Eq. 5
+        scene frames: every alpha           action frames: every alpha/beta
+        (window/alpha frames)               (window*beta/alpha frames)
+                  ↓                                   ↓
+        stem 1x7x7, C=64, maxpool           stem 5x7x7, C=64*gamma, maxpool
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res2 (x3) 1x1x1, 64 → 256           res2 (x3) 3x1x1, (64 → 256)*gamma
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res3 (x4) 1x1x1, 128 → 512, /2      res3 (x4) 3x1x1, (128 → 512)*gamma, /2
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res4 (x6) 3x1x1, 256 → 1024, /2     res4 (x6) 3x1x1, (256 → 1024)*gamma, /2
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res5 (x3) 3x1x1, 512 → 2048, /2     res5 (x3) 3x1x1, (512 → 2048)*gamma, /2
+                  ↓                                   ↓
+            global avg pool                     global avg pool
+                  └──────────── concat ───────────────┘
+                      dropout → Linear(→ 1) → sigmoid → (B,)
+
+    Stage rows give the temporal kernel of each block's first conv and inner → output
+    channels (scene pathway at width 1.0); "/2" is the spatial stride of the stage's first
+    block. A lateral is Conv3d(C_action → lateral_ratio*gamma*C_scene, lateral_kernel x1x1,
+    stride (lateral_stride or beta), 1, 1) + BN + ReLU, concatenated onto the scene features,
+    so the next scene stage takes C_scene * (1 + lateral_ratio*gamma) channels.
+
+    Args:
+        window: frames per clip (the paper's delta t).
+        image_size: clip height and width. The network ends in a global average pool, so it
+            runs at any size; the argument is part of the registry contract and is checked.
+        alpha, beta, gamma: the paper's hyperparameters (see module docstring).
+        width: multiplier on every channel count (1.0 is the paper's network).
+        base_width: scene stem width before ``width``; 64 for ``tdl_full``, 32 for
+            ``tdl_simplified``. Inner widths of res2..res5 are 1, 2, 4, 8 times it.
+        depths: bottlenecks per stage (ResNet-50: 3, 4, 6, 3).
+        pathways: "both" (the paper), or "scene" / "action" alone without laterals
+            (Table 5 ablations (1) and (2)).
+        lateral_kernel, lateral_stride, lateral_ratio: the lateral convolution; the stride
+            defaults to ``beta`` and must map action frames onto scene frames.
+        dropout: dropout rate before the linear layer, in [0, 1).
+        zero_init_residual: start the last BatchNorm of every bottleneck at zero.
+    """
+    scene_idx, action_idx = pathway_indices(window, alpha, beta)
+    if pathways not in PATHWAYS:
+        raise ValueError(f"pathways must be one of {PATHWAYS}, got {pathways!r}")
+    if not width > 0:
+        raise ValueError(f"width must be > 0, got {width}")
+    if not 0 <= dropout < 1:
+        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+    if not gamma > 0:
+        raise ValueError(f"gamma must be > 0, got {gamma}")
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
+        raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
+    stage_settings = {
+        "depths": depths,
+        "scene_temporal_kernels": scene_temporal_kernels,
+        "action_temporal_kernels": action_temporal_kernels,
+        "spatial_strides": spatial_strides,
+    }
+    for name, values in stage_settings.items():
+        if len(values) != 4:
+            raise ValueError(f"{name} needs one value per stage res2..res5, got {tuple(values)}")
+    use_scene = pathways in ("both", "scene")
+    use_action = pathways in ("both", "action")
+    use_laterals = pathways == "both"
+    lateral_stride = beta if lateral_stride is None else lateral_stride
+    if use_laterals:
+        lateral_frames = _conv_output_length(
+            len(action_idx), lateral_kernel, lateral_stride, lateral_kernel // 2
+        )
+        if lateral_frames != len(scene_idx):
+            raise ValueError(
+                f"the lateral connection does not map action frames onto scene frames: "
+                f"{len(action_idx)} action frames through a {lateral_kernel}x1x1 conv with "
+                f"stride {lateral_stride} give {lateral_frames} frames, the scene pathway has "
+                f"{len(scene_idx)} (window={window}, alpha={alpha}, beta={beta})"
+            )
+
+    scene_stem_channels = _channels(base_width * width)
+    scene_inner = [_channels(base_width * 2**stage * width) for stage in range(4)]
+    scene_out = [4 * inner for inner in scene_inner]
+    action_stem_channels = _channels(scene_stem_channels * gamma)
+    action_inner = [_channels(inner * gamma) for inner in scene_inner]
+    action_out = [_channels(out * gamma) for out in scene_out]
+    # Channels a lateral adds to the scene pathway after the stem and after res2..res4.
+    lateral_channels = [
+        _channels(lateral_ratio * gamma * c) for c in [scene_stem_channels, *scene_out[:3]]
+    ]
+    action_in = [action_stem_channels, *action_out[:3]]
+
+    scene_stem = scene_stages = None
+    if use_scene:
+        scene_stem = Stem(in_channels, scene_stem_channels, scene_stem_kernel)
+        scene_in = [scene_stem_channels, *scene_out[:3]]
+        if use_laterals:
+            scene_in = [c + extra for c, extra in zip(scene_in, lateral_channels)]
+        scene_stages = [
+            ResStage(
+                depths[stage],
+                scene_in[stage],
+                scene_inner[stage],
+                scene_out[stage],
+                scene_temporal_kernels[stage],
+                spatial_strides[stage],
+            )
+            for stage in range(4)
+        ]
+    action_stem = action_stages = None
+    if use_action:
+        action_stem = Stem(in_channels, action_stem_channels, action_stem_kernel)
+        action_stages = [
+            ResStage(
+                depths[stage],
+                action_in[stage],
+                action_inner[stage],
+                action_out[stage],
+                action_temporal_kernels[stage],
+                spatial_strides[stage],
+            )
+            for stage in range(4)
+        ]
+    laterals = None
+    if use_laterals:
+        laterals = [
+            Lateral(action_in[stage], lateral_channels[stage], lateral_kernel, lateral_stride)
+            for stage in range(4)
+        ]
+    head_features = (scene_out[3] if use_scene else 0) + (action_out[3] if use_action else 0)
+    model = TDLNetwork(
+        window=window,
+        alpha=alpha,
+        beta=beta,
+        in_channels=in_channels,
+        scene_stem=scene_stem,
+        action_stem=action_stem,
+        scene_stages=scene_stages,
+        action_stages=action_stages,
+        laterals=laterals,
+        head_features=head_features,
+        dropout=dropout,
+    )
+    _init_weights(model, zero_init_residual)
+    return model
+
+
+@register_model(family="tdl")
+def tdl_full(**kwargs) -> TDLNetwork:
+    """TDL with the full SlowFast-R50 backbone (Table 1 (g)); 33.56 M parameters."""
+    return create_tdl(**kwargs)
+
+
+@register_model(family="tdl")
+def tdl_simplified(**kwargs) -> TDLNetwork:
+    """TDL simplified: every channel count halved (Sec. 3.2.2, Table 1 (h)); 8.41 M parameters."""
+    return create_tdl(**{"base_width": 32, **kwargs})

@@ -1,0 +1,197 @@
+"""The TDL network (paper Sec. 3.2-3.3): sampling, shapes, gradients, sizes, refusals."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn as nn
+
+from tdl.network import TDLNetwork, create_tdl, pathway_indices, tdl_full, tdl_simplified
+
+TINY = dict(width=0.125, image_size=32)
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+# --- Eq. 4-5: dual-resolution sampling -------------------------------------------------
+
+
+def test_pathway_indices_paper_setting():
+    # alpha=16, beta=8, window=32: scene frames 1 and 17 (1-based), action every 16/8 = 2.
+    scene, action = pathway_indices(32, 16, 8)
+    assert scene == [0, 16]
+    assert action == [0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30]
+
+
+def test_pathway_indices_best_setting_of_sec_4_7():
+    # alpha=8, beta=8, window=16: scene frames 1 and 9 (1-based), action every frame.
+    scene, action = pathway_indices(16, 8, 8)
+    assert scene == [0, 8]
+    assert action == [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
+
+
+def test_forward_samples_the_frames_of_eq_4_5():
+    model = tdl_full(window=32, **TINY)
+    # Frame t of the clip holds the value t everywhere, so a sampled frame names itself.
+    clip = torch.arange(32.0).view(1, 1, 32, 1, 1).expand(2, 3, 32, 4, 4)
+    scene, action = model.sample_pathways(clip)
+    assert scene[0, 0, :, 0, 0].tolist() == [0.0, 16.0]
+    assert action[0, 0, :, 0, 0].tolist() == [float(t) for t in range(0, 32, 2)]
+
+
+# --- the forward contract ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("factory", [tdl_full, tdl_simplified])
+@pytest.mark.parametrize("window", [16, 32])
+def test_forward_backward_reaches_both_stems(factory, window):
+    torch.manual_seed(0)
+    model = factory(window=window, **TINY)
+    clip = torch.randn(2, 3, window, 32, 32)
+    force = model(clip)
+    assert force.shape == (2,)
+    assert torch.all((force > 0) & (force < 1))
+    ((force - torch.tensor([0.2, 0.7])) ** 2).mean().backward()
+    for stem in (model.scene_stem, model.action_stem):
+        assert stem.conv.weight.grad is not None
+        assert stem.conv.weight.grad.abs().sum() > 0
+    for lateral in model.laterals:
+        assert lateral.conv.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    ("pathways", "head_features"),
+    # width 0.125: res5 of the scene pathway outputs 2048 * 0.125 = 256 channels, the
+    # action pathway 256 / 8 = 32.
+    [("scene", 256), ("action", 32), ("both", 256 + 32)],
+)
+def test_single_pathway_ablations(pathways, head_features):
+    model = create_tdl(window=16, pathways=pathways, **TINY)
+    assert model.proj.in_features == head_features
+    assert (model.laterals is None) == (pathways != "both")
+    assert (model.scene_stem is None) == (pathways == "action")
+    assert (model.action_stem is None) == (pathways == "scene")
+    force = model.eval()(torch.randn(3, 3, 16, 32, 32))
+    assert force.shape == (3,)
+    assert torch.all((force > 0) & (force < 1))
+
+
+def test_untrained_network_predicts_one_half_in_eval_mode():
+    # The linear layer starts with zero bias and the residual blocks as identities, so the
+    # prediction is sigmoid(small) ~ 0.5: training starts from the middle of the range.
+    model = tdl_simplified(window=16, **TINY).eval()
+    force = model(torch.randn(2, 3, 16, 32, 32))
+    assert torch.allclose(force, torch.full((2,), 0.5), atol=0.05)
+
+
+def test_clip_of_the_wrong_window_is_refused():
+    model = tdl_simplified(window=32, **TINY)
+    with pytest.raises(ValueError, match=r"window=32.*\(1, 3, 16, 32, 32\)"):
+        model(torch.randn(1, 3, 16, 32, 32))
+
+
+# --- sizes ------------------------------------------------------------------------------
+
+
+def test_parameter_counts_match_the_reference_slowfast():
+    # pytorchvideo create_slowfast, one output, 5x1x1 laterals with stride 8, channel
+    # reduction 8, fusion ratio 2; stem 64 (full) or 32 (simplified).
+    assert n_params(tdl_full()) == 33_560_521
+    assert n_params(tdl_simplified()) == 8_409_701
+
+
+def test_simplified_halves_every_channel_of_full():
+    assert n_params(tdl_full(width=0.5)) == n_params(tdl_simplified())
+    simplified = tdl_simplified()
+    assert simplified.scene_stem.conv.out_channels == 32
+    assert simplified.action_stem.conv.out_channels == 4
+    assert simplified.proj.in_features == 1024 + 128
+
+
+def test_width_scales_parameters_quadratically_except_the_linear_parts():
+    full, half = tdl_full(), tdl_full(width=0.5)
+    # At width 0.5 every channel count halves exactly. Parameters that join two channel
+    # counts (all convs but the stems) scale by 1/4; those on one channel count (stem convs
+    # fed by the 3 RGB channels, BatchNorm weights and biases, the linear weights) by 1/2;
+    # the linear bias stays.
+    linear = sum(
+        p.numel() for m in full.modules() if isinstance(m, nn.BatchNorm3d) for p in m.parameters()
+    )
+    linear += full.scene_stem.conv.weight.numel() + full.action_stem.conv.weight.numel()
+    linear += full.proj.weight.numel()
+    quadratic = n_params(full) - linear - 1
+    assert quadratic % 4 == 0 and linear % 2 == 0
+    assert n_params(half) == quadratic // 4 + linear // 2 + 1
+    ratio = n_params(half) / n_params(full)
+    assert 0.25 < ratio < 0.252  # the linear parts are about 0.2 % of the network
+
+
+def test_small_widths_keep_at_least_one_action_channel():
+    model = tdl_simplified(width=0.05, window=16, image_size=32)
+    assert model.action_stem.conv.out_channels == 1
+    assert model(torch.randn(2, 3, 16, 32, 32)).shape == (2,)
+
+
+def test_registered_factories_build_tdl_networks():
+    assert isinstance(tdl_full(window=16, **TINY), TDLNetwork)
+
+
+# --- refusals ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("window", "alpha", "beta", "message"),
+    [
+        (32, 48, 8, r"scene pathway gets no frame: alpha = 48 > window = 32"),
+        (32, 128, 2, r"action pathway gets no frame: alpha/beta = 128/2 = 64 > window = 32"),
+        (32, 16, 3, r"alpha/beta = 16/3 is not a whole number"),
+        (32, 8, 16, r"alpha/beta = 8/16 is not a whole number"),
+        (31, 16, 8, r"window = 31 is not a multiple of alpha/beta = 16/8 = 2"),
+        (24, 16, 8, r"window = 24 is not a multiple of alpha = 16"),
+        (32, 0, 8, r"alpha must be a positive integer, got 0"),
+        (32, 16, 2.5, r"beta must be a positive integer, got 2.5"),
+    ],
+)
+def test_sampling_that_clashes_is_refused(window, alpha, beta, message):
+    with pytest.raises(ValueError, match=message):
+        pathway_indices(window, alpha, beta)
+    with pytest.raises(ValueError, match=message):
+        create_tdl(window=window, alpha=alpha, beta=beta, **TINY)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        # 16 action frames, kernel 5, padding 2, stride 4 -> 4 frames; the scene has 2.
+        (
+            dict(lateral_stride=4),
+            r"16 action frames through a 5x1x1 conv with stride 4 give 4 frames, "
+            r"the scene pathway has 2 \(window=32, alpha=16, beta=8\)",
+        ),
+        # An even kernel with padding 2 adds a frame: (16 + 4 - 4) // 8 + 1 = 3.
+        (
+            dict(lateral_kernel=4),
+            r"4x1x1 conv with stride 8 give 3 frames, the scene pathway has 2",
+        ),
+        (
+            dict(pathways="slow"),
+            r"pathways must be one of \('both', 'scene', 'action'\), got 'slow'",
+        ),
+        (dict(width=0.0), r"width must be > 0, got 0.0"),
+        (dict(width=-1.0), r"width must be > 0, got -1.0"),
+        (dict(dropout=1.0), r"dropout must be in \[0, 1\), got 1.0"),
+        (dict(dropout=-0.1), r"dropout must be in \[0, 1\), got -0.1"),
+    ],
+)
+def test_bad_settings_are_refused(kwargs, message):
+    settings = dict(window=32, width=0.125, image_size=32) | kwargs
+    with pytest.raises(ValueError, match=message):
+        create_tdl(**settings)
+
+
+def test_single_pathway_needs_no_lateral_match():
+    # Without laterals the lateral stride is unused, so it cannot clash.
+    model = create_tdl(window=32, pathways="scene", lateral_stride=4, **TINY)
+    assert model.laterals is None
