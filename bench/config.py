@@ -36,6 +36,8 @@ class Profile:
     target_stride: int  # lambda of paper Eq. 3: every lambda-th valid target frame
     timing_repeats: int
     description: str
+    amp: str = "off"  # autocast precision of training, evaluation and timing
+    channels_last: bool = False
 
 
 PROFILES: dict[str, Profile] = {
@@ -61,9 +63,13 @@ PROFILES: dict[str, Profile] = {
         epochs=6,
         batch_size=32,
         lr=1e-3,
-        target_stride=6,
+        target_stride=8,
         timing_repeats=10,
         description="the nine models of Table 1 on a 2-core CPU in about half an hour",
+        # bf16 autocast with channels_last: 2-3x faster training on a CPU with AMX (the heavy
+        # per-frame baselines most); recorded with every run like any other setting.
+        amp="bf16",
+        channels_last=True,
     ),
     "paper": Profile(
         name="paper",
@@ -175,23 +181,26 @@ def parse_sets(pairs: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def code_version() -> str:
-    """Fingerprint of the code that decides a run's result (data, training, models).
+def code_version(model: str | None = None) -> str:
+    """Fingerprint of the code that decides a run's result: the data pipeline, the training
+    loop, the metrics and the model's own source files.
 
-    The tables, CLI, tracking and plotting code are left out: changing them does not change
-    what a model learns, so it should not invalidate the run cache.
+    Tables, CLI, tracking and plotting code are left out, and so are the other models' files:
+    changing them does not change what this model learns, so it must not invalidate its runs.
+    (The profile's values reach the hash through the configuration fields themselves.)
     """
     root = Path(__file__).resolve().parent.parent
-    parts = [
-        *sorted((root / "bench" / "data").glob("*.py")),
-        *(root / "bench" / name for name in ("train.py", "evaluate.py", "config.py")),
-        *sorted((root / "tdl").glob("*.py")),
-        *sorted((root / "baselines").glob("*.py")),
-    ]
+    data = ("layout", "cache", "windows", "splits", "normalize", "augment", "loader")
+    parts = [root / "bench" / "data" / f"{name}.py" for name in data]
+    parts += [root / "bench" / "train.py", root / "bench" / "evaluate.py"]
+    if model is not None:
+        from bench.registry import model_source_files
+
+        parts += [Path(p) for p in model_source_files(model)]
     digest = hashlib.sha256()
     for path in parts:
         if path.exists():
-            digest.update(path.relative_to(root).as_posix().encode())
+            digest.update(path.resolve().relative_to(root).as_posix().encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
@@ -202,7 +211,7 @@ def config_hash(config: RunConfig, *, data_hash: str, code: str | None = None) -
     if not payload["data"].startswith("synthetic:"):
         payload["data"] = None  # a dataset is identified by its content, not its path
     payload["data_hash"] = data_hash
-    payload["code_version"] = code or code_version()
+    payload["code_version"] = code or code_version(config.model)
     text = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 

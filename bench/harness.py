@@ -71,7 +71,7 @@ def resolve_config(
     gamma, pathways, ...). The model is built once on the meta device so that an unknown key
     or an impossible setting fails here, with the model's own message.
     """
-    from bench.registry import create_model, get_entry
+    from bench.registry import create_model, get_entry, model_arguments
 
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; known profiles: {', '.join(PROFILES)}")
@@ -90,16 +90,26 @@ def resolve_config(
         "width": prof.width,
         "target_stride": prof.target_stride,
         "timing_repeats": prof.timing_repeats,
+        "amp": prof.amp,
+        "channels_last": prof.channels_last,
     }
     for key, value in (("window", window), ("epochs", epochs), ("batch_size", batch_size)):
         if value is not None:
             values[key] = value
+    accepted = model_arguments(model)
     model_args = {}
     for key, value in sets.items():
         if key in SETTABLE:
             values[key] = value
+        elif key in accepted:
+            # A value equal to the model's default is no change: the same run, the same hash.
+            if not _same_value(value, accepted[key]):
+                model_args[key] = value
         else:
-            model_args[key] = value
+            raise ValueError(
+                f"unknown --set key {key!r}. Configuration keys: {', '.join(SETTABLE)}. "
+                f"Arguments of {model}: {', '.join(accepted) or '(none)'}"
+            )
     data_value = (
         str(Path(data).expanduser().resolve())
         if data
@@ -123,12 +133,18 @@ def resolve_config(
         with torch.device("meta"):
             create_model(model, **config.model_kwargs())
     except TypeError as err:
-        unknown = ", ".join(sorted(model_args)) or "(none)"
-        raise ValueError(
-            f"{model} does not accept these --set keys: {unknown} ({err}). "
-            f"Known configuration keys: {', '.join(SETTABLE)}; other keys go to the model."
-        ) from None
+        raise ValueError(f"{model}: {err}") from None
     return config
+
+
+def _same_value(value, default) -> bool:
+    if isinstance(default, bool) or isinstance(value, bool):
+        return value is default
+    if isinstance(default, (int, float)) and isinstance(value, (int, float)):
+        return float(value) == float(default)
+    if isinstance(default, tuple) and isinstance(value, (list, tuple)):
+        return tuple(value) == default
+    return value == default
 
 
 def _validate(config: RunConfig) -> None:
@@ -278,7 +294,7 @@ def run(
     from mlflow.tracking import MlflowClient
 
     data = prepare_data(config, progress=progress)
-    code = code_version()
+    code = code_version(config.model)
     chash = config_hash(config, data_hash=data.content_hash, code=code)
     exp_name = experiment or f"visforce-{config.profile}"
     exp_id = experiment_id(exp_name)

@@ -91,3 +91,25 @@ def get_entry(name: str) -> ModelEntry:
 def create_model(name: str, **kwargs) -> nn.Module:
     """Build a registered model: `create_model("tdl_simplified", window=32, width=0.25)`."""
     return get_entry(name).factory(**kwargs)
+
+
+def model_arguments(name: str) -> dict[str, object]:
+    """The keyword arguments a model accepts, with their defaults (`inspect.signature`)."""
+    import inspect
+
+    parameters = inspect.signature(get_entry(name).factory).parameters.values()
+    return {
+        p.name: p.default
+        for p in parameters
+        if p.kind is p.KEYWORD_ONLY or p.kind is p.POSITIONAL_OR_KEYWORD
+    }
+
+
+def model_source_files(name: str) -> list[str]:
+    """Source files that define a model: its own module and its package's `__init__`."""
+    import sys
+    from pathlib import Path
+
+    module = sys.modules[get_entry(name).factory.__module__]
+    path = Path(module.__file__)
+    return [str(p) for p in (path.parent / "__init__.py", path) if p.exists()]

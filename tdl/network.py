@@ -36,6 +36,7 @@ What the paper leaves open, and what this module chooses:
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 
 import torch
@@ -476,6 +477,19 @@ def create_tdl(
     return model
 
 
+def _with_defaults(factory, **overrides):
+    """Give a factory `create_tdl`'s signature (with its own defaults), so that the registry
+    can tell a model argument from an unknown key and a default from a change."""
+    signature = inspect.signature(create_tdl)
+    factory.__signature__ = signature.replace(
+        parameters=[
+            p.replace(default=overrides.get(name, p.default))
+            for name, p in signature.parameters.items()
+        ]
+    )
+    return factory
+
+
 @register_model(family="tdl")
 def tdl_full(**kwargs) -> TDLNetwork:
     """TDL with the full SlowFast-R50 backbone (Table 1 (g)); 33.56 M parameters."""
@@ -486,3 +500,7 @@ def tdl_full(**kwargs) -> TDLNetwork:
 def tdl_simplified(**kwargs) -> TDLNetwork:
     """TDL simplified: every channel count halved (Sec. 3.2.2, Table 1 (h)); 8.41 M parameters."""
     return create_tdl(**{"base_width": 32, **kwargs})
+
+
+_with_defaults(tdl_full)
+_with_defaults(tdl_simplified, base_width=32)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import mlflow
 import numpy as np
 import pandas as pd
 import pytest
@@ -25,7 +24,6 @@ def tracking(tmp_path_factory):
     mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
     mp.setenv("VISFORCE_CACHE", str(root / "cache"))
     mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
-    mlflow.set_tracking_uri(f"sqlite:///{root}/mlflow.db")
     yield root
     mp.undo()
 
@@ -83,7 +81,14 @@ def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
     for name in ("train_loss", "val_rmse", "val_r2", "epoch_seconds"):
         assert len(client.get_metric_history(run.info.run_id, name)) == 2
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
-    assert {"config.json", "predictions.csv", "loss_curve.png", "trace.png", "split", "model"} <= artifacts
+    assert {
+        "config.json",
+        "predictions.csv",
+        "loss_curve.png",
+        "trace.png",
+        "split",
+        "model",
+    } <= artifacts
 
     local = client.download_artifacts(run.info.run_id, "predictions.csv", str(tracking))
     pred = pd.read_csv(local)
@@ -99,16 +104,26 @@ def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
         "y_pred_newton",
     ]
     assert len(pred) == metrics["n_test"]
-    assert metrics["test_mse"] == pytest.approx(mean_squared_error(pred.y_true, pred.y_pred), rel=1e-9)
-    assert metrics["test_rmse"] == pytest.approx(np.sqrt(mean_squared_error(pred.y_true, pred.y_pred)), rel=1e-9)
-    assert metrics["test_mae"] == pytest.approx(mean_absolute_error(pred.y_true, pred.y_pred), rel=1e-9)
+    assert metrics["test_mse"] == pytest.approx(
+        mean_squared_error(pred.y_true, pred.y_pred), rel=1e-9
+    )
+    assert metrics["test_rmse"] == pytest.approx(
+        np.sqrt(mean_squared_error(pred.y_true, pred.y_pred)), rel=1e-9
+    )
+    assert metrics["test_mae"] == pytest.approx(
+        mean_absolute_error(pred.y_true, pred.y_pred), rel=1e-9
+    )
     assert metrics["test_r2"] == pytest.approx(r2_score(pred.y_true, pred.y_pred), rel=1e-9)
     sponge = pred[pred.object == "sponge"]
-    assert metrics["test_r2_sponge"] == pytest.approx(r2_score(sponge.y_true, sponge.y_pred), rel=1e-9)
+    assert metrics["test_r2_sponge"] == pytest.approx(
+        r2_score(sponge.y_true, sponge.y_pred), rel=1e-9
+    )
     assert metrics["test_rmse_newton"] == pytest.approx(
         np.sqrt(mean_squared_error(pred.y_true_newton, pred.y_pred_newton)), rel=1e-9
     )
-    config = json.loads(open(client.download_artifacts(run.info.run_id, "config.json", str(tracking))).read())
+    config = json.loads(
+        open(client.download_artifacts(run.info.run_id, "config.json", str(tracking))).read()
+    )
     assert config["config_hash"] == tags["bench.config_hash"]
     assert config["split"]["sha256"] == tags["bench.split_hash"]
 
@@ -146,17 +161,28 @@ def test_interrupted_run_is_not_finished_and_resume_finishes(tracking, monkeypat
         harness.run(config, progress=False)
     interrupted = _runs()[-1]
     assert interrupted.info.status == "KILLED"
-    assert "bench.test_r2" not in interrupted.data.metrics and "test_r2" not in interrupted.data.metrics
+    assert (
+        "bench.test_r2" not in interrupted.data.metrics
+        and "test_r2" not in interrupted.data.metrics
+    )
     assert len(MlflowClient().get_metric_history(interrupted.info.run_id, "val_loss")) == 1
     # A new command does not reuse the unfinished run ...
-    assert harness.find_finished_run(interrupted.info.experiment_id, interrupted.data.tags["bench.config_hash"]) is None
+    assert (
+        harness.find_finished_run(
+            interrupted.info.experiment_id, interrupted.data.tags["bench.config_hash"]
+        )
+        is None
+    )
     monkeypatch.setattr(bench.train, "train_one_epoch", real)
     # ... and --resume continues it from the checkpoint of epoch 1.
     outcome = harness.run(config, resume=interrupted.info.run_id, progress=False)
     assert outcome.run_id == interrupted.info.run_id and outcome.status == "FINISHED"
     resumed = MlflowClient().get_run(interrupted.info.run_id)
     assert resumed.info.status == "FINISHED"
-    assert [m.step for m in MlflowClient().get_metric_history(resumed.info.run_id, "val_loss")] == [0, 1]
+    assert [m.step for m in MlflowClient().get_metric_history(resumed.info.run_id, "val_loss")] == [
+        0,
+        1,
+    ]
 
 
 def test_bad_input_fails_before_training(tracking, capsys):
@@ -167,7 +193,9 @@ def test_bad_input_fails_before_training(tracking, capsys):
     assert main(["run", "--model", "no_such_model", "--profile", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "no_such_model" in err and "tdl_simplified" in err
-    assert _run("--set", "alpha=64") == 2  # the scene pathway would get no frame of a 32-frame window
+    assert (
+        _run("--set", "alpha=64") == 2
+    )  # the scene pathway would get no frame of a 32-frame window
     err = capsys.readouterr().err
     assert "64" in err and "32" in err
     assert _run("--set", "train_fraction=1.5") == 2

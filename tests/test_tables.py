@@ -508,10 +508,6 @@ def test_every_row_has_paper_values_and_every_paper_row_a_row():
 def counted_harness(tracking, monkeypatch):
     """The real harness on the smoke profile, counting the runs it actually trains."""
     monkeypatch.setenv("VISFORCE_CACHE", str(tracking / "cache"))
-    # The code fingerprint is part of the cache key; pin it so that an edit elsewhere in the
-    # working tree while this test runs cannot look like a new configuration.
-    frozen = harness.code_version()
-    monkeypatch.setattr(harness, "code_version", lambda: frozen)
     trained: list[str] = []
     real_run = harness.run
 
