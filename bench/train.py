@@ -68,8 +68,18 @@ def load_checkpoint(path: Path, model: nn.Module, optimizer) -> TrainState:
     return TrainState(**payload["state"])
 
 
-def _prepare(batch: dict, device: torch.device, stats: ImageStats, channels_last: bool):
+def _prepare(
+    batch: dict,
+    device: torch.device,
+    stats: ImageStats,
+    channels_last: bool,
+    augment: HybridAugment | None = None,
+    generator: torch.Generator | None = None,
+):
+    """uint8 clips -> standardised (augmented) float clips on the device, in the model's layout."""
     clips = standardize(batch["clip"].to(device, non_blocking=True), stats)
+    if augment is not None:
+        clips = augment(clips, generator)
     return to_memory_format(clips, channels_last), batch["target"].to(device).float()
 
 
@@ -93,9 +103,7 @@ def train_one_epoch(
     total, count = 0.0, 0
     start = time.perf_counter()
     for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-        clips, targets = _prepare(batch, device, stats, channels_last)
-        if augment is not None:
-            clips = augment(clips, generator)
+        clips, targets = _prepare(batch, device, stats, channels_last, augment, generator)
         with autocast(device, amp):
             pred = model(clips)
         loss = loss_fn(pred.float(), targets)

@@ -41,12 +41,15 @@ def test_one_sample_holds_the_window_of_its_target(dataset):
     assert sample["row"].dtype == torch.int64 and sample["row"].item() == 71
     assert sample["target"].dtype == torch.float32
     assert sample["target"].item() == pytest.approx(0.71)
+    assert sample["frame"].item() == 32 and dataset.conditions[sample["condition"]] == "B"
 
 
 def test_batched_fetch_matches_single_samples(dataset):
     batch = dataset.__getitems__([0, 9, 17])
     assert batch["clip"].shape == (3, 3, 32, 4, 4) and batch["clip"].dtype == torch.uint8
     assert batch["row"].tolist() == [31, 71, 79]
+    assert batch["frame"].tolist() == [32, 32, 40]
+    assert [dataset.conditions[c] for c in batch["condition"]] == ["A", "B", "B"]
     torch.testing.assert_close(batch["target"], torch.tensor([0.31, 0.71, 0.79]))
     for k, i in enumerate([0, 9, 17]):
         assert torch.equal(batch["clip"][k], dataset[i]["clip"])

@@ -30,8 +30,8 @@ class ClipDataset(Dataset):
 
     `cache` is the (N, H, W, 3) uint8 frame cache, `frames` its frames table (same rows),
     `targets` the target rows of one role of a split, and `y` the normalised force of every
-    frame row (float32, length N). The sample's condition and frame number are
-    ``frames.loc[row]``. Batch it with `make_loader`: as `__getitems__` returns a collated
+    frame row (float32, length N). Each sample carries its target's row, frame number and
+    condition (an index into `self.conditions`, the condition names in row order). Batch it with `make_loader`: as `__getitems__` returns a collated
     batch, the default ``collate_fn`` does not apply.
     """
 
@@ -60,6 +60,10 @@ class ClipDataset(Dataset):
         self.window = int(window)
         self.targets = check_targets(frames, targets, self.window)
         self.y = y
+        codes, names = pd.factorize(frames["condition"], sort=False)
+        self.conditions = [str(name) for name in names]
+        self._condition = torch.from_numpy(np.asarray(codes, dtype=np.int64))
+        self._frame = torch.from_numpy(frames["frame"].to_numpy(dtype=np.int64))
         self._clip_shape = (self.window, *cache.shape[1:])
 
     def __len__(self) -> int:
@@ -72,6 +76,8 @@ class ClipDataset(Dataset):
             "clip": torch.from_numpy(clip).permute(3, 0, 1, 2),
             "target": torch.tensor(self.y[target], dtype=torch.float32),
             "row": torch.tensor(target, dtype=torch.int64),
+            "frame": self._frame[target],
+            "condition": self._condition[target],
         }
 
     def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
@@ -87,6 +93,8 @@ class ClipDataset(Dataset):
             "clip": clips.permute(0, 4, 1, 2, 3),
             "target": torch.from_numpy(self.y[rows]),
             "row": torch.from_numpy(rows),
+            "frame": self._frame[rows],
+            "condition": self._condition[rows],
         }
 
     def __getstate__(self) -> dict:
@@ -119,8 +127,8 @@ def make_loader(
 ) -> DataLoader:
     """A DataLoader whose order (and worker seeds) follow from (seed, epoch) alone.
 
-    Batches are dicts {"clip": uint8 (B, 3, T, H, W), "target": float32 (B,), "row": int64
-    (B,)}; memory is pinned when CUDA is available.
+    Batches are dicts {"clip": uint8 (B, 3, T, H, W), "target": float32 (B,), "row", "frame",
+    "condition": int64 (B,)}; memory is pinned when CUDA is available.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
