@@ -10,7 +10,7 @@ import sys
 # `func` (called with the parsed args, returns an exit code).
 _COMMAND_MODULES = (
     "bench.data.commands",  # bench data check|index|synth
-    "bench.perf",  # bench list, bench perf models|data|synth
+    "bench.perf",  # bench list, bench perf models
     "bench.harness",  # bench run, bench time, bench ui
     "bench.tables",  # bench table N
 )

@@ -201,3 +201,16 @@ def test_bad_input_fails_before_training(tracking, capsys):
     assert _run("--set", "train_fraction=1.5") == 2
     assert "train_fraction" in capsys.readouterr().err
     assert len(_runs()) == before  # no MLflow run was even started
+
+
+def test_bench_time_logs_a_timing_run(tracking, capsys):
+    argv = ["time", "--model", "tdl_simplified", "--image-size", "32", "--width", "0.125"]
+    assert main([*argv, "--batch-sizes", "1,2", "--repeats", "2", "--experiment", "t"]) == 0
+    out = capsys.readouterr().out
+    (run,) = _runs("t")
+    assert run.info.run_id in out and run.data.tags["bench.kind"] == "timing"
+    assert run.data.metrics["infer_ms_per_sample_b1"] > 0
+    assert run.data.metrics["infer_ms_per_sample_b2"] > 0
+    assert run.data.metrics["params"] == 136093  # tdl_simplified at width 0.125
+    assert main([*argv, "--set", "alpha=64"]) == 2  # impossible setting: refused, nothing logged
+    assert "64" in capsys.readouterr().err and len(_runs("t")) == 1
