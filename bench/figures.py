@@ -127,10 +127,23 @@ def plot_trace(predictions: pd.DataFrame, path: str | Path, *, n: int = 100, tit
         markersize=3,
         label="prediction",
     )
+    label = f"test frame index ({condition}, frames {first}-{last})"
+    if "role" in trace.columns:
+        # A dense trace (the harness's trace.csv): mark the frames of the test fold.
+        test = trace["role"].to_numpy() == "test"
+        axes.scatter(
+            index[test],
+            trace["y_pred"].to_numpy()[test],
+            color="tab:red",
+            s=14,
+            zorder=3,
+            label=f"test-fold frames ({int(test.sum())} of {len(trace)})",
+        )
+        label = f"frame index ({condition}, frames {first}-{last}; unmarked frames are train/val)"
     axes.set_xlim(0, max(len(trace) - 1, 1))
     axes.xaxis.set_major_locator(MaxNLocator(integer=True))
     axes.set_ylim(-0.02, 1.02)
-    axes.set_xlabel(f"test frame index ({condition}, frames {first}-{last})")
+    axes.set_xlabel(label)
     axes.set_ylabel("normalised force")
     axes.set_title(title, fontsize="medium")
     axes.grid(alpha=0.3)

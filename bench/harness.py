@@ -222,6 +222,38 @@ def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
     return PreparedData(path, name, content_hash, index.frames, split, split_path, split_hash)
 
 
+def trace_rows(
+    frames: pd.DataFrame, split, y: np.ndarray, n: int = 100
+) -> tuple[np.ndarray, list[str]]:
+    """`n` consecutive frames for Figure 4, and the split role of each.
+
+    Test targets are sparse (a tenth of every `target_stride`-th frame), so `n` consecutive
+    test frames rarely exist. The trace is instead `n` consecutive frames (each with a full
+    window behind it) of one condition: the span holding the most test targets, then the one
+    whose force varies most. Each frame is labelled train / val / test / - (not a target), so
+    the figure can show which of its frames the model was tested on.
+    """
+    from bench.data.windows import target_rows
+
+    candidates = target_rows(frames, max_window=MAX_WINDOW, stride=1)
+    n = min(n, len(candidates))
+    # Candidate rows that follow each other by 1 belong to one segment (a new segment's
+    # first MAX_WINDOW - 1 frames are never candidates), so a span is valid when it is dense.
+    dense = candidates[n - 1 :] - candidates[: len(candidates) - n + 1] == n - 1
+    is_test = np.isin(candidates, split.test).astype(np.int64)
+    tests = np.concatenate([[0], np.cumsum(is_test)])
+    test_count = tests[n:] - tests[:-n]
+    values = y[candidates].astype(np.float64)
+    sums = np.concatenate([[0.0], np.cumsum(values)])
+    squares = np.concatenate([[0.0], np.cumsum(values**2)])
+    variance = (squares[n:] - squares[:-n]) / n - ((sums[n:] - sums[:-n]) / n) ** 2
+    score = np.where(dense, test_count + np.clip(variance, 0, 1), -np.inf)
+    start = int(np.argmax(score))
+    rows = candidates[start : start + n]
+    role = {int(r): name for name in ("train", "val", "test") for r in getattr(split, name)}
+    return rows, [role.get(int(r), "-") for r in rows]
+
+
 # --------------------------------------------------------------------------- tracking
 
 
@@ -480,6 +512,24 @@ def _train_and_evaluate(
     predictions["y_pred_newton"] = scaler.inverse(predictions["y_pred"].to_numpy())
 
     metrics = final_metrics(predictions)
+
+    # Figure 4: the best model over 100 consecutive frames (see `trace_rows`).
+    rows_t, roles = trace_rows(frames, split, y)
+    _, trace_true, trace_pred = predict(
+        model,
+        make_loader(dataset(rows_t), shuffle=False, **loader_kw),
+        device=device,
+        stats=stats,
+        amp=config.amp,
+        channels_last=config.channels_last,
+        progress=False,
+    )
+    trace = frames.loc[rows_t, ["condition", "object", "angle", "lux", "frame"]].reset_index(
+        drop=True
+    )
+    trace["role"] = roles
+    trace["y_true"] = trace_true.astype(np.float64)
+    trace["y_pred"] = trace_pred.astype(np.float64)
     timing = time_inference(
         model,
         (3, config.window, config.image_size, config.image_size),
@@ -532,8 +582,9 @@ def _train_and_evaluate(
         history = pd.DataFrame(state.history)
         title = f"{config.model} ({config.profile} profile, {data.name})"
         plot_loss_curve(history, out / "loss_curve.png", title=title)
-        plot_trace(predictions, out / "trace.png", title=title)
-        for name in ("config.json", "predictions.csv", "loss_curve.png", "trace.png"):
+        trace.to_csv(out / "trace.csv", index=False)
+        plot_trace(trace, out / "trace.png", title=title)
+        for name in ("config.json", "predictions.csv", "trace.csv", "loss_curve.png", "trace.png"):
             mlflow.log_artifact(str(out / name))
         mlflow.log_artifact(str(data.split_path), artifact_path="split")
         for sidecar in data.split_path.parent.glob(data.split_path.stem + "*"):

@@ -403,7 +403,7 @@ class RunBook:
         self.experiment = experiment
         self.progress = progress
         self._attempts: dict[tuple, Attempt] = {}
-        self._predictions: dict[str, pd.DataFrame] = {}
+        self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
         self._mlflow = None
 
     def attempt(self, row: Row, seed: int) -> Attempt:
@@ -450,17 +450,22 @@ class RunBook:
             self._mlflow = MlflowClient()
         return self._mlflow
 
-    def predictions(self, run_id: str) -> pd.DataFrame:
-        """The run's predictions.csv artifact (one row per test sample)."""
-        if run_id not in self._predictions:
+    def predictions(self, run_id: str, artifact: str = "predictions.csv") -> pd.DataFrame:
+        """A CSV artifact of the run: predictions.csv (one row per test sample) by default."""
+        if (run_id, artifact) not in self._predictions:
             import mlflow
 
             with tempfile.TemporaryDirectory() as tmp:
                 path = mlflow.artifacts.download_artifacts(
-                    run_id=run_id, artifact_path="predictions.csv", dst_path=tmp
+                    run_id=run_id, artifact_path=artifact, dst_path=tmp
                 )
-                self._predictions[run_id] = pd.read_csv(path)
-        return self._predictions[run_id]
+                self._predictions[(run_id, artifact)] = pd.read_csv(path)
+        return self._predictions[(run_id, artifact)]
+
+    def trace(self, run_id: str) -> pd.DataFrame:
+        """The run's dense Figure 4 trace (trace.csv), or its test predictions if it has none."""
+        names = {a.path for a in self.client.list_artifacts(run_id)}
+        return self.predictions(run_id, "trace.csv" if "trace.csv" in names else "predictions.csv")
 
 
 def _run_values(book: RunBook, table: Table, row: Row, run) -> tuple[dict[str, float], list[str]]:
@@ -755,7 +760,7 @@ def write_figures(book: RunBook, folder: Path, suffix: str) -> list[Path]:
             title=f"Figure 3: MSE loss, TDL simplified ({scale}, run {run_id[:8]})",
         ),
         plot_trace(
-            book.predictions(run_id),
+            book.trace(run_id),
             folder / f"figure4{suffix}.png",
             n=100,
             title=f"Figure 4: predicted vs true force ({scale}, run {run_id[:8]})",
