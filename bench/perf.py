@@ -31,26 +31,14 @@ from bench.timing import time_inference
 
 # The paper's input size (Sec. 4.1): a 32-frame window of 112x112 frames, full widths.
 PAPER_SIZE = {"window": 32, "image_size": 112, "width": 1.0}
-# The quick profile's size, used when `bench.config` does not (yet) say otherwise.
-QUICK_SIZE_DEFAULTS = {"window": 32, "image_size": 64, "width": 0.25}
 
 
 def quick_size() -> dict[str, float]:
     """window, image_size and width of the quick profile (`bench.config.PROFILES["quick"]`)."""
-    try:
-        from bench.config import PROFILES
-    except ModuleNotFoundError as err:
-        if err.name != "bench.config":
-            raise
-        return dict(QUICK_SIZE_DEFAULTS)
+    from bench.config import PROFILES
+
     profile = PROFILES["quick"]
-    size = {}
-    for key, default in QUICK_SIZE_DEFAULTS.items():
-        if isinstance(profile, Mapping):
-            size[key] = profile.get(key, default)
-        else:
-            size[key] = getattr(profile, key, default)
-    return size
+    return {"window": profile.window, "image_size": profile.image_size, "width": profile.width}
 
 
 def count_parameters(model: nn.Module) -> int:
