@@ -62,8 +62,10 @@ class ClipDataset(Dataset):
         self.y = y
         codes, names = pd.factorize(frames["condition"], sort=False)
         self.conditions = [str(name) for name in names]
-        self._condition = torch.from_numpy(np.asarray(codes, dtype=np.int64))
-        self._frame = torch.from_numpy(frames["frame"].to_numpy(dtype=np.int64))
+        self._condition = torch.tensor(np.asarray(codes, dtype=np.int64))
+        self._frame = torch.tensor(
+            frames["frame"].to_numpy(dtype=np.int64)
+        )  # a copy: pandas may hand out a read-only view
         self._clip_shape = (self.window, *cache.shape[1:])
 
     def __len__(self) -> int:
