@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.data.windows import position_in_segment, segment_ids
+from bench.data.windows import as_target_array, position_in_segment, segment_ids
 
 PROTOCOLS = ("random", "grouped", "condition:KEY=VALUE")
 CONDITION_KEYS = ("object", "angle", "lux")
@@ -363,15 +363,7 @@ def _matching_condition_rows(frames: pd.DataFrame, protocol: str) -> np.ndarray:
 
 
 def _check_target_array(targets: np.ndarray, n_frames: int) -> np.ndarray:
-    targets = np.asarray(targets)
-    if targets.ndim != 1 or not np.issubdtype(targets.dtype, np.integer):
-        raise ValueError(
-            f"targets: expected a 1-D integer array of rows, got shape {targets.shape} "
-            f"dtype {targets.dtype}"
-        )
-    targets = targets.astype(np.int64)
-    if targets.size and (targets[0] < 0 or targets[-1] >= n_frames):
-        raise ValueError(f"targets: rows must lie in 0..{n_frames - 1}")
+    targets = as_target_array(targets, n_frames)
     if np.any(np.diff(targets) <= 0):
         raise ValueError("targets: expected strictly increasing rows (as from target_rows)")
     return targets

@@ -82,12 +82,8 @@ def window_frame_rows(targets: np.ndarray, window: int) -> np.ndarray:
     return np.unique(rows)
 
 
-def check_targets(frames: pd.DataFrame, targets: np.ndarray, window: int) -> np.ndarray:
-    """Validate that every target's window lies inside one segment; return targets as int64.
-
-    Raises ValueError naming the first offending target (its row, condition and frame).
-    """
-    _require_positive_int(window, "window")
+def as_target_array(targets: np.ndarray, n_frames: int) -> np.ndarray:
+    """`targets` as int64 rows of a frames table of `n_frames` rows, or a ValueError."""
     targets = np.asarray(targets)
     if targets.ndim != 1 or not np.issubdtype(targets.dtype, np.integer):
         raise ValueError(
@@ -95,11 +91,20 @@ def check_targets(frames: pd.DataFrame, targets: np.ndarray, window: int) -> np.
             f"dtype {targets.dtype}"
         )
     targets = targets.astype(np.int64)
-    n = len(frames)
-    out_of_range = (targets < 0) | (targets >= n)
+    out_of_range = (targets < 0) | (targets >= n_frames)
     if out_of_range.any():
         bad = int(targets[np.argmax(out_of_range)])
-        raise ValueError(f"targets: row {bad} is outside the frames table (0..{n - 1})")
+        raise ValueError(f"targets: row {bad} is outside the frames table (0..{n_frames - 1})")
+    return targets
+
+
+def check_targets(frames: pd.DataFrame, targets: np.ndarray, window: int) -> np.ndarray:
+    """Validate that every target's window lies inside one segment; return targets as int64.
+
+    Raises ValueError naming the first offending target (its row, condition and frame).
+    """
+    _require_positive_int(window, "window")
+    targets = as_target_array(targets, len(frames))
     short = position_in_segment(frames)[targets] < window - 1
     if short.any():
         bad = int(targets[np.argmax(short)])
