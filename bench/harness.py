@@ -433,7 +433,7 @@ def _train_and_evaluate(
     from bench.data.normalize import ForceScaler, ImageStats
     from bench.evaluate import final_metrics
     from bench.figures import plot_loss_curve, plot_trace
-    from bench.perf import count_gflops, count_parameters
+    from bench.perf import count_parameters, model_summary
     from bench.registry import create_model
     from bench.timing import apply_channels_last, time_inference
     from bench.train import TrainState, fit, load_checkpoint, predict, seed_everything
@@ -546,9 +546,9 @@ def _train_and_evaluate(
             "train_samples_per_s": state.train_samples / max(state.train_seconds, 1e-9),
             "train_minutes": train_wall / 60,
             "params": float(count_parameters(model)),
-            "gflops_per_clip": count_gflops(
-                model, (1, 3, config.window, config.image_size, config.image_size)
-            ),
+            # Counted on a meta-device copy, as `bench list` does: no compute, and the fused
+            # LSTM op (which FlopCounterMode misses on real CPU tensors) is counted.
+            "gflops_per_clip": model_summary(config.model, **config.model_kwargs())["gflops"],
             "best_epoch": float(state.best_epoch),
             "n_train": float(len(split.train)),
             "n_val": float(len(split.val)),
@@ -686,7 +686,7 @@ def _cmd_time(args: argparse.Namespace) -> int:
     import mlflow
     import torch
 
-    from bench.perf import count_gflops, count_parameters
+    from bench.perf import count_parameters, model_summary
     from bench.registry import create_model
     from bench.timing import apply_channels_last, resolve_device, time_inference
 
@@ -742,7 +742,13 @@ def _cmd_time(args: argparse.Namespace) -> int:
         )
         metrics = {f"infer_ms_per_sample_b{b}": ms for b, ms in timing.items()}
         metrics["params"] = float(count_parameters(model))
-        metrics["gflops_per_clip"] = count_gflops(model, (1, *shape))
+        metrics["gflops_per_clip"] = model_summary(
+            args.model,
+            window=args.window,
+            image_size=args.image_size,
+            width=args.width,
+            **model_args,
+        )["gflops"]
         mlflow.log_metrics(metrics)
     shown = ", ".join(f"batch {b}: {ms:.3f} ms/sample" for b, ms in timing.items())
     print(f"{args.model} on {_device_name(device)} ({torch.get_num_threads()} threads): {shown}")

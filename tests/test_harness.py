@@ -12,6 +12,7 @@ from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from bench import harness
 from bench.cli import main
+from bench.perf import model_summary
 
 pytestmark = pytest.mark.slow
 
@@ -75,6 +76,10 @@ def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
         "gflops_per_clip",
     ):
         assert np.isfinite(metrics[name]), name
+    # The same GFLOPs as `bench list` reports for the smoke size.
+    summary = model_summary("tdl_simplified", window=32, image_size=32, width=0.125)
+    assert metrics["gflops_per_clip"] == pytest.approx(summary["gflops"])
+    assert metrics["params"] == summary["params"]
     client = MlflowClient()
     history = client.get_metric_history(run.info.run_id, "val_loss")
     assert [m.step for m in history] == [0, 1]
