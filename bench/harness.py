@@ -257,7 +257,8 @@ def trace_rows(
 # --------------------------------------------------------------------------- tracking
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
+    """The code's git commit, with "-dirty" when tracked files differ from it; "unknown" outside git."""
     root = Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(
@@ -378,7 +379,7 @@ def run(
                 "bench.data_hash": data.content_hash,
                 "bench.data_name": data.name,
                 "bench.code_version": code,
-                "bench.git_commit": _git_commit(),
+                "bench.git_commit": git_commit(),
                 "bench.device": _device_name(device),
                 "bench.torch_version": torch.__version__,
                 "bench.threads": str(torch.get_num_threads()),
@@ -737,7 +738,7 @@ def _cmd_time(args: argparse.Namespace) -> int:
                 "bench.device": _device_name(device),
                 "bench.torch_version": torch.__version__,
                 "bench.threads": str(torch.get_num_threads()),
-                "bench.git_commit": _git_commit(),
+                "bench.git_commit": git_commit(),
             }
         )
         metrics = {f"infer_ms_per_sample_b{b}": ms for b, ms in timing.items()}

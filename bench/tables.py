@@ -21,7 +21,6 @@ import dataclasses
 import importlib
 import math
 import re
-import subprocess
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -607,21 +606,6 @@ def _one_or_mixed(values: list[str]) -> str:
     return unique[0] if len(unique) == 1 else "mixed: " + ", ".join(unique)
 
 
-def _code_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short=12", "HEAD"],
-            cwd=PAPER_DIR,
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() or "unknown"
-
-
 def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -> list[str]:
     profile = book.profile
     runs = [a.run for r in results for a in r.finished]
@@ -652,7 +636,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {_code_commit()}",
+        f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {_harness().git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
         f"`{book.experiment or f'visforce-{profile.name}'}`",
     ]
