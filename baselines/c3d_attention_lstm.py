@@ -45,7 +45,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from baselines import (
+from bench.contract import (
     Reduction,
     check_clip,
     check_extent,

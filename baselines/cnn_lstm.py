@@ -21,14 +21,14 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from baselines import (
+from baselines.frame_cnn import build_frame_network
+from bench.contract import (
     check_clip,
     check_model_arguments,
     check_positive_int,
     initialise_weights,
     scale_channels,
 )
-from baselines.frame_cnn import build_frame_network
 from bench.registry import register_model
 
 LSTM_HIDDEN = 512

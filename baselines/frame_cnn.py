@@ -15,7 +15,9 @@ What the paper leaves open, and what is chosen here:
   `width`. ResNet-50 gets a dropout before its final linear layer (torchvision has none; a
   dropout has no parameters, so the topology is unchanged).
 - Weights: Kaiming-normal convolutions, normal(0, 0.01) linear layers, zero biases, so the
-  initial output is near 0.5.
+  initial output is near 0.5; the last BatchNorm of every ResNet bottleneck starts at zero
+  (torchvision's `zero_init_residual=True`), so every residual block starts as the identity
+  and an untrained ResNet's output does not drift with depth.
 
 The frame networks here also serve `baselines.cnn_lstm`, through `frame_features`: the
 backbone's convolutional features, globally average-pooled, one vector per frame.
@@ -28,7 +30,8 @@ import torch.nn as nn
 from torchvision.models import resnet as tv_resnet
 from torchvision.models import vgg as tv_vgg
 
-from baselines import (
+from bench.contract import (
+    FinalNorm,
     Reduction,
     check_clip,
     check_extent,
@@ -63,6 +66,8 @@ class VGG19(nn.Module):
     the state dict matches `torchvision.models.vgg19(num_classes=num_outputs)`. With
     `with_head=False` only `features` is built (a per-frame feature extractor).
     """
+
+    RESIDUAL_BLOCKS: dict[type[nn.Module], FinalNorm] = {}  # none: VGG is a plain stack
 
     def __init__(
         self,
@@ -107,6 +112,9 @@ class ResNet50(nn.Module):
     1.0 the state dict matches `torchvision.models.resnet50(num_classes=num_outputs)`. With
     `with_head=False` the final dropout and `fc` are left out (a per-frame feature extractor).
     """
+
+    # Its residual blocks and their last norm, zeroed at initialisation (bench.contract).
+    RESIDUAL_BLOCKS: dict[type[nn.Module], FinalNorm] = {tv_resnet.Bottleneck: "bn3"}
 
     def __init__(
         self,
@@ -157,7 +165,7 @@ class ResNet50(nn.Module):
         return self.fc(self.dropout(self.frame_features(images)))
 
 
-FRAME_NETWORKS: dict[str, tuple[type[nn.Module], list[Reduction]]] = {
+FRAME_NETWORKS: dict[str, tuple[type[VGG19] | type[ResNet50], list[Reduction]]] = {
     "vgg19": (VGG19, VGG_SPATIAL_REDUCTIONS),
     "resnet50": (ResNet50, RESNET_SPATIAL_REDUCTIONS),
 }
@@ -173,7 +181,7 @@ def build_frame_network(
     network_class, reductions = FRAME_NETWORKS[name]
     check_extent(name, "image_size", image_size, reductions)
     network = network_class(width=width, dropout=dropout, **options)
-    initialise_weights(network)
+    initialise_weights(network, residual_blocks=network_class.RESIDUAL_BLOCKS)
     return network
 
 

@@ -36,7 +36,13 @@ What the paper (and T3D's paper) leave open, and what is chosen here:
   conv 1x1x1 to 1280. Time: T -> /16 (four TTLs); `window` >= 16, `image_size` >= 31.
   Channels are scaled by plain rounding, not rounded to multiples of 8, so that `width`
   scales parameters like everywhere else in the suite. Default dropout 0.2 (B0's).
-- Weights: Kaiming-normal convolutions, unit BN, a small zero-bias regression layer.
+- Weights: Kaiming-normal convolutions, unit BN, a small zero-bias regression layer; the
+  last BN of every residual block (ResNet's bottlenecks, EfficientNet's MBConv blocks that
+  keep their width and so add their input) starts at zero, so every residual block starts
+  as the identity (PySlowFast's ZERO_INIT_FINAL_BN, torchvision's `zero_init_residual`).
+  Without it the residual sums of an untrained 3D ResNet-50 in eval mode (where BN does
+  not renormalise) grow through its 16 blocks until the sigmoid saturates: exactly 1.0 in
+  float32 on a random clip at T=32, 32x32, width 1/8.
 """
 
 from __future__ import annotations
@@ -50,11 +56,13 @@ import torch.nn.functional as F
 from torchvision.models.video import resnet as tv_video_resnet
 from torchvision.ops import StochasticDepth
 
-from baselines import (
+from bench.contract import (
+    FinalNorm,
     Reduction,
     check_clip,
     check_extent,
     check_model_arguments,
+    check_positive_ints,
     check_probability,
     initialise_weights,
     scale_channels,
@@ -204,6 +212,10 @@ class MBConv3d(nn.Module):
         self.residual = in_channels == out_channels
         self.stochastic_depth = StochasticDepth(stochastic_depth, "row")
 
+    def final_norm(self) -> nn.Module | None:
+        """The BN after the projection conv where the block adds its input, else None."""
+        return self.block[-1] if self.residual else None
+
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         out = self.block(features)
         if self.residual:
@@ -224,6 +236,13 @@ class Backbone:
     ttl_before: tuple[int, ...]  # indices of the stages that downsample (a TTL precedes them)
     head: nn.Module
     feature_dim: int
+
+
+# The residual blocks of the backbones and how to find their last norm (bench.contract).
+RESIDUAL_BLOCKS: dict[type[nn.Module], FinalNorm] = {
+    tv_video_resnet.Bottleneck: "conv3.1",
+    MBConv3d: MBConv3d.final_norm,
+}
 
 
 def resnet50_3d(width: float, stochastic_depth: float) -> Backbone:
@@ -335,25 +354,13 @@ class T3D(nn.Module):
         self.feature_dim = layout.feature_dim
         self.dropout = nn.Dropout(p=dropout)
         self.regressor = nn.Linear(layout.feature_dim, 1)
-        initialise_weights(self)
+        initialise_weights(self, residual_blocks=RESIDUAL_BLOCKS)
 
     def forward(self, clip: torch.Tensor) -> torch.Tensor:
         check_clip(self.name, clip, window=self.window, image_size=self.image_size)
         features = self.head(self.features(self.stem(clip)))
         pooled = features.mean(dim=(2, 3, 4))
         return torch.sigmoid(self.regressor(self.dropout(pooled))).squeeze(1)
-
-
-def check_ttl_depths(model: str, ttl_depths: object) -> tuple[int, ...]:
-    """`ttl_depths` as a tuple of ints >= 1, at least one."""
-    if isinstance(ttl_depths, str) or not isinstance(ttl_depths, Sequence):
-        raise TypeError(f"{model}: ttl_depths must be a sequence of ints, got {ttl_depths!r}")
-    if not ttl_depths:
-        raise ValueError(f"{model}: ttl_depths must name at least one temporal depth")
-    for depth in ttl_depths:
-        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
-            raise ValueError(f"{model}: every ttl_depths entry must be an int >= 1, got {depth!r}")
-    return tuple(ttl_depths)
 
 
 def _build(
@@ -369,7 +376,7 @@ def _build(
 ) -> T3D:
     check_model_arguments(name, window=window, image_size=image_size, width=width, dropout=dropout)
     check_probability(name, "stochastic_depth", stochastic_depth)
-    depths = check_ttl_depths(name, ttl_depths)
+    depths = check_positive_ints(name, "ttl_depths", ttl_depths)
     temporal, spatial = backbone_reductions(backbone)
     check_extent(name, "window", window, temporal)
     check_extent(name, "image_size", image_size, spatial)

@@ -6,9 +6,9 @@ pathway (SlowFast's Fast) sees many frames with few channels, lateral connection
 action features into the scene pathway, and a dropout + linear + sigmoid head predicts the
 normalised force of the clip's last frame.
 
-Notation (DESIGN.md): ``alpha`` is the scene-pathway frame interval (SlowFast's tau),
-``beta`` the frame-rate ratio of the two pathways and the lateral stride (SlowFast's
-alpha), ``gamma`` the action/scene channel ratio (SlowFast's 1/beta).
+Notation (docs/architecture.md, "Notation"): ``alpha`` is the scene-pathway frame interval
+(SlowFast's tau), ``beta`` the frame-rate ratio of the two pathways and the lateral stride
+(SlowFast's alpha), ``gamma`` the action/scene channel ratio (SlowFast's 1/beta).
 
 What the paper leaves open, and what this module chooses:
 
@@ -23,15 +23,19 @@ What the paper leaves open, and what this module chooses:
 - Head: global average pooling of each pathway over (T, H, W), concatenation, dropout 0.5
   (SlowFast's rate; the paper gives none), Linear(-> 1) with bias, sigmoid (Sec. 3.3).
 - BatchNorm: PyTorch's defaults, eps 1e-5 and momentum 0.1 (as pytorchvideo).
-- Weight init (ResNet style, as PySlowFast / pytorchvideo): convolutions Kaiming-normal
-  (fan_out, ReLU gain), BatchNorm weight 1 and bias 0, except the last BatchNorm of each
-  bottleneck, whose weight starts at 0 so every residual block starts as the identity
+- Weight init (ResNet style, as PySlowFast / pytorchvideo; ``bench.contract``'s
+  ``initialise_weights``, shared by every model): convolutions Kaiming-normal (fan_out, ReLU
+  gain), BatchNorm weight 1 and bias 0, except the last BatchNorm of each bottleneck, whose
+  weight starts at 0 so every residual block starts as the identity
   (``zero_init_residual``); the linear layer N(0, 0.01) with bias 0, so an untrained
   network predicts 0.5 everywhere.
 - ``tdl_simplified`` halves every channel count (Sec. 3.2.2): stem 32, inner widths
   32/64/128/256 on the scene pathway; the action pathway follows through ``gamma``.
 - ``width`` multiplies every channel count for reduced-scale profiles; channels are
-  rounded to the nearest whole number and never fall below 1.
+  rounded to the nearest whole number and never fall below 1 (``bench.contract``'s
+  ``scale_channels``, as in every model).
+- Arguments are checked as every model's are (docs/architecture.md, "The model contract"):
+  a ValueError naming the model and the argument, a wrong type before a wrong range.
 """
 
 from __future__ import annotations
@@ -42,6 +46,17 @@ from collections.abc import Sequence
 import torch
 import torch.nn as nn
 
+from bench.contract import (
+    FinalNorm,
+    check_choice,
+    check_model_arguments,
+    check_positive_int,
+    check_positive_ints,
+    check_positive_number,
+    initialise_weights,
+    reduced_extent,
+    scale_channels,
+)
 from bench.registry import register_model
 
 PATHWAYS = ("both", "scene", "action")
@@ -85,15 +100,6 @@ def pathway_indices(window: int, alpha: int, beta: int) -> tuple[list[int], list
             f"window uniformly)"
         )
     return list(range(0, window, alpha)), list(range(0, window, action_interval))
-
-
-def _channels(value: float) -> int:
-    """A channel count from a scaled width: the nearest whole number, at least 1."""
-    return max(1, round(value))
-
-
-def _conv_output_length(length: int, kernel: int, stride: int, padding: int) -> int:
-    return (length + 2 * padding - kernel) // stride + 1
 
 
 class Stem(nn.Sequential):
@@ -289,21 +295,8 @@ class TDLNetwork(nn.Module):
         return torch.sigmoid(self.proj(self.dropout(features))).squeeze(1)
 
 
-def _init_weights(model: nn.Module, zero_init_residual: bool) -> None:
-    """ResNet-style init (PySlowFast): Kaiming convs, unit BN, zero last BN per block."""
-    for module in model.modules():
-        if isinstance(module, nn.Conv3d):
-            nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
-        elif isinstance(module, nn.BatchNorm3d):
-            nn.init.ones_(module.weight)
-            nn.init.zeros_(module.bias)
-        elif isinstance(module, nn.Linear):
-            nn.init.normal_(module.weight, mean=0.0, std=0.01)
-            nn.init.zeros_(module.bias)
-    if zero_init_residual:
-        for module in model.modules():
-            if isinstance(module, Bottleneck):
-                nn.init.zeros_(module.norm_c.weight)
+# The residual block of both pathways and its last norm, zeroed at initialisation.
+RESIDUAL_BLOCKS: dict[type[nn.Module], FinalNorm] = {Bottleneck: "norm_c"}
 
 
 def create_tdl(
@@ -328,6 +321,7 @@ def create_tdl(
     lateral_ratio: float = 2.0,
     dropout: float = 0.5,
     zero_init_residual: bool = True,
+    name: str = "tdl",
 ) -> TDLNetwork:
     """Build a TDL network (paper Fig. 1, Sec. 3.2-3.3) with every design choice in sight.
 
@@ -373,52 +367,63 @@ def create_tdl(
             defaults to ``beta`` and must map action frames onto scene frames.
         dropout: dropout rate before the linear layer, in [0, 1).
         zero_init_residual: start the last BatchNorm of every bottleneck at zero.
+        name: the model's name in error messages; ``tdl_full`` and ``tdl_simplified`` pass
+            theirs (it is no model argument: their signatures leave it out).
+
+    Every argument is checked before anything is built; a bad one raises ValueError naming
+    the model and the argument (``bench.contract``).
     """
-    scene_idx, action_idx = pathway_indices(window, alpha, beta)
-    if pathways not in PATHWAYS:
-        raise ValueError(f"pathways must be one of {PATHWAYS}, got {pathways!r}")
-    if not width > 0:
-        raise ValueError(f"width must be > 0, got {width}")
-    if not 0 <= dropout < 1:
-        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
-    if not gamma > 0:
-        raise ValueError(f"gamma must be > 0, got {gamma}")
-    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
-        raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
-    stage_settings = {
-        "depths": depths,
-        "scene_temporal_kernels": scene_temporal_kernels,
-        "action_temporal_kernels": action_temporal_kernels,
-        "spatial_strides": spatial_strides,
-    }
-    for name, values in stage_settings.items():
-        if len(values) != 4:
-            raise ValueError(f"{name} needs one value per stage res2..res5, got {tuple(values)}")
+    check_model_arguments(name, window=window, image_size=image_size, width=width, dropout=dropout)
+    check_positive_int(name, "alpha", alpha)
+    check_positive_int(name, "beta", beta)
+    check_positive_number(name, "gamma", gamma)
+    check_choice(name, "pathways", pathways, PATHWAYS)
+    check_positive_int(name, "base_width", base_width)
+    check_positive_int(name, "in_channels", in_channels)
+    check_positive_int(name, "lateral_kernel", lateral_kernel)
+    if lateral_stride is not None:
+        check_positive_int(name, "lateral_stride", lateral_stride)
+    check_positive_number(name, "lateral_ratio", lateral_ratio)
+    depths = check_positive_ints(name, "depths", depths, length=4)
+    scene_temporal_kernels = check_positive_ints(
+        name, "scene_temporal_kernels", scene_temporal_kernels, length=4
+    )
+    action_temporal_kernels = check_positive_ints(
+        name, "action_temporal_kernels", action_temporal_kernels, length=4
+    )
+    spatial_strides = check_positive_ints(name, "spatial_strides", spatial_strides, length=4)
+    scene_stem_kernel = check_positive_ints(name, "scene_stem_kernel", scene_stem_kernel, length=3)
+    action_stem_kernel = check_positive_ints(
+        name, "action_stem_kernel", action_stem_kernel, length=3
+    )
+    try:
+        scene_idx, action_idx = pathway_indices(window, alpha, beta)
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
     use_scene = pathways in ("both", "scene")
     use_action = pathways in ("both", "action")
     use_laterals = pathways == "both"
     lateral_stride = beta if lateral_stride is None else lateral_stride
     if use_laterals:
-        lateral_frames = _conv_output_length(
-            len(action_idx), lateral_kernel, lateral_stride, lateral_kernel // 2
-        )
+        lateral_reduction = (lateral_kernel, lateral_stride, lateral_kernel // 2)
+        lateral_frames = reduced_extent(len(action_idx), [lateral_reduction])[-1]
         if lateral_frames != len(scene_idx):
             raise ValueError(
-                f"the lateral connection does not map action frames onto scene frames: "
+                f"{name}: the lateral connection does not map action frames onto scene frames: "
                 f"{len(action_idx)} action frames through a {lateral_kernel}x1x1 conv with "
                 f"stride {lateral_stride} give {lateral_frames} frames, the scene pathway has "
                 f"{len(scene_idx)} (window={window}, alpha={alpha}, beta={beta})"
             )
 
-    scene_stem_channels = _channels(base_width * width)
-    scene_inner = [_channels(base_width * 2**stage * width) for stage in range(4)]
+    scene_stem_channels = scale_channels(base_width, width)
+    scene_inner = [scale_channels(base_width * 2**stage, width) for stage in range(4)]
     scene_out = [4 * inner for inner in scene_inner]
-    action_stem_channels = _channels(scene_stem_channels * gamma)
-    action_inner = [_channels(inner * gamma) for inner in scene_inner]
-    action_out = [_channels(out * gamma) for out in scene_out]
+    action_stem_channels = scale_channels(scene_stem_channels, gamma)
+    action_inner = [scale_channels(inner, gamma) for inner in scene_inner]
+    action_out = [scale_channels(out, gamma) for out in scene_out]
     # Channels a lateral adds to the scene pathway after the stem and after res2..res4.
     lateral_channels = [
-        _channels(lateral_ratio * gamma * c) for c in [scene_stem_channels, *scene_out[:3]]
+        scale_channels(c, lateral_ratio * gamma) for c in [scene_stem_channels, *scene_out[:3]]
     ]
     action_in = [action_stem_channels, *action_out[:3]]
 
@@ -473,18 +478,20 @@ def create_tdl(
         head_features=head_features,
         dropout=dropout,
     )
-    _init_weights(model, zero_init_residual)
+    initialise_weights(model, residual_blocks=RESIDUAL_BLOCKS if zero_init_residual else None)
     return model
 
 
 def _with_defaults(factory, **overrides):
-    """Give a factory `create_tdl`'s signature (with its own defaults), so that the registry
-    can tell a model argument from an unknown key and a default from a change."""
+    """Give a factory `create_tdl`'s signature (with its own defaults, and without `name`,
+    which the factory sets), so that the registry can tell a model argument from an unknown
+    key and a default from a change."""
     signature = inspect.signature(create_tdl)
     factory.__signature__ = signature.replace(
         parameters=[
-            p.replace(default=overrides.get(name, p.default))
-            for name, p in signature.parameters.items()
+            p.replace(default=overrides.get(argument, p.default))
+            for argument, p in signature.parameters.items()
+            if argument != "name"
         ]
     )
     return factory
@@ -493,13 +500,13 @@ def _with_defaults(factory, **overrides):
 @register_model(family="tdl")
 def tdl_full(**kwargs) -> TDLNetwork:
     """TDL with the full SlowFast-R50 backbone (Table 1 (g)); 33.56 M parameters."""
-    return create_tdl(**kwargs)
+    return create_tdl(**kwargs, name="tdl_full")
 
 
 @register_model(family="tdl")
 def tdl_simplified(**kwargs) -> TDLNetwork:
     """TDL simplified: every channel count halved (Sec. 3.2.2, Table 1 (h)); 8.41 M parameters."""
-    return create_tdl(**{"base_width": 32, **kwargs})
+    return create_tdl(**{"base_width": 32, **kwargs}, name="tdl_simplified")
 
 
 _with_defaults(tdl_full)

@@ -1,7 +1,11 @@
-"""The eight comparison models of the paper (Tables 1-2): contract, topology, width, errors.
+"""The eight comparison models of the paper (Tables 1-2): topology, width, initialisation,
+family-specific arguments.
 
-CPU only, small sizes (32x32 images, width 1/8); the paper-size checks (T=32, 112x112,
-width 1.0) build on the meta device, which allocates nothing and runs shapes only.
+What every model owes (shapes, range, gradients, the common arguments' refusals, the
+paper-size build) is tested once for every registered model in `test_model_contract.py`;
+this file holds what is particular to the baselines. CPU only, small sizes (32x32 images,
+width 1/8); the paper-size checks (T=32, 112x112, width 1.0) build on the meta device, which
+allocates nothing and runs shapes only.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ import pytest
 import torch
 import torch.nn as nn
 import torchvision
+from torchvision.models import resnet as tv_resnet
+from torchvision.models.video import resnet as tv_video_resnet
 from torchvision.ops import StochasticDepth
 
 from baselines.c3d_attention_lstm import SPATIAL_ATTENTION_KERNEL, c3d_attention_lstm
@@ -21,6 +27,7 @@ from baselines.cnn_lstm import resnet50_lstm, vgg19_lstm
 from baselines.densenet3d import c3d_densenet3d
 from baselines.frame_cnn import resnet50, vgg19
 from baselines.t3d import (
+    MBConv3d,
     TemporalBranch,
     TemporalTransitionLayer,
     t3d_efficientnet_b0,
@@ -94,21 +101,7 @@ def test_every_baseline_is_registered_under_its_family():
         assert entry.description
 
 
-# ---- the contract: (B, 3, T, H, W) -> (B,) in (0, 1), trainable end to end -------------------
-
-
-@pytest.mark.parametrize("window", [16, 32])
-@pytest.mark.parametrize("name", list(FACTORIES))
-def test_forward_backward_at_small_size(name, window):
-    model = build(name, window=window, **SMALL)
-    clip = torch.randn(2, 3, window, 32, 32)
-    force = model(clip)
-    assert force.shape == (2,)
-    assert bool(((force > 0) & (force < 1)).all())
-    force.sum().backward()
-    assert first_conv(model).weight.grad.abs().sum() > 0
-    unused = [n for n, p in model.named_parameters() if p.grad is None]
-    assert unused == []
+# ---- which frames are read (the shape and range contract: test_model_contract.py) ------------
 
 
 def test_a_clip_of_another_shape_is_refused():
@@ -253,14 +246,6 @@ def test_3d_kernels_have_their_temporal_depths():
     assert {m.kernel_size for m in dense_layer_convs} == {(1, 1, 1), (3, 3, 3)}
 
 
-@pytest.mark.parametrize("name", list(FACTORIES))
-def test_builds_at_the_papers_size(name):
-    with torch.device("meta"):
-        model = FACTORIES[name](window=32, image_size=112, width=1.0)
-        force = model(torch.empty(1, 3, 32, 112, 112))
-    assert force.shape == (1,)
-
-
 # ---- the Temporal Transition Layer ------------------------------------------------------------
 
 
@@ -308,25 +293,49 @@ def test_ttls_sit_where_the_backbone_downsamples():
             assert strides == {(1, 1, 1)}
 
 
-# ---- argument checks -----------------------------------------------------------------------
+# ---- residual blocks start as the identity ---------------------------------------------------
 
 
-@pytest.mark.parametrize("name", list(FACTORIES))
+def _final_norms(model: nn.Module) -> dict[str, list[nn.Module]]:
+    """The last norm of every residual block, by kind of block."""
+    found: dict[str, list[nn.Module]] = {"residual": [], "plain": []}
+    for module in model.modules():
+        if isinstance(module, tv_resnet.Bottleneck):
+            found["residual"].append(module.bn3)
+        elif isinstance(module, tv_video_resnet.Bottleneck):
+            found["residual"].append(module.conv3[1])
+        elif isinstance(module, MBConv3d):
+            found["residual" if module.residual else "plain"].append(module.block[-1])
+    return found
+
+
 @pytest.mark.parametrize(
-    ("argument", "value"),
-    [("width", 0), ("width", -0.5), ("dropout", 1.0), ("dropout", -0.1), ("window", 0)],
+    ("name", "residual", "plain"),
+    # ResNet-50: 3 + 4 + 6 + 3 bottlenecks. EfficientNet-B0 at width 1/8: 16 MBConv blocks,
+    # of which the 9 that keep their width (every repeat after a stage's first) add their input.
+    [
+        ("resnet50", 16, 0),
+        ("resnet50_lstm", 16, 0),
+        ("t3d_resnet50", 16, 0),
+        ("t3d_efficientnet_b0", 9, 7),
+        ("vgg19", 0, 0),
+        ("c3d_densenet3d", 0, 0),
+    ],
 )
-def test_bad_common_arguments_raise_naming_them(name, argument, value):
-    with pytest.raises(ValueError, match=argument):
-        FACTORIES[name](**{**SMALL, "window": 16, argument: value})
+def test_residual_blocks_start_with_their_last_norm_at_zero(name, residual, plain):
+    model = build(name, window=32, **SMALL)
+    found = _final_norms(model)
+    assert (len(found["residual"]), len(found["plain"])) == (residual, plain)
+    zeroed = {id(norm) for norm in found["residual"]}
+    for norm in found["residual"]:
+        assert not norm.weight.any()
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm2d | nn.BatchNorm3d) and id(module) not in zeroed:
+            assert bool((module.weight == 1).all())
+            assert not module.bias.any()
 
 
-@pytest.mark.parametrize("name", list(FACTORIES))
-def test_unknown_or_mistyped_arguments_raise_type_error(name):
-    with pytest.raises(TypeError):
-        FACTORIES[name](**SMALL, window=16, alpha=16)
-    with pytest.raises(TypeError, match="window"):
-        FACTORIES[name](**SMALL, window=16.0)
+# ---- argument checks (the four common ones: test_model_contract.py) ----------------------------
 
 
 # Smallest input each network's downsampling survives (worked out from its strides, see the
@@ -363,14 +372,50 @@ def test_window_too_short_for_the_temporal_downsampling(name):
         assert model(torch.empty(2, 3, smallest, 32, 32)).shape == (2,)
 
 
-def test_family_specific_arguments_are_checked():
-    with pytest.raises(ValueError, match="lstm_layers"):
-        vgg19_lstm(**SMALL, lstm_layers=0)
-    with pytest.raises(ValueError, match="stochastic_depth"):
-        t3d_efficientnet_b0(**SMALL, stochastic_depth=1.0)
-    with pytest.raises(ValueError, match="ttl_depths"):
-        t3d_resnet50(**SMALL, ttl_depths=())
-    with pytest.raises(ValueError, match="ttl_depths"):
-        t3d_resnet50(**SMALL, ttl_depths=(1, 0))
-    with pytest.raises(TypeError):
+@pytest.mark.parametrize(
+    ("factory", "argument", "value", "message"),
+    [
+        (vgg19_lstm, "lstm_layers", 0, "vgg19_lstm: lstm_layers must be >= 1, got 0"),
+        (vgg19_lstm, "lstm_layers", 1.5, "vgg19_lstm: lstm_layers must be an int, got 1.5"),
+        (
+            c3d_attention_lstm,
+            "lstm_layers",
+            True,
+            "c3d_attention_lstm: lstm_layers must be an int, got True",
+        ),
+        (
+            t3d_efficientnet_b0,
+            "stochastic_depth",
+            1.0,
+            "t3d_efficientnet_b0: stochastic_depth must be in [0, 1), got 1.0",
+        ),
+        (
+            t3d_efficientnet_b0,
+            "stochastic_depth",
+            "0.2",
+            "t3d_efficientnet_b0: stochastic_depth must be a number, got '0.2'",
+        ),
+        (t3d_resnet50, "ttl_depths", (), "t3d_resnet50: ttl_depths must hold at least one value"),
+        (
+            t3d_resnet50,
+            "ttl_depths",
+            (1, 0),
+            "t3d_resnet50: every ttl_depths entry must be an int >= 1, got 0",
+        ),
+        (
+            t3d_resnet50,
+            "ttl_depths",
+            "136",
+            "t3d_resnet50: ttl_depths must be a sequence of ints, got '136'",
+        ),
+    ],
+)
+def test_family_specific_arguments_are_checked(factory, argument, value, message):
+    with pytest.raises(ValueError) as info:
+        factory(**SMALL, **{argument: value})
+    assert str(info.value) == message
+
+
+def test_an_argument_of_another_family_is_unknown():
+    with pytest.raises(TypeError, match="stochastic_depth"):
         t3d_resnet50(**SMALL, stochastic_depth=0.1)

@@ -148,13 +148,14 @@ def test_bench_perf_models_writes_rows(tdl_only, tmp_path, capsys):
     argv += ["--batch-sizes", "1,2", "--repeats", "2", "--warmup", "0", "--threads", "1"]
     assert main([*argv, "--csv", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "ms/clip b1" in out and "ms/clip b2" in out
+    assert "ms/sample b1" in out and "ms/sample b2" in out
     (row,) = list(csv.DictReader(path.open()))
     assert row["model"] == "tdl_simplified"
     assert int(row["params"]) == count_parameters(
         registry.create_model("tdl_simplified", window=16, image_size=32, width=0.125)
     )
-    assert float(row["ms_per_clip_b1"]) > 0 and float(row["ms_per_clip_b2"]) > 0
+    assert float(row["infer_ms_per_sample_b1"]) > 0
+    assert float(row["infer_ms_per_sample_b2"]) > 0
     assert (row["window"], row["image_size"], row["width"], row["threads"]) == (
         "16",
         "32",

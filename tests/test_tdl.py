@@ -1,4 +1,8 @@
-"""The TDL network (paper Sec. 3.2-3.3): sampling, shapes, gradients, sizes, refusals."""
+"""The TDL network (paper Sec. 3.2-3.3): sampling, shapes, gradients, sizes, refusals.
+
+What every model owes (shape, range, gradients, the common arguments' refusals) is tested for
+TDL with every other registered model in `test_model_contract.py`.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,15 @@ import pytest
 import torch
 import torch.nn as nn
 
-from tdl.network import TDLNetwork, create_tdl, pathway_indices, tdl_full, tdl_simplified
+from bench import registry
+from tdl.network import (
+    Bottleneck,
+    TDLNetwork,
+    create_tdl,
+    pathway_indices,
+    tdl_full,
+    tdl_simplified,
+)
 
 TINY = dict(width=0.125, image_size=32)
 
@@ -150,15 +162,34 @@ def test_registered_factories_build_tdl_networks():
         (32, 8, 16, r"alpha/beta = 8/16 is not a whole number"),
         (31, 16, 8, r"window = 31 is not a multiple of alpha/beta = 16/8 = 2"),
         (24, 16, 8, r"window = 24 is not a multiple of alpha = 16"),
-        (32, 0, 8, r"alpha must be a positive integer, got 0"),
-        (32, 16, 2.5, r"beta must be a positive integer, got 2.5"),
     ],
 )
 def test_sampling_that_clashes_is_refused(window, alpha, beta, message):
     with pytest.raises(ValueError, match=message):
         pathway_indices(window, alpha, beta)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match="^tdl: .*" + message):
         create_tdl(window=window, alpha=alpha, beta=beta, **TINY)
+
+
+@pytest.mark.parametrize(
+    ("alpha", "beta", "sampling_message", "model_message"),
+    [
+        (0, 8, r"alpha must be a positive integer, got 0", r"tdl: alpha must be >= 1, got 0"),
+        (
+            16,
+            2.5,
+            r"beta must be a positive integer, got 2.5",
+            r"tdl: beta must be an int, got 2.5",
+        ),
+    ],
+)
+def test_sampling_parameters_that_are_no_count_are_refused(
+    alpha, beta, sampling_message, model_message
+):
+    with pytest.raises(ValueError, match=sampling_message):
+        pathway_indices(32, alpha, beta)
+    with pytest.raises(ValueError, match="^" + model_message):
+        create_tdl(window=32, alpha=alpha, beta=beta, **TINY)
 
 
 @pytest.mark.parametrize(
@@ -179,16 +210,52 @@ def test_sampling_that_clashes_is_refused(window, alpha, beta, message):
             dict(pathways="slow"),
             r"pathways must be one of \('both', 'scene', 'action'\), got 'slow'",
         ),
-        (dict(width=0.0), r"width must be > 0, got 0.0"),
-        (dict(width=-1.0), r"width must be > 0, got -1.0"),
+        (dict(pathways=None), r"pathways must be one of .*, got None"),
+        (dict(width=0.0), r"width must be > 0 \(1.0 = the published network\), got 0.0"),
+        (dict(width=-1.0), r"width must be > 0 \(1.0 = the published network\), got -1.0"),
+        (dict(width="abc"), r"width must be a number, got 'abc'"),
         (dict(dropout=1.0), r"dropout must be in \[0, 1\), got 1.0"),
         (dict(dropout=-0.1), r"dropout must be in \[0, 1\), got -0.1"),
+        (dict(image_size=True), r"image_size must be an int, got True"),
+        (dict(gamma=0), r"gamma must be > 0, got 0"),
+        (dict(gamma="1/8"), r"gamma must be a number, got '1/8'"),
+        (dict(base_width=32.0), r"base_width must be an int, got 32.0"),
+        (dict(in_channels=0), r"in_channels must be >= 1, got 0"),
+        (dict(lateral_kernel=0), r"lateral_kernel must be >= 1, got 0"),
+        (dict(lateral_stride=0), r"lateral_stride must be >= 1, got 0"),
+        (dict(lateral_ratio=-2.0), r"lateral_ratio must be > 0, got -2.0"),
+        (dict(depths=(3, 4, 6)), r"depths needs 4 values, got 3: \(3, 4, 6\)"),
+        (dict(depths=(3, 4, 0, 3)), r"every depths entry must be an int >= 1, got 0"),
+        (dict(spatial_strides="1222"), r"spatial_strides must be a sequence of ints"),
+        (dict(scene_stem_kernel=(1, 7)), r"scene_stem_kernel needs 3 values, got 2"),
     ],
 )
 def test_bad_settings_are_refused(kwargs, message):
     settings = dict(window=32, width=0.125, image_size=32) | kwargs
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match="^tdl: .*" + message):
         create_tdl(**settings)
+
+
+@pytest.mark.parametrize("factory", [tdl_full, tdl_simplified])
+def test_refusals_name_the_registered_model(factory):
+    name = factory.__name__
+    with pytest.raises(ValueError, match=rf"^{name}: width must be a number, got 'abc'$"):
+        factory(window=32, width="abc")
+    with pytest.raises(ValueError, match=rf"^{name}: the scene pathway gets no frame"):
+        factory(window=8, **TINY)
+    assert "name" not in registry.model_arguments(name)
+    with pytest.raises(TypeError):
+        factory(name="other", **TINY)
+
+
+@pytest.mark.parametrize("zero_init_residual", [True, False])
+def test_every_bottleneck_starts_as_the_identity(zero_init_residual):
+    model = create_tdl(window=32, zero_init_residual=zero_init_residual, **TINY)
+    bottlenecks = [m for m in model.modules() if isinstance(m, Bottleneck)]
+    assert len(bottlenecks) == 2 * (3 + 4 + 6 + 3)  # res2..res5 of both pathways
+    for block in bottlenecks:
+        assert bool((block.norm_c.weight == 0).all()) == zero_init_residual
+        assert bool((block.norm_a.weight == 1).all()) and bool((block.norm_b.weight == 1).all())
 
 
 def test_single_pathway_needs_no_lateral_match():
