@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -25,7 +26,7 @@ def run(argv: list[str]) -> int:
 def write_condition(root: Path, name: str, forces: dict[int, float], images=None) -> Path:
     folder = root / name
     folder.mkdir(parents=True)
-    ok, jpeg = cv2.imencode(".jpg", np.full((8, 8, 3), 90, np.uint8))
+    ok, jpeg = cv2.imencode(".jpg", np.full((8, 8, 3), (30, 90, 200), np.uint8))  # not gray
     for frame in forces if images is None else images:
         (folder / f"{frame}.jpg").write_bytes(jpeg.tobytes())
     (folder / "test.txt").write_text("".join(f"{n},{f},0\n" for n, f in forces.items()))
@@ -73,6 +74,7 @@ def test_check_json_shape_and_exit_0(dataset, capsys):
             },
         ],
         "problems": [],
+        "warnings": [],
     }
 
 
@@ -154,3 +156,78 @@ def test_synth_then_check(tmp_path, capsys):
     # Another seed into the same folder would overwrite a different dataset: refused.
     assert run([*argv, "--seed", "3"]) == 1
     assert "refusing" in capsys.readouterr().err
+
+
+def test_check_names_an_unreadable_frame_and_exits_1(dataset, capsys, monkeypatch):
+    # Tests run as root, who can read a chmod 000 file: make `open` refuse it instead.
+    from bench.data import layout
+
+    denied = str(dataset / "sponge_0_50" / "1.jpg")
+    real_open = open
+
+    def guarded_open(file, *args, **kwargs):
+        if str(file) == denied:
+            raise PermissionError(13, "Permission denied", denied)
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(layout, "open", guarded_open, raising=False)
+    assert run(["data", "check", str(dataset), "--json"]) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["n_frames"] == 3
+    assert summary["problems"] == [
+        {
+            "path": denied,
+            "line": None,
+            "message": "image cannot be read: PermissionError: Permission denied",
+        }
+    ]
+    assert run(["data", "check", str(dataset)]) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert out[3:] == [
+        "1 problem:",
+        f"  {denied}: image cannot be read: PermissionError: Permission denied",
+    ]
+    assert run(["data", "index", str(dataset), "--csv", str(dataset / "i.csv")]) == 1
+    assert f"{denied}: image cannot be read: PermissionError" in capsys.readouterr().err
+
+
+def test_check_lists_warnings_after_problems_and_they_keep_exit_0(dataset, capsys):
+    gray = cv2.imencode(".jpg", np.full((8, 8), 50, np.uint8))[1].tobytes()
+    (dataset / "sponge_0_50" / "1.jpg").write_bytes(gray)
+    assert run(["data", "check", str(dataset), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    folder = str(dataset / "sponge_0_50")
+    message = "1 frame is grayscale (a single-channel JPEG or three equal channels): 1.jpg"
+    assert summary["problems"] == []
+    assert summary["warnings"] == [
+        {
+            "kind": "grayscale",
+            "path": folder,
+            "message": message,
+            "n_files": 1,
+            "files": [f"{folder}/1.jpg"],
+        }
+    ]
+    assert run(["data", "check", str(dataset)]) == 0
+    assert capsys.readouterr().out.splitlines()[3:] == [
+        "no problems",
+        "1 warning:",
+        f"  {folder}: {message}",
+    ]
+
+    (dataset / "sponge_0_50" / "test.txt").write_text("1,0.25,0\n2,oops,0\n")
+    assert run(["data", "check", str(dataset)]) == 1
+    assert capsys.readouterr().out.splitlines()[3:] == [
+        "1 problem:",
+        f"  {folder}/test.txt:2: force 'oops' is not a number: '2,oops,0'",
+        "1 warning:",
+        f"  {folder}: {message}",
+    ]
+
+
+def test_check_prints_a_file_name_that_is_not_utf8(dataset, capsys):
+    bad = os.fsdecode(b"tube\xff_0_75")  # os.scandir gives 'tube\udcff_0_75'
+    (dataset / bad).mkdir()
+    assert run(["data", "check", str(dataset)]) == 1
+    out = capsys.readouterr().out
+    assert f"  {dataset}/tube\\xff_0_75: folder 'tube\\udcff_0_75': unknown object" in out

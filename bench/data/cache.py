@@ -1,4 +1,4 @@
-"""The uint8 frame cache (DESIGN.md "Data"): every frame decoded once, at the run's resolution.
+"""The uint8 frame cache (docs/architecture.md "Data"): every frame decoded once, at the run's resolution.
 
 Frames are decoded from JPEG, converted to RGB and resized with OpenCV's INTER_AREA to
 image_size x image_size, and stored in row order of the frames table as one raw uint8 file
@@ -8,6 +8,9 @@ slices of it (`bench.data.loader`), never re-decoded JPEGs.
 
 The data file is written under a temporary name and renamed, and the sidecar (the mark of a
 complete cache) is written last the same way, so an interrupted build never looks complete.
+The sidecar holds the sha256 of the data bytes, checked before every use: a cache whose bytes
+changed is said to be corrupt on stderr and rebuilt, never used. A JPEG that does not decode,
+is truncated or cannot be read stops the build with a DatasetError naming the file.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
@@ -24,8 +28,17 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-CACHE_FORMAT = 1
+from bench.data.layout import DatasetError, Problem, decode_jpeg, describe_os_error
+
+CACHE_FORMAT = 2  # 2: the sidecar holds `data_sha256`; older caches are rebuilt
 _CHUNK = 64  # frames per decoding task
+# The checksum is sha256, read in 16 MiB blocks: on the 2-core development machine (SHA-NI)
+# sha256 hashed 993 MB/s and blake2b 623 MB/s over 200 MB. Checking it before each use costs
+# (page-cached synthetic file, median of 5, shared machine so 780..1,100 MB/s): 0.17 s for the
+# quick size (23,054 frames of 48x48x3 = 159 MB, 925 MB/s), so about 17 s (14..20 s) for
+# the paper size (408,000 frames of 112x112x3 = 15.4 GB) by that throughput; more where the
+# file must come from disk rather than the page cache.
+_HASH_BLOCK = 16 * 2**20
 
 
 def cache_paths(
@@ -54,7 +67,9 @@ def build_frame_cache(
     Builds the cache on first use (a tqdm bar when `progress`; `workers` decoding threads,
     default one per core up to 4, as OpenCV releases the GIL while it decodes and resizes) and
     reuses it afterwards: the sidecar must match the hash, the shape and the list of
-    (condition, frame) rows, else the cache is rebuilt. JPEGs that do not decode raise
+    (condition, frame) rows, else the cache is rebuilt; and the data file must have the size
+    and the sha256 the sidecar records, else it is corrupt: said on stderr and rebuilt. JPEGs
+    that do not decode, are truncated or cannot be read raise
     `bench.data.layout.DatasetError` (a ValueError) naming every such file.
     """
     if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
@@ -68,23 +83,45 @@ def build_frame_cache(
     shape = (len(frames), image_size, image_size, 3)
     data_path, sidecar_path = cache_paths(content_hash, image_size, cache_dir)
     expected = _sidecar(frames, content_hash, shape)
-    if not _is_complete(data_path, sidecar_path, expected):
+    if not _verified(data_path, sidecar_path, expected):
         _build(frames, shape, data_path, sidecar_path, expected, progress, workers)
     return np.memmap(data_path, dtype=np.uint8, mode="r", shape=shape)
 
 
 def decode_frame(path: str, image_size: int) -> np.ndarray | None:
-    """One JPEG as RGB uint8 (S, S, 3), INTER_AREA-resized; None if it does not decode."""
+    """One JPEG as RGB uint8 (S, S, 3), INTER_AREA-resized; None if it cannot be read, does
+    not decode or is truncated (`bench.data.layout.decode_jpeg`)."""
     try:
-        data = np.fromfile(path, dtype=np.uint8)
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    except (OSError, cv2.error):
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError:
         return None
+    bgr, _, _ = decode_jpeg(data)
     if bgr is None:
         return None
     if bgr.shape[:2] != (image_size, image_size):
         bgr = cv2.resize(bgr, (image_size, image_size), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def file_sha256(path: Path | str) -> str:
+    """sha256 hex digest of a file, read in _HASH_BLOCK blocks into one reused buffer."""
+    digest = hashlib.sha256()
+    block = bytearray(_HASH_BLOCK)
+    view = memoryview(block)
+    with open(path, "rb", buffering=0) as fh:
+        while n := fh.readinto(block):
+            digest.update(view[:n])
+    return digest.hexdigest()
+
+
+def _array_sha256(array: np.ndarray) -> str:
+    """sha256 of a C-contiguous array's bytes, the digest `file_sha256` gives its raw file."""
+    flat = array.reshape(-1).view(np.uint8)
+    digest = hashlib.sha256()
+    for start in range(0, flat.size, _HASH_BLOCK):
+        digest.update(flat[start : start + _HASH_BLOCK])
+    return digest.hexdigest()
 
 
 def _build(
@@ -101,7 +138,7 @@ def _build(
     paths = frames["path"].astype(str).tolist()
     image_size = shape[1]
     out = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
-    failures: list[str] = []
+    failures: list[Problem] = []
     decode_chunk = partial(_decode_rows, out, paths, image_size)
 
     if workers is None:
@@ -114,8 +151,9 @@ def _build(
                 bar.update(done)
         pool.shutdown()
         if failures:
-            raise _decode_error(failures)
+            raise DatasetError(failures)
         out.flush()
+        sidecar = {**sidecar, "data_sha256": _array_sha256(out)}
         del out, decode_chunk
         os.replace(tmp, data_path)
         tmp_sidecar = sidecar_path.with_name(f".{sidecar_path.name}.{os.getpid()}.tmp")
@@ -130,21 +168,32 @@ def _build(
 
 def _decode_rows(
     out: np.ndarray, paths: list[str], image_size: int, start: int
-) -> tuple[int, list[str]]:
-    """Decode rows start .. start+_CHUNK-1 into `out`; return (rows done, undecodable paths)."""
+) -> tuple[int, list[Problem]]:
+    """Decode rows start .. start+_CHUNK-1 into `out`; return (rows done, unusable frames)."""
     stop = min(start + _CHUNK, len(paths))
     bad = []
     for row in range(start, stop):
         image = decode_frame(paths[row], image_size)
         if image is None:
-            bad.append(paths[row])
+            bad.append(_frame_problem(paths[row]))
         else:
             out[row] = image
     return stop - start, bad
 
 
+def _frame_problem(path: str) -> Problem:
+    """Why `decode_frame` refused `path`: unreadable, truncated or not decodable."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as err:
+        return Problem(path, None, f"image cannot be read: {describe_os_error(err)}", "unreadable")
+    _, why, _ = decode_jpeg(data)
+    return Problem(path, None, why or "image does not decode as a JPEG")
+
+
 def _sidecar(frames: pd.DataFrame, content_hash: str, shape: tuple[int, ...]) -> dict:
-    """What the sidecar of a complete cache for these frames says."""
+    """What the sidecar of a complete cache for these frames says, but for `data_sha256`."""
     if {"condition", "frame"} <= set(frames.columns):
         keys = frames["condition"].astype(str) + "/" + frames["frame"].astype(str)
     else:
@@ -162,22 +211,35 @@ def _sidecar(frames: pd.DataFrame, content_hash: str, shape: tuple[int, ...]) ->
     }
 
 
-def _is_complete(data_path: Path, sidecar_path: Path, expected: dict) -> bool:
-    if not (data_path.exists() and sidecar_path.exists()):
-        return False
+def _verified(data_path: Path, sidecar_path: Path, expected: dict) -> bool:
+    """True when the cache on disk is complete and its bytes are those the sidecar records.
+
+    No sidecar, or one for other frames or an older format (a cache from before checksums):
+    False, quietly. A matching sidecar over a data file of the wrong size or checksum, or one
+    that cannot be read: said on stderr, False.
+    """
     try:
         found = json.loads(sidecar_path.read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):
         return False
-    return found == expected and data_path.stat().st_size == int(np.prod(expected["shape"]))
-
-
-def _decode_error(failures: list[str]) -> ValueError:
-    message = "image does not decode as a JPEG"
+    checksum = found.pop("data_sha256", None) if isinstance(found, dict) else None
+    if found != expected or not isinstance(checksum, str):
+        return False
+    n_bytes = int(np.prod(expected["shape"]))
     try:
-        from bench.data.layout import DatasetError, Problem
-    except ImportError:
-        listed = "; ".join(f"{path}: {message}" for path in failures[:20])
-        more = f" (and {len(failures) - 20} more)" if len(failures) > 20 else ""
-        return ValueError(f"{len(failures)} frame(s) do not decode: {listed}{more}")
-    return DatasetError([Problem(path, None, message) for path in failures])
+        size = data_path.stat().st_size
+        actual = file_sha256(data_path) if size == n_bytes else None
+    except FileNotFoundError:
+        return False
+    except OSError as err:
+        return _corrupt(data_path, f"cannot be read: {describe_os_error(err)}")
+    if size != n_bytes:
+        return _corrupt(data_path, f"is corrupt ({size:,} bytes, expected {n_bytes:,})")
+    if actual != checksum:
+        return _corrupt(data_path, "is corrupt (checksum mismatch)")
+    return True
+
+
+def _corrupt(data_path: Path, what: str) -> bool:
+    print(f"frame cache {data_path} {what}; rebuilding", file=sys.stderr)
+    return False

@@ -22,7 +22,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "check",
         help="validate a dataset folder (decodes every image)",
         description="Validate a dataset folder: every image decoded, every label line parsed. "
-        "Exit 0 without problems, 1 with.",
+        "Exit 0 without problems, 1 with (unreadable files and truncated JPEGs are problems). "
+        "Warnings (frames of an unusual size, non-square or grayscale frames) are listed "
+        "after the problems and do not change the exit code.",
     )
     check.add_argument("path", type=Path, help="dataset folder ([object]_[degree]_[lux]/...)")
     check.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -70,6 +72,7 @@ def _scan_or_exit(path: Path, command: str, **kwargs):
 
 
 def run_check(args: argparse.Namespace) -> int:
+    """Exit 1 with problems (unreadable files included), else 0; warnings never count."""
     from bench.data.layout import check_summary
 
     index = _scan_or_exit(args.path, "check", decode=True)
@@ -81,7 +84,7 @@ def run_check(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 1 if index.problems else 0
 
-    print(
+    _print(
         f"{summary['root']}: {summary['n_conditions']} conditions, {summary['n_frames']:,} frames"
     )
     width = max((len(c["name"]) for c in summary["conditions"]), default=0)
@@ -91,20 +94,37 @@ def run_check(args: argparse.Namespace) -> int:
             if c["n_frames"]
             else "no frames"
         )
-        print(
+        _print(
             f"  {c['name']:<{width}}  {c['object']:<8} {c['angle']:>2} deg {c['lux']:>3} lux"
             f"  {c['n_frames']:>7,} frames  {forces}"
         )
-    problems = index.problems
-    if not problems:
+    if index.problems:
+        _print_listed("problem", index.problems)
+    else:
         print("no problems")
-        return 0
-    print(f"{len(problems)} problem{'s' if len(problems) != 1 else ''}:")
-    for problem in problems[:_PROBLEMS_SHOWN]:
-        print(f"  {problem}")
-    if len(problems) > _PROBLEMS_SHOWN:
-        print(f"  ... and {len(problems) - _PROBLEMS_SHOWN} more (--json lists them all)")
-    return 1
+    if index.warnings:
+        _print_listed("warning", index.warnings)
+    return 1 if index.problems else 0
+
+
+def _print_listed(noun: str, items: list) -> None:
+    """'N problems:' and the first _PROBLEMS_SHOWN of them, one a line."""
+    print(f"{len(items)} {noun}{'s' if len(items) != 1 else ''}:")
+    for item in items[:_PROBLEMS_SHOWN]:
+        _print(f"  {item}")
+    if len(items) > _PROBLEMS_SHOWN:
+        print(f"  ... and {len(items) - _PROBLEMS_SHOWN} more (--json lists them all)")
+
+
+def _print(line: str) -> None:
+    """print, with file names that are not valid UTF-8 shown as \\xNN escapes, not a crash."""
+    try:
+        raw = line.encode("utf-8", "surrogateescape")  # undo how os.scandir decoded them
+    except UnicodeEncodeError:
+        raw = line.encode("utf-8", "backslashreplace")
+    encoding = sys.stdout.encoding or "utf-8"
+    text = raw.decode("utf-8", "backslashreplace")
+    print(text.encode(encoding, "backslashreplace").decode(encoding))
 
 
 def run_index(args: argparse.Namespace) -> int:
