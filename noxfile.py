@@ -21,42 +21,23 @@ def lint(session: nox.Session) -> None:
     session.run("ruff", "format", "--check", ".")
 
 
-def _table(session: nox.Session, which: str) -> None:
-    session.install("-e", ".")
-    session.run("bench", "table", which, *session.posargs)
+#: `nox -s table1` ... `nox -s table5` and `nox -s tables`: session name -> (`bench table`
+#: argument, docstring).
+_TABLE_SESSIONS = {
+    "table1": ("1", "Regenerate Table 1 (trains what is missing; default profile: quick)."),
+    **{f"table{n}": (n, f"Regenerate Table {n}.") for n in "2345"},
+    "tables": ("all", "Regenerate Tables 1-5 and Figures 3-4."),
+}
 
 
-@nox.session(reuse_venv=True)
-def table1(session: nox.Session) -> None:
-    """Regenerate Table 1 (trains what is missing; default profile: quick)."""
-    _table(session, "1")
+def _table_session(which: str, doc: str):
+    def session(session: nox.Session) -> None:
+        session.install("-e", ".")
+        session.run("bench", "table", which, *session.posargs)
+
+    session.__doc__ = doc
+    return session
 
 
-@nox.session(reuse_venv=True)
-def table2(session: nox.Session) -> None:
-    """Regenerate Table 2."""
-    _table(session, "2")
-
-
-@nox.session(reuse_venv=True)
-def table3(session: nox.Session) -> None:
-    """Regenerate Table 3."""
-    _table(session, "3")
-
-
-@nox.session(reuse_venv=True)
-def table4(session: nox.Session) -> None:
-    """Regenerate Table 4."""
-    _table(session, "4")
-
-
-@nox.session(reuse_venv=True)
-def table5(session: nox.Session) -> None:
-    """Regenerate Table 5."""
-    _table(session, "5")
-
-
-@nox.session(reuse_venv=True)
-def tables(session: nox.Session) -> None:
-    """Regenerate Tables 1-5 and Figures 3-4."""
-    _table(session, "all")
+for _name, (_which, _doc) in _TABLE_SESSIONS.items():
+    nox.session(name=_name, reuse_venv=True)(_table_session(_which, _doc))

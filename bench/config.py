@@ -1,6 +1,6 @@
 """Profiles and the resolved configuration of one run.
 
-A profile fixes the scale of a run (DESIGN.md "Profiles"); a `RunConfig` is everything that
+A profile fixes the scale of a run (docs/architecture.md, "Profiles"); a `RunConfig` is everything that
 decides a run's result, resolved from the profile, the command line and `--set key=value`
 pairs. Its hash (`config_hash`) is what the run cache keys on: it covers every field that
 changes the result and leaves out the ones that do not (device, data-loader workers).
@@ -11,13 +11,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field, fields
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 #: Largest window in use: targets are the frames with this many frames behind them, so window
-#: 16 and window 32 runs see the same train/val/test targets (DESIGN.md "Identical splits").
+#: 16 and window 32 runs see the same train/val/test targets (docs/architecture.md, "Splits").
 MAX_WINDOW = 32
 
 
@@ -117,6 +117,10 @@ class RunConfig:
     allow_gaps: bool = False
     data_seed: int = 0  # seed of the synthetic dataset (when no --data)
     timing_repeats: int = 10
+    # CPU threads of torch's intra-op pool. Reductions are split across threads, so the
+    # same run on 1 and on 2 threads differs in the last digits and then beyond: the count
+    # is part of the result, hashed and recorded (docs/architecture.md, "The run cache").
+    threads: int = 1
     model_args: dict[str, Any] = field(default_factory=dict)
     # Not part of the result: excluded from the hash.
     device: str = "auto"
@@ -138,7 +142,7 @@ class RunConfig:
         return dataclasses.asdict(self)
 
 
-#: Fields that do not change a run's result (DESIGN.md: device name aside, output paths).
+#: Fields that do not change a run's result (where it runs, how many loader processes).
 NOT_HASHED = frozenset({"device", "num_workers"})
 #: Keys `--set` may change directly (the rest of `--set` goes to the model).
 SETTABLE = tuple(
@@ -146,6 +150,114 @@ SETTABLE = tuple(
     for f in fields(RunConfig)
     if f.name not in {"model", "profile", "data", "split", "model_args"}
 )
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """What one configuration key accepts (scikit-learn's `_parameter_constraints` idea):
+    its type, checked first, then its range. `check` raises one message template."""
+
+    kind: str  # "int", "number", "bool", "choice" or "text"
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False  # low < value instead of low <= value
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    optional: bool = False  # None allowed (the model's own default)
+
+    def describe(self) -> str:
+        if self.kind == "choice":
+            return "one of " + ", ".join(self.choices)
+        words = {"int": "an integer", "number": "a finite number", "bool": "true or false",
+                 "text": "a string"}[self.kind]  # fmt: skip
+        if self.low is not None and self.high is not None:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            words += f" in {left}{_num(self.low)}, {_num(self.high)}{right}"
+        elif self.low is not None:
+            words += f" {'>' if self.low_open else '>='} {_num(self.low)}"
+        return words + (" (or none)" if self.optional else "")
+
+    def check(self, name: str, value: Any) -> None:
+        if value is None and self.optional:
+            return
+        if not self._type_ok(value) or not self._range_ok(value):
+            raise ValueError(f"{name} must be {self.describe()}, got {value!r}")
+
+    def _type_ok(self, value: Any) -> bool:
+        if self.kind == "bool":
+            return isinstance(value, bool)
+        if isinstance(value, bool):
+            return False
+        if self.kind == "int":
+            return isinstance(value, int)
+        if self.kind == "number":
+            return isinstance(value, int | float) and math.isfinite(value)
+        return isinstance(value, str)
+
+    def _range_ok(self, value: Any) -> bool:
+        if self.kind == "choice":
+            return value in self.choices
+        if self.kind not in ("int", "number"):
+            return True
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.high_open else value <= self.high)
+
+
+def _num(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else str(value)
+
+
+#: Every configuration key and what it accepts; `validate` checks a RunConfig against them.
+CONSTRAINTS: dict[str, Constraint] = {
+    "window": Constraint("int", 1, MAX_WINDOW),
+    "seed": Constraint("int", 0),
+    "epochs": Constraint("int", 1),
+    "batch_size": Constraint("int", 1),
+    "lr": Constraint("number", 0, low_open=True),
+    "image_size": Constraint("int", 16),
+    "width": Constraint("number", 0, low_open=True),
+    "target_stride": Constraint("int", 1),
+    "weight_decay": Constraint("number", 0),
+    "dropout": Constraint("number", 0, 1, high_open=True, optional=True),
+    "train_fraction": Constraint("number", 0, 1, low_open=True),
+    "augment": Constraint("bool"),
+    "rotation_deg": Constraint("number", 0),
+    "shift": Constraint("number", 0, 1, high_open=True),
+    "amp": Constraint("choice", choices=AMP_MODES),
+    "channels_last": Constraint("bool"),
+    "allow_gaps": Constraint("bool"),
+    "data_seed": Constraint("int", 0),
+    "timing_repeats": Constraint("int", 1),
+    "threads": Constraint("int", 1),
+    "device": Constraint("text"),
+    "num_workers": Constraint("int", 0),
+}
+
+
+def validate(config: RunConfig) -> None:
+    """Refuse a configuration with a value of the wrong type or out of range, naming the
+    key; types are checked before ranges. Runs before anything is trained or logged."""
+    for name, constraint in CONSTRAINTS.items():
+        constraint.check(name, getattr(config, name))
+    split = config.split
+    if split not in {"random", "grouped"} and not (
+        isinstance(split, str) and split.startswith("condition:") and "=" in split
+    ):
+        raise ValueError(f"split must be random, grouped or condition:KEY=VALUE, got {split!r}")
+
+
+def default_threads() -> int:
+    """`OMP_NUM_THREADS` when set, else the cores this process may run on."""
+    import os
+
+    text = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if text.isdigit() and int(text) > 0:
+        return int(text)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def parse_value(text: str) -> Any:
@@ -181,37 +293,14 @@ def parse_sets(pairs: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def code_version(model: str | None = None) -> str:
-    """Fingerprint of the code that decides a run's result: the data pipeline, the training
-    loop, the metrics and the model's own source files.
-
-    Tables, CLI, tracking and plotting code are left out, and so are the other models' files:
-    changing them does not change what this model learns, so it must not invalidate its runs.
-    (The profile's values reach the hash through the configuration fields themselves.)
-    """
-    root = Path(__file__).resolve().parent.parent
-    data = ("layout", "cache", "windows", "splits", "normalize", "augment", "loader")
-    parts = [root / "bench" / "data" / f"{name}.py" for name in data]
-    parts += [root / "bench" / "train.py", root / "bench" / "evaluate.py"]
-    if model is not None:
-        from bench.registry import model_source_files
-
-        parts += [Path(p) for p in model_source_files(model)]
-    digest = hashlib.sha256()
-    for path in parts:
-        if path.exists():
-            digest.update(path.resolve().relative_to(root).as_posix().encode())
-            digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def config_hash(config: RunConfig, *, data_hash: str, code: str | None = None) -> str:
-    """Hash of everything that changes the result of `config` (the run cache key)."""
+def config_hash(config: RunConfig, *, data_hash: str, code: str) -> str:
+    """Hash of everything that changes the result of `config` (the run cache key): its
+    fields, the dataset's content hash and the code fingerprint (`bench.fingerprint`)."""
     payload = {k: v for k, v in config.to_dict().items() if k not in NOT_HASHED}
     if not payload["data"].startswith("synthetic:"):
         payload["data"] = None  # a dataset is identified by its content, not its path
     payload["data_hash"] = data_hash
-    payload["code_version"] = code or code_version(config.model)
+    payload["code_version"] = code
     text = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 

@@ -1,16 +1,13 @@
-"""Model size and speed: parameter counts, FLOPs per clip, CPU inference time.
-
-Commands:
+"""Model size and speed commands: `bench list`, `bench perf models`, `bench time`.
 
 - ``bench list [--json]``: every registered model with its family, parameter count and
   GFLOPs per clip, at the paper's size (T=32, 112x112, width 1.0) unless told otherwise.
-- ``bench perf models``: the same figures plus CPU milliseconds per clip at several batch
-  sizes, timed the way timm's ``benchmark.py`` does it (eval mode, ``inference_mode``,
-  warm-up, median of repeats), at the quick profile's size by default.
+- ``bench perf models``: the same figures plus milliseconds per sample at several batch
+  sizes, at the quick profile's size by default.
+- ``bench time --model NAME``: one model's figures, logged as an MLflow run of its own.
 
-FLOPs are what ``torch.utils.flop_counter.FlopCounterMode`` counts: a multiply-add is 2
-FLOPs, and only matrix products and convolutions count (normalisation, activations and
-pooling add nothing). Tools that count multiply-adds (fvcore, thop) report half these.
+All three measure through `bench.timing.measure`, the path `bench run` uses after training,
+so they agree for the same model and settings (see `bench.timing` for what is counted).
 """
 
 from __future__ import annotations
@@ -23,11 +20,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
-import torch.nn as nn
-from torch.utils.flop_counter import FlopCounterMode
 
 from bench.registry import get_entry, list_models
-from bench.timing import time_inference
+from bench.runtime import AMP_MODES, Runtime
+from bench.timing import count_gflops, count_parameters, measure, model_summary
 
 # The paper's input size (Sec. 4.1): a 32-frame window of 112x112 frames, full widths.
 PAPER_SIZE = {"window": 32, "image_size": 112, "width": 1.0}
@@ -41,59 +37,6 @@ def quick_size() -> dict[str, float]:
     return {"window": profile.window, "image_size": profile.image_size, "width": profile.width}
 
 
-def count_parameters(model: nn.Module) -> int:
-    """Number of trainable and frozen parameters (BatchNorm buffers excluded)."""
-    return sum(parameter.numel() for parameter in model.parameters())
-
-
-def count_gflops(model: nn.Module, clip_shape: Sequence[int] = (1, 3, 32, 112, 112)) -> float:
-    """GFLOPs of one forward pass on a clip of `clip_shape`, divided by its batch size.
-
-    Counted by `FlopCounterMode`, which counts a multiply-add as 2 FLOPs. The model runs
-    in eval mode without gradients (its training flag is restored afterwards); the clip is
-    made on the model's device, so a model built on the ``meta`` device is counted without
-    computing anything.
-    """
-    parameter = next(model.parameters(), None)
-    device = parameter.device if parameter is not None else torch.device("cpu")
-    clip = torch.zeros(tuple(clip_shape), device=device)
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad(), FlopCounterMode(display=False) as counter:
-            model(clip)
-    finally:
-        model.train(was_training)
-    return counter.get_total_flops() / 1e9 / clip_shape[0]
-
-
-def model_summary(
-    name: str, window: int = 32, image_size: int = 112, width: float = 1.0, **kwargs
-) -> dict:
-    """``{name, family, params, gflops}`` of a registered model at the given size.
-
-    The model is first built and counted on the ``meta`` device (shapes only, so even the
-    largest network costs no compute); if anything in it cannot run there, it is built
-    and counted on the CPU, where a genuine error is raised as such.
-    """
-    entry = get_entry(name)
-    arguments = dict(window=window, image_size=image_size, width=width, **kwargs)
-    clip_shape = (1, 3, window, image_size, image_size)
-    try:
-        with torch.device("meta"):
-            model = entry.factory(**arguments)
-        gflops = count_gflops(model, clip_shape)
-    except Exception:  # meta is only a shortcut: count for real below
-        model = entry.factory(**arguments)
-        gflops = count_gflops(model, clip_shape)
-    return {
-        "name": name,
-        "family": entry.family,
-        "params": count_parameters(model),
-        "gflops": gflops,
-    }
-
-
 def benchmark_models(
     names: Sequence[str],
     *,
@@ -105,38 +48,22 @@ def benchmark_models(
     warmup: int = 2,
     channels_last: bool = False,
     bf16: bool = False,
+    device: str = "cpu",
 ) -> list[dict]:
-    """One row per model: params, GFLOPs per clip and ``ms_per_clip_b{N}`` per batch size.
+    """One row per model: params, GFLOPs per clip and ``infer_ms_per_sample_b{N}``.
 
-    Timed on the CPU by `bench.timing.time_inference` (timm's method); with
-    `channels_last` both the model and the clips are in ``channels_last_3d``, with `bf16`
-    the forward runs under CPU autocast to bfloat16.
+    Measured by `bench.timing.measure` on a model built with seed 0, under a `Runtime` with
+    the given memory format and precision (bf16 autocast when `bf16`).
     """
+    runtime = Runtime.create(device, "bf16" if bf16 else "off", channels_last)
     rows = []
     for name in names:
-        entry = get_entry(name)
-        torch.manual_seed(0)
-        model = entry.factory(window=window, image_size=image_size, width=width)
-        row = {
-            "model": name,
-            "family": entry.family,
-            "params": count_parameters(model),
-            "gflops": count_gflops(model, (1, 3, window, image_size, image_size)),
-        }
-        if channels_last:
-            model = model.to(memory_format=torch.channels_last_3d)
-        milliseconds = time_inference(
-            model,
-            (3, window, image_size, image_size),
-            tuple(batch_sizes),
-            device=torch.device("cpu"),
-            repeats=repeats,
-            warmup=warmup,
-            amp="bf16" if bf16 else "off",
-            channels_last=channels_last,
-        )
-        for batch_size, per_clip in milliseconds.items():
-            row[f"ms_per_clip_b{batch_size}"] = per_clip
+        kwargs = {"window": window, "image_size": image_size, "width": width}
+        figures = measure(name, kwargs, runtime, batch_sizes=batch_sizes, repeats=repeats,
+                          warmup=warmup)  # fmt: skip
+        row = {"model": name, "family": get_entry(name).family, **figures}
+        row["params"] = int(row["params"])
+        row["gflops"] = row.pop("gflops_per_clip")
         row.update(
             window=window,
             image_size=image_size,
@@ -145,6 +72,7 @@ def benchmark_models(
             channels_last=channels_last,
             bf16=bf16,
             repeats=repeats,
+            device=runtime.device_name(),
             torch=torch.__version__,
         )
         rows.append(row)
@@ -260,13 +188,17 @@ def _run_perf_models(args: argparse.Namespace) -> int:
             warmup=args.warmup,
             channels_last=args.channels_last,
             bf16=args.bf16,
+            device=args.device,
         )
+    except ValueError as err:
+        print(f"bench perf models: {err}", file=sys.stderr)
+        return 2
     finally:
         torch.set_num_threads(threads_before)
     print(
         f"# window={args.window} image_size={args.image_size} width={args.width} "
         f"threads={rows[0]['threads']} channels_last={args.channels_last} bf16={args.bf16} "
-        f"repeats={args.repeats}; CPU ms per clip (median), GFLOPs per clip (multiply-add = 2)"
+        f"repeats={args.repeats}; ms per sample (median), GFLOPs per clip (multiply-add = 2)"
     )
     columns = [
         ("model", "model", ""),
@@ -274,7 +206,7 @@ def _run_perf_models(args: argparse.Namespace) -> int:
         ("params", "params", ","),
         ("gflops", "GFLOPs", ".3f"),
     ]
-    columns += [(f"ms_per_clip_b{b}", f"ms/clip b{b}", ".2f") for b in args.batch_sizes]
+    columns += [(f"infer_ms_per_sample_b{b}", f"ms/sample b{b}", ".2f") for b in args.batch_sizes]
     print(_format_table(rows, columns))
     if args.csv:
         path = Path(args.csv)
@@ -303,8 +235,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     perf_subparsers = perf_parser.add_subparsers(dest="perf_command", required=True)
     models_parser = perf_subparsers.add_parser(
         "models",
-        help="params, GFLOPs and CPU ms per clip of each model",
-        description="Time CPU inference of each model (eval mode, inference_mode, warm-up, "
+        help="params, GFLOPs and ms per sample of each model",
+        description="Time inference of each model (eval mode, inference_mode, warm-up, "
         "median of repeats). Default size: the quick profile's.",
     )
     _add_size_options(models_parser, quick_size())
@@ -323,5 +255,74 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--channels-last", action="store_true", help="channels_last_3d model and clips"
     )
     models_parser.add_argument("--bf16", action="store_true", help="CPU autocast to bfloat16")
+    models_parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
     models_parser.add_argument("--csv", default=None, help="also write the rows to this CSV")
     models_parser.set_defaults(func=_run_perf_models)
+
+    time_parser = subparsers.add_parser(
+        "time", help="time a model's inference alone, logged as a run"
+    )
+    time_parser.add_argument("--model", required=True)
+    _add_size_options(time_parser, PAPER_SIZE)
+    time_parser.add_argument("--batch-sizes", type=_int_list, default=[1, 32])
+    time_parser.add_argument("--repeats", type=_positive_int, default=10)
+    time_parser.add_argument("--warmup", type=_non_negative_int, default=3)
+    time_parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="model argument"
+    )
+    time_parser.add_argument("--amp", default="off", choices=AMP_MODES)
+    time_parser.add_argument("--channels-last", action="store_true")
+    time_parser.add_argument("--device", default="auto")
+    time_parser.add_argument("--experiment", default="visforce-timing")
+    time_parser.set_defaults(func=_run_time)
+
+
+def _run_time(args: argparse.Namespace) -> int:
+    """`bench time`: `measure` one model and log the figures as a run of their own."""
+    import mlflow
+
+    from bench.config import parse_sets
+    from bench.tracking import experiment_id, git_commit
+
+    kwargs = {"window": args.window, "image_size": args.image_size, "width": args.width}
+    try:
+        model_args = parse_sets(args.set)
+        runtime = Runtime.create(args.device, args.amp, args.channels_last)
+        get_entry(args.model)
+        with torch.device("meta"):
+            get_entry(args.model).factory(**kwargs, **model_args)  # refuse bad arguments early
+    except (ValueError, TypeError, KeyError) as err:
+        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
+        return 2
+    kwargs.update(model_args)
+    figures = measure(args.model, kwargs, runtime, batch_sizes=args.batch_sizes,
+                      repeats=args.repeats, warmup=args.warmup)  # fmt: skip
+    # Not `mlflow.set_experiment`: it would pin this process's active experiment, and a
+    # later `--resume` of a run in another experiment would be refused.
+    exp_id = experiment_id(args.experiment)
+    with mlflow.start_run(experiment_id=exp_id, run_name=f"time-{args.model}") as active:
+        params = {"model": args.model, "amp": args.amp, "channels_last": args.channels_last,
+                  "repeats": args.repeats, "window": args.window, "image_size": args.image_size,
+                  "width": args.width}  # fmt: skip
+        params.update({f"model_args.{k}": v for k, v in model_args.items()})
+        mlflow.log_params(params)
+        mlflow.set_tags(
+            {
+                "bench.kind": "timing",
+                "bench.model": args.model,
+                "bench.device": runtime.device_name(),
+                "bench.torch_version": torch.__version__,
+                "bench.threads": str(torch.get_num_threads()),
+                "bench.git_commit": git_commit(),
+            }
+        )
+        mlflow.log_metrics(figures)
+    shown = ", ".join(
+        f"batch {b}: {figures[f'infer_ms_per_sample_b{b}']:.3f} ms/sample" for b in args.batch_sizes
+    )
+    print(f"{args.model} on {runtime.device_name()} ({torch.get_num_threads()} threads): {shown}")
+    print(f"logged as run {active.info.run_id} in experiment {args.experiment}")
+    return 0
+
+
+__all__ = ["benchmark_models", "count_gflops", "count_parameters", "model_summary"]

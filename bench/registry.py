@@ -2,11 +2,11 @@
 
 Model files in `tdl/` and `baselines/` decorate a factory with `@register_model`; the
 factories are imported the first time the registry is asked for a model, so importing
-`bench` stays cheap and a model file never imports the rest of `bench`.
+`bench` stays cheap. A model file imports `bench.registry` and `bench.contract` only.
 
-Contract (DESIGN.md): `model(clip)` with `clip` a float tensor `(B, 3, T, H, W)` returns
-`(B,)` in (0, 1), the normalised force of the clip's last frame. Every factory accepts at
-least `window`, `image_size`, `width` and `dropout`.
+Contract (docs/architecture.md, "The model contract"): `model(clip)` with `clip` a float
+tensor `(B, 3, T, H, W)` returns `(B,)` in (0, 1), the normalised force of the clip's last
+frame. Every factory accepts at least `window`, `image_size`, `width` and `dropout`.
 """
 
 from __future__ import annotations
@@ -103,13 +103,3 @@ def model_arguments(name: str) -> dict[str, object]:
         for p in parameters
         if p.kind is p.KEYWORD_ONLY or p.kind is p.POSITIONAL_OR_KEYWORD
     }
-
-
-def model_source_files(name: str) -> list[str]:
-    """Source files that define a model: its own module and its package's `__init__`."""
-    import sys
-    from pathlib import Path
-
-    module = sys.modules[get_entry(name).factory.__module__]
-    path = Path(module.__file__)
-    return [str(p) for p in (path.parent / "__init__.py", path) if p.exists()]

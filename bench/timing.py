@@ -1,77 +1,94 @@
-"""Inference timing done the way timm's benchmark does it.
+"""The one measuring path: parameters, FLOPs per clip and inference time of a model.
 
-Model in eval mode, `torch.inference_mode`, warm-up passes, device synchronisation around
-each timed pass, the median of repeated timings. Reported as milliseconds per sample.
+`bench run` (after training), `bench time` and `bench perf models` all call `measure`, so the
+three report the same figures for the same model and settings:
+
+- parameters: every parameter tensor's size (BatchNorm buffers excluded);
+- FLOPs: what `torch.utils.flop_counter.FlopCounterMode` counts on a copy built on the
+  ``meta`` device (shapes only: no compute, and the fused LSTM op, which the counter misses on
+  real CPU tensors, is counted). A multiply-add is 2 FLOPs; normalisation, activations and
+  pooling add nothing. Tools that count multiply-adds (fvcore, thop) report half these;
+- inference time, as timm's ``benchmark.py`` does it: eval mode, ``inference_mode``, warm-up
+  passes, device synchronisation around each timed pass, the median of repeats, in
+  milliseconds per sample, under the run's `Runtime` (precision and memory format).
 """
 
 from __future__ import annotations
 
 import statistics
 import time
-from contextlib import nullcontext
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from bench.registry import get_entry
+from bench.runtime import Runtime
 
 
-def resolve_device(device: str) -> torch.device:
-    """`auto` -> CUDA when present, else CPU; `cuda` without a GPU is an error."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device not in {"cpu", "cuda"} and not device.startswith("cuda:"):
-        raise ValueError(f"--device must be auto, cpu or cuda, got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but torch sees no CUDA device")
-    return torch.device(device)
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable and frozen parameters (BatchNorm buffers excluded)."""
+    return sum(parameter.numel() for parameter in model.parameters())
 
 
-def autocast(device: torch.device, amp: str):
-    """The autocast context of an `amp` mode (off | bf16 | fp16)."""
-    if amp == "off":
-        return nullcontext()
-    if amp == "fp16" and device.type != "cuda":
-        raise ValueError("amp=fp16 needs a CUDA device; use amp=bf16 on the CPU")
-    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
+def count_gflops(model: nn.Module, clip_shape: Sequence[int] = (1, 3, 32, 112, 112)) -> float:
+    """GFLOPs of one forward pass on a clip of `clip_shape`, divided by its batch size.
 
-
-def to_memory_format(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
-    if not channels_last:
-        return x
-    return x.contiguous(
-        memory_format=torch.channels_last_3d if x.dim() == 5 else torch.channels_last
-    )
-
-
-def apply_channels_last(model: nn.Module) -> nn.Module:
-    """Put 5-D weights in channels_last_3d and 4-D weights in channels_last, in place.
-
-    `Module.to(memory_format=...)` takes one format for all; models here mix 2-D and 3-D
-    convolutions (the LSTM baselines), so each weight gets the format of its rank.
+    The model runs in eval mode without gradients (its training flag is restored
+    afterwards); the clip is made on the model's device, so a model built on the ``meta``
+    device is counted without computing anything.
     """
-    for param in model.parameters():
-        if param.dim() in (4, 5):
-            param.data = to_memory_format(param.data, True)
-    return model
+    parameter = next(model.parameters(), None)
+    device = parameter.device if parameter is not None else torch.device("cpu")
+    clip = torch.zeros(tuple(clip_shape), device=device)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model(clip)
+    finally:
+        model.train(was_training)
+    return counter.get_total_flops() / 1e9 / clip_shape[0]
 
 
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+def model_summary(
+    name: str, window: int = 32, image_size: int = 112, width: float = 1.0, **kwargs
+) -> dict:
+    """``{name, family, params, gflops}`` of a registered model at the given size.
+
+    Built and counted on the ``meta`` device; if anything in it cannot run there, it is
+    built and counted on the CPU, where a genuine error is raised as such.
+    """
+    entry = get_entry(name)
+    arguments = dict(window=window, image_size=image_size, width=width, **kwargs)
+    clip_shape = (1, 3, window, image_size, image_size)
+    try:
+        with torch.device("meta"):
+            model = entry.factory(**arguments)
+        gflops = count_gflops(model, clip_shape)
+    except Exception:  # meta is only a shortcut: count for real below
+        model = entry.factory(**arguments)
+        gflops = count_gflops(model, clip_shape)
+    return {
+        "name": name,
+        "family": entry.family,
+        "params": count_parameters(model),
+        "gflops": gflops,
+    }
 
 
 def time_inference(
     model: nn.Module,
     clip_shape: tuple[int, int, int, int],
-    batch_sizes: tuple[int, ...] = (1, 32),
+    batch_sizes: Sequence[int] = (1, 32),
     *,
-    device: torch.device,
+    runtime: Runtime,
     repeats: int = 10,
     warmup: int = 3,
-    amp: str = "off",
-    channels_last: bool = False,
 ) -> dict[int, float]:
-    """Median milliseconds per sample of `model` on random clips `(B, *clip_shape)`."""
+    """Median milliseconds per sample of `model` (already placed by `runtime.model`) on
+    random clips `(B, *clip_shape)`."""
     if repeats < 1 or warmup < 0:
         raise ValueError(f"repeats must be >= 1 and warmup >= 0, got {repeats} and {warmup}")
     was_training = model.training
@@ -81,18 +98,47 @@ def time_inference(
     try:
         with torch.inference_mode():
             for batch_size in batch_sizes:
-                clip = torch.randn((batch_size, *clip_shape), generator=generator).to(device)
-                clip = to_memory_format(clip, channels_last)
+                clip = torch.randn((batch_size, *clip_shape), generator=generator)
+                clip = runtime.inputs(clip.to(runtime.device))
                 timings = []
                 for i in range(warmup + repeats):
-                    synchronize(device)
+                    runtime.synchronize()
                     start = time.perf_counter()
-                    with autocast(device, amp):
+                    with runtime.autocast():
                         model(clip)
-                    synchronize(device)
+                    runtime.synchronize()
                     if i >= warmup:
                         timings.append(time.perf_counter() - start)
                 results[batch_size] = 1000.0 * statistics.median(timings) / batch_size
     finally:
         model.train(was_training)
     return results
+
+
+def measure(
+    name: str,
+    model_kwargs: dict,
+    runtime: Runtime,
+    *,
+    batch_sizes: Sequence[int] = (1, 32),
+    repeats: int = 10,
+    warmup: int = 3,
+    model: nn.Module | None = None,
+) -> dict[str, float]:
+    """Params, GFLOPs per clip and `infer_ms_per_sample_b{N}` of a registered model.
+
+    `model`: the (trained) network to time; by default one is built with seed 0. Either way
+    it is placed by `runtime.model` (device, memory format per weight rank) before timing.
+    """
+    if model is None:
+        torch.manual_seed(0)
+        model = get_entry(name).factory(**model_kwargs)
+    model = runtime.model(model)
+    clip_shape = (3, model_kwargs["window"], model_kwargs["image_size"], model_kwargs["image_size"])
+    summary = model_summary(name, **model_kwargs)
+    milliseconds = time_inference(
+        model, clip_shape, tuple(batch_sizes), runtime=runtime, repeats=repeats, warmup=warmup
+    )
+    figures = {"params": float(summary["params"]), "gflops_per_clip": summary["gflops"]}
+    figures.update({f"infer_ms_per_sample_b{b}": ms for b, ms in milliseconds.items()})
+    return figures

@@ -1,5 +1,18 @@
-"""The training loop, top to bottom: Adam on MSE (paper Sec. 4.1), validation every epoch,
-best-validation weights kept, a checkpoint after every epoch.
+"""The recipe: every step that decides a run's result, in the order it happens.
+
+    data          prepare_data       read and check the dataset, pick targets, split (manifest)
+    frames        decode_frames      decode every frame once into the uint8 cache
+    normalise     fit_normalisation  force min-max and image mean/std from the training fold
+    model         build_model        the registered model on the run's `Runtime`, seeded
+    optimiser     build_optimizer    Adam on MSE (paper Sec. 4.1)
+    fit           fit                train, validate, checkpoint every epoch, keep the best
+    test          test_best          best-validation weights on the test fold, Figure 4 trace
+
+`train_and_test` runs the steps after `decode_frames` top to bottom; the harness calls
+`prepare_data` and `decode_frames` first, before any MLflow run exists, so bad data never
+leaves a FAILED run. This module and everything of the project it imports make up the run
+cache's code fingerprint (docs/architecture.md, "The run cache"); orchestration (MLflow,
+artifacts, tables, the CLI) lives elsewhere and does not invalidate runs.
 
 Clips arrive as uint8 `(B, 3, T, H, W)` and are standardised (and, for training, augmented)
 on the device, as late as possible.
@@ -15,14 +28,107 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 import torch.nn as nn
 from tqdm.auto import tqdm
 
+from bench.config import MAX_WINDOW, RunConfig
 from bench.data.augment import HybridAugment
-from bench.data.normalize import ImageStats, standardize
-from bench.evaluate import regression_metrics
-from bench.timing import autocast, to_memory_format
+from bench.data.normalize import ForceScaler, ImageStats, standardize
+from bench.evaluate import final_metrics, regression_metrics
+from bench.runtime import Runtime
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass
+class PreparedData:
+    """The dataset of a run, checked, with its targets split into folds (no decoding yet)."""
+
+    path: Path
+    name: str
+    content_hash: str
+    frames: pd.DataFrame
+    split: object  # bench.data.splits.Split
+    split_path: Path
+    split_hash: str
+    cache: np.ndarray | None = None  # (N, S, S, 3) uint8, set by `decode_frames`
+
+
+def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
+    """Load and check the dataset, pick the targets and the split (cheap: no decoding)."""
+    from bench.data.layout import load_dataset
+    from bench.data.splits import load_or_make_split
+    from bench.data.synth import ensure_synthetic
+    from bench.data.windows import target_rows
+
+    if config.data.startswith("synthetic:"):
+        _, synth_profile, seed_text = config.data.split(":")
+        path = ensure_synthetic(synth_profile, seed=int(seed_text[4:]), progress=progress)
+        name = f"synthetic-{synth_profile}"
+    else:
+        path = Path(config.data)
+        name = path.name
+    index = load_dataset(path, allow_gaps=config.allow_gaps)
+    content_hash = index.content_hash()
+    targets = target_rows(index.frames, max_window=MAX_WINDOW, stride=config.target_stride)
+    if len(targets) < 10:
+        raise ValueError(
+            f"{path}: only {len(targets)} target frames with {MAX_WINDOW} frames behind them "
+            f"(target_stride {config.target_stride}); a 10-fold split needs at least 10"
+        )
+    split, split_path, split_hash = load_or_make_split(
+        index.frames,
+        targets,
+        config.split,
+        seed=0,  # one split for every seed: seeds vary training, not the folds
+        content_hash=content_hash,
+        window=MAX_WINDOW,
+    )
+    if config.train_fraction < 1:
+        split = split.subsample_train(config.train_fraction, seed=config.seed)
+    return PreparedData(path, name, content_hash, index.frames, split, split_path, split_hash)
+
+
+def decode_frames(config: RunConfig, data: PreparedData, *, progress: bool = True) -> np.ndarray:
+    """Every frame at the run's resolution, decoded once into the memory-mapped cache."""
+    from bench.data.cache import build_frame_cache
+
+    data.cache = build_frame_cache(
+        data.frames, data.content_hash, config.image_size, progress=progress
+    )
+    return data.cache
+
+
+# --------------------------------------------------------------------------- normalisation
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Force min-max and image statistics, both fitted on the training fold (paper 3.1)."""
+
+    force: ForceScaler
+    image: ImageStats
+
+    def to_dict(self) -> dict:
+        return {
+            "force_min": self.force.fmin,
+            "force_max": self.force.fmax,
+            "image_mean": list(self.image.mean),
+            "image_std": list(self.image.std),
+        }
+
+
+def fit_normalisation(data: PreparedData) -> Normalisation:
+    forces = data.frames["force"].to_numpy(np.float64)
+    return Normalisation(
+        force=ForceScaler.fit(forces[data.split.train]),
+        image=ImageStats.fit(data.cache, data.split.train, seed=0),
+    )
+
+
+# --------------------------------------------------------------------------- model, optimiser
 
 
 def seed_everything(seed: int) -> None:
@@ -30,6 +136,21 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def build_model(config: RunConfig, runtime: Runtime) -> nn.Module:
+    """The registered model, its weights drawn from the run's seed, placed by `runtime`."""
+    from bench.registry import create_model
+
+    seed_everything(config.seed)
+    return runtime.model(create_model(config.model, **config.model_kwargs()))
+
+
+def build_optimizer(config: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
+    return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+
+
+# --------------------------------------------------------------------------- checkpoints
 
 
 @dataclass
@@ -68,32 +189,50 @@ def load_checkpoint(path: Path, model: nn.Module, optimizer) -> TrainState:
     return TrainState(**payload["state"])
 
 
-def _prepare(
-    batch: dict,
-    device: torch.device,
-    stats: ImageStats,
-    channels_last: bool,
-    augment: HybridAugment | None = None,
-    generator: torch.Generator | None = None,
-):
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class Batches:
+    """The clip loaders of a run: training (reshuffled per epoch), validation, test."""
+
+    config: RunConfig
+    data: PreparedData
+    targets: np.ndarray  # normalised force of every frame
+
+    def loader(self, rows, *, shuffle: bool = False, epoch: int = 0):
+        from bench.data.loader import ClipDataset, make_loader
+
+        dataset = ClipDataset(
+            self.data.cache, self.data.frames, rows, self.config.window, self.targets
+        )
+        return make_loader(
+            dataset,
+            shuffle=shuffle,
+            epoch=epoch,
+            batch_size=self.config.batch_size,
+            seed=self.config.seed,
+            num_workers=self.config.num_workers,
+        )
+
+
+def _prepare(batch: dict, runtime: Runtime, stats: ImageStats, augment=None, generator=None):
     """uint8 clips -> standardised (augmented) float clips on the device, in the model's layout."""
-    clips = standardize(batch["clip"].to(device, non_blocking=True), stats)
+    clips = standardize(batch["clip"].to(runtime.device, non_blocking=True), stats)
     if augment is not None:
         clips = augment(clips, generator)
-    return to_memory_format(clips, channels_last), batch["target"].to(device).float()
+    return runtime.inputs(clips), batch["target"].to(runtime.device).float()
 
 
 def train_one_epoch(
     model: nn.Module,
     loader,
     optimizer,
-    *,
-    device: torch.device,
+    runtime: Runtime,
     stats: ImageStats,
     augment: HybridAugment | None,
     generator: torch.Generator,
-    amp: str = "off",
-    channels_last: bool = False,
+    *,
     progress: bool = True,
     desc: str = "train",
 ) -> tuple[float, int, float]:
@@ -103,8 +242,8 @@ def train_one_epoch(
     total, count = 0.0, 0
     start = time.perf_counter()
     for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-        clips, targets = _prepare(batch, device, stats, channels_last, augment, generator)
-        with autocast(device, amp):
+        clips, targets = _prepare(batch, runtime, stats, augment, generator)
+        with runtime.autocast():
             pred = model(clips)
         loss = loss_fn(pred.float(), targets)
         if not torch.isfinite(loss):
@@ -121,11 +260,9 @@ def train_one_epoch(
 def predict(
     model: nn.Module,
     loader,
-    *,
-    device: torch.device,
+    runtime: Runtime,
     stats: ImageStats,
-    amp: str = "off",
-    channels_last: bool = False,
+    *,
     progress: bool = True,
     desc: str = "eval",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -133,8 +270,8 @@ def predict(
     model.eval()
     rows, y_true, y_pred = [], [], []
     for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-        clips, targets = _prepare(batch, device, stats, channels_last)
-        with autocast(device, amp):
+        clips, targets = _prepare(batch, runtime, stats)
+        with runtime.autocast():
             pred = model(clips)
         rows.append(batch["row"].numpy())
         y_true.append(targets.cpu().numpy())
@@ -147,59 +284,36 @@ def fit(
     optimizer,
     state: TrainState,
     *,
-    epochs: int,
-    make_train_loader: Callable[[int], object],
-    val_loader,
-    device: torch.device,
+    config: RunConfig,
+    batches: Batches,
+    runtime: Runtime,
     stats: ImageStats,
-    augment: HybridAugment | None,
-    seed: int,
-    amp: str,
-    channels_last: bool,
     checkpoint: Path,
     on_epoch_end: Callable[[dict], None],
     progress: bool = True,
 ) -> TrainState:
-    """Train from `state.epoch` to `epochs`, validating and checkpointing after every epoch.
+    """Train from `state.epoch` to `config.epochs`, validating and checkpointing every epoch.
 
     `on_epoch_end(record)` receives each epoch's record (train_loss, val_loss, val_rmse,
     val_r2, epoch_seconds) after the checkpoint is written, so a crash in logging never loses
     a finished epoch.
     """
-    bar = tqdm(
-        range(state.epoch, epochs),
-        desc="epochs",
-        initial=state.epoch,
-        total=epochs,
-        disable=not progress,
-    )
+    augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
+    val_loader = batches.loader(batches.data.split.val)
+    epochs = config.epochs
+    bar = tqdm(range(state.epoch, epochs), desc="epochs", initial=state.epoch, total=epochs,
+               disable=not progress)  # fmt: skip
     for epoch in bar:
         # Order and augmentation of an epoch depend on (seed, epoch) alone, so a resumed run
         # sees the same batches as an uninterrupted one.
-        generator = torch.Generator().manual_seed(seed * 1000 + epoch)
+        generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        train_loader = batches.loader(batches.data.split.train, shuffle=True, epoch=epoch)
         train_loss, samples, seconds = train_one_epoch(
-            model,
-            make_train_loader(epoch),
-            optimizer,
-            device=device,
-            stats=stats,
-            augment=augment,
-            generator=generator,
-            amp=amp,
-            channels_last=channels_last,
-            progress=progress,
-            desc=f"epoch {epoch + 1}/{epochs}",
-        )
-        _, y_true, y_pred = predict(
-            model,
-            val_loader,
-            device=device,
-            stats=stats,
-            amp=amp,
-            channels_last=channels_last,
-            progress=progress,
-            desc="validate",
-        )
+            model, train_loader, optimizer, runtime, stats, augment, generator,
+            progress=progress, desc=f"epoch {epoch + 1}/{epochs}",
+        )  # fmt: skip
+        _, y_true, y_pred = predict(model, val_loader, runtime, stats, progress=progress,
+                                    desc="validate")  # fmt: skip
         val = regression_metrics(y_true, y_pred)
         record = {
             "epoch": epoch,
@@ -221,3 +335,129 @@ def fit(
         on_epoch_end(record)
         bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val['mse']:.4f}", r2=f"{val['r2']:.3f}")
     return state
+
+
+# --------------------------------------------------------------------------- test
+
+
+FRAME_COLUMNS = ["condition", "object", "angle", "lux", "frame"]
+
+
+def prediction_frame(
+    data: PreparedData, rows, y_true, y_pred, norm: Normalisation | None = None
+) -> pd.DataFrame:
+    """One row per predicted frame: its condition, frame number, true and predicted force
+    (normalised, and in newtons when `norm` is given)."""
+    frame = data.frames.loc[rows, FRAME_COLUMNS].reset_index(drop=True)
+    frame["y_true"] = np.asarray(y_true).astype(np.float64)
+    frame["y_pred"] = np.asarray(y_pred).astype(np.float64)
+    if norm is not None:
+        frame["y_true_newton"] = norm.force.inverse(frame["y_true"].to_numpy())
+        frame["y_pred_newton"] = norm.force.inverse(frame["y_pred"].to_numpy())
+    return frame
+
+
+def trace_rows(
+    frames: pd.DataFrame, split, y: np.ndarray, n: int = 100
+) -> tuple[np.ndarray, list[str]]:
+    """`n` consecutive frames for Figure 4, and the split role of each.
+
+    Test targets are sparse (a tenth of every `target_stride`-th frame), so `n` consecutive
+    test frames rarely exist. The trace is instead `n` consecutive frames (each with a full
+    window behind it) of one condition: the span holding the most test targets, then the one
+    whose force varies most. Each frame is labelled train / val / test / - (not a target), so
+    the figure can show which of its frames the model was tested on.
+    """
+    from bench.data.windows import target_rows
+
+    candidates = target_rows(frames, max_window=MAX_WINDOW, stride=1)
+    n = min(n, len(candidates))
+    # Candidate rows that follow each other by 1 belong to one segment (a new segment's
+    # first MAX_WINDOW - 1 frames are never candidates), so a span is valid when it is dense.
+    dense = candidates[n - 1 :] - candidates[: len(candidates) - n + 1] == n - 1
+    is_test = np.isin(candidates, split.test).astype(np.int64)
+    tests = np.concatenate([[0], np.cumsum(is_test)])
+    test_count = tests[n:] - tests[:-n]
+    values = y[candidates].astype(np.float64)
+    sums = np.concatenate([[0.0], np.cumsum(values)])
+    squares = np.concatenate([[0.0], np.cumsum(values**2)])
+    variance = (squares[n:] - squares[:-n]) / n - ((sums[n:] - sums[:-n]) / n) ** 2
+    score = np.where(dense, test_count + np.clip(variance, 0, 1), -np.inf)
+    start = int(np.argmax(score))
+    rows = candidates[start : start + n]
+    role = {int(r): name for name in ("train", "val", "test") for r in getattr(split, name)}
+    return rows, [role.get(int(r), "-") for r in rows]
+
+
+@dataclass
+class TestResult:
+    predictions: pd.DataFrame  # one row per test target (predictions.csv)
+    trace: pd.DataFrame  # Figure 4: 100 consecutive frames (trace.csv)
+    metrics: dict[str, float]  # paper Eq. 7-10, overall and per object / angle / light
+
+
+def test_best(
+    model: nn.Module,
+    state: TrainState,
+    batches: Batches,
+    runtime: Runtime,
+    norm: Normalisation,
+    *,
+    progress: bool = True,
+) -> TestResult:
+    """The best-validation weights on the test fold, and on the Figure 4 trace."""
+    data = batches.data
+    model.load_state_dict(state.best_weights)
+    rows, y_true, y_pred = predict(model, batches.loader(data.split.test), runtime, norm.image,
+                                   progress=progress, desc="test")  # fmt: skip
+    predictions = prediction_frame(data, rows, y_true, y_pred, norm)
+    trace_at, roles = trace_rows(data.frames, data.split, batches.targets)
+    rows_t, trace_true, trace_pred = predict(model, batches.loader(trace_at), runtime, norm.image,
+                                             progress=False)  # fmt: skip
+    trace = prediction_frame(data, rows_t, trace_true, trace_pred)
+    trace.insert(len(FRAME_COLUMNS), "role", roles)
+    return TestResult(predictions, trace, final_metrics(predictions))
+
+
+test_best.__test__ = False  # not a pytest test
+
+
+# --------------------------------------------------------------------------- the recipe
+
+
+@dataclass
+class Trained:
+    """What the recipe hands back to the harness to log."""
+
+    model: nn.Module
+    state: TrainState
+    norm: Normalisation
+    test: TestResult
+    train_wall_seconds: float
+
+
+def train_and_test(
+    config: RunConfig,
+    data: PreparedData,
+    runtime: Runtime,
+    *,
+    checkpoint: Path,
+    resume: bool = False,
+    on_epoch_end: Callable[[dict], None] = lambda record: None,
+    progress: bool = True,
+) -> Trained:
+    """Normalise, build, fit and test one run (after `prepare_data` and `decode_frames`)."""
+    norm = fit_normalisation(data)
+    targets = np.asarray(norm.force.transform(data.frames["force"].to_numpy(np.float64)),
+                         dtype=np.float32)  # fmt: skip
+    batches = Batches(config, data, targets)
+    model = build_model(config, runtime)
+    optimizer = build_optimizer(config, model)
+    state = load_checkpoint(checkpoint, model, optimizer) if resume else TrainState()
+    start = time.perf_counter()
+    state = fit(model, optimizer, state, config=config, batches=batches, runtime=runtime,
+                stats=norm.image, checkpoint=checkpoint, on_epoch_end=on_epoch_end,
+                progress=progress)  # fmt: skip
+    train_wall = time.perf_counter() - start
+    result = test_best(model, state, batches, runtime, norm, progress=progress)
+    return Trained(model, state, norm, result, train_wall)

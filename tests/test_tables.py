@@ -22,13 +22,17 @@ from bench import harness, tables
 from bench.config import PROFILES
 from bench.evaluate import final_metrics
 from bench.tables import (
+    INFER_B1,
     PAPER_FINAL_TDL,
+    TABLE4_SETTINGS,
     TABLES,
+    SlowFastSetting,
     load_paper_table,
     output_suffix,
-    parse_table4_label,
     regenerate,
 )
+
+PAPER_TABLE4 = tables.PAPER_DIR / "table4.csv"
 
 # --------------------------------------------------------------------------- the paper's values
 
@@ -55,22 +59,45 @@ def test_paper_values_are_the_printed_ones():
 
 def test_table4_labels_are_the_papers():
     paper = load_paper_table("4")
+    assert [row.key for row in TABLES["4"].rows] == list(paper.index)  # same keys, same order
     for row in TABLES["4"].rows:
         assert paper.loc[row.key, "Model"] == row.label
+
+
+def test_table4_labels_and_keys_are_generated_from_the_settings():
+    paper = pd.read_csv(PAPER_TABLE4, dtype={"key": str})
+    assert [s.key for s in TABLE4_SETTINGS] == paper["key"].tolist()
+    assert [s.label for s in TABLE4_SETTINGS] == paper["Model"].tolist()
+    assert [s.baseline for s in TABLE4_SETTINGS].count(True) == 1
+
+
+def test_table4_label_of_a_setting():
+    fast = SlowFastSetting(speed_ratio=8, channel_ratio=1 / 8, tau=8, batch_size=16)
+    assert fast.label == "Alpha = 8, beta = 1/8, tau = 8, batch size = 16"
+    assert fast.key == "A8_b1-8_t8_bs16"
+    baseline = SlowFastSetting(8, 1 / 8, 16, baseline=True)
+    assert baseline.label == "Alpha = 8, beta = 1/8, tau = 16 (baseline)"
+    assert baseline.key == "A8_b1-8_t16"
+    assert SlowFastSetting(8, 1 / 16, 16, 32).label.startswith("Alpha = 8, beta = 1/16,")
 
 
 # --------------------------------------------------------------------------- declarations
 
 
 def test_table4_conversion_to_our_names():
-    baseline = parse_table4_label("Alpha = 8, beta = 1/8, tau = 16 (baseline)")
+    baseline = next(s for s in TABLE4_SETTINGS if s.baseline)
     assert baseline.to_ours() == {"alpha": 16, "beta": 8, "gamma": 0.125}
     assert baseline.batch_size is None
-    fast = parse_table4_label("Alpha = 8, beta = 1/8, tau = 8, batch size = 16")
+    fast = SlowFastSetting(speed_ratio=8, channel_ratio=1 / 8, tau=8, batch_size=16)
     assert fast.to_ours() == {"alpha": 8, "beta": 8, "gamma": 0.125}
-    assert fast.batch_size == 16
-    with pytest.raises(ValueError, match="Alpha = A"):
-        parse_table4_label("alpha=8")
+
+
+def test_batch1_inference_is_an_ordinary_column_without_a_paper_value():
+    for number, table in TABLES.items():
+        timed = any(c.name == "infer_s" for c in table.columns)
+        assert (INFER_B1 in table.columns) == timed, number
+    assert INFER_B1.header == "Inference time b1 (s)" and not INFER_B1.in_paper
+    assert "Inference time b1 (s)" not in load_paper_table("1").columns
 
 
 def test_table4_rows_differ_from_the_baseline_only_where_the_paper_says():
@@ -318,6 +345,9 @@ def test_table1_csv_equals_the_logged_metrics(fake, tracking):
     assert h["infer_s_paper"] == pytest.approx(6.5532e-3)
     assert h["r2_diff"] == pytest.approx(h["r2"] - 0.9833)
     assert math.isnan(frame.set_index("key").loc["e", "r2_paper"])
+    # The paper has no batch-1 time: no paper value and no difference for it.
+    assert "infer_s_b1_paper" not in frame.columns and "infer_s_b1_diff" not in frame.columns
+    assert list(frame.columns)[-2:] == ["infer_s_b1", "error"]
     # Figures 3 and 4 of run (h) come with Table 1.
     for name in ("figure3.png", "figure4.png"):
         assert (folder / name).read_bytes()[:4] == b"\x89PNG"
@@ -328,6 +358,12 @@ def test_table1_csv_equals_the_logged_metrics(fake, tracking):
     assert "c0ffee" in text and "cpu:x86_64" in text
     for run_id in frame["run_ids"]:
         assert run_id in text
+    # The paper has no batch-1 time: the column stands alone, without paper and Diff cells.
+    assert "| Diff | Inference time b1 (s) |" in text.replace("\n", " ")
+    assert "Inference time b1 (s) paper" not in text
+    h_line = next(line for line in text.splitlines() if line.startswith("| h |"))
+    b1 = f"{h['infer_s_b1']:.4e}"
+    assert h_line.endswith(f"| {b1} |") and not h_line.endswith("| — |")
 
 
 def test_table1_rows_are_trained_with_their_configuration(fake, tracking):

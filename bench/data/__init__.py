@@ -1,5 +1,5 @@
 """The data layer: the real dataset layout, its checks, and the built-in synthetic dataset.
 
 `bench.data.layout` reads the `[object]_[degree]_[illumination]/N.jpg + test.txt` layout
-(DESIGN.md "Data"); `bench.data.synth` writes that layout from a physical simulation.
+(docs/architecture.md "Data"); `bench.data.synth` writes that layout from a physical simulation.
 """

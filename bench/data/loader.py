@@ -1,4 +1,4 @@
-"""Clips from the frame cache as a torch Dataset and DataLoader (DESIGN.md "Data").
+"""Clips from the frame cache as a torch Dataset and DataLoader (docs/architecture.md "Data").
 
 A sample is one target frame: its window is the `window` contiguous rows of the uint8 cache
 that end at the target (`bench.data.windows`), so a clip is one slice of the cache, never a
@@ -7,7 +7,7 @@ re-decoded JPEG. Clips stay uint8 on the way to the device (a quarter of the byt
 
 A batch is fetched by `ClipDataset.__getitems__` into one preallocated array. Clips come out
 with shape (B, 3, T, H, W) and the strides of ``torch.channels_last_3d`` (the cache is stored
-channels-last), which is the memory format that runs fastest on CPU (DESIGN.md "Speed");
+channels-last), which measured fastest for the 3-D models on this kind of CPU (`bench perf models --channels-last`);
 call ``.contiguous()`` for the default layout.
 """
 

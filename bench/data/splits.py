@@ -1,4 +1,4 @@
-"""Identical splits of target frames into train / validation / test (DESIGN.md, paper 4.1).
+"""Identical splits of target frames into train / validation / test (docs/architecture.md "Splits", paper 4.1).
 
 A split assigns TARGET frames (see `bench.data.windows`) to `n_folds` folds: all but two are
 training folds, one is the validation fold and one the test fold (8 : 1 : 1 for the paper's

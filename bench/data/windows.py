@@ -1,4 +1,4 @@
-"""Windows by target frame (DESIGN.md "Identical splits", paper 3.1 Eq. 3).
+"""Windows by target frame (docs/architecture.md "Splits", paper 3.1 Eq. 3).
 
 A sample is identified by its TARGET frame: the last frame of its window. Its window holds the
 `window` (Δt) frames that end at the target, all from one segment: one condition, with

@@ -1,0 +1,145 @@
+"""The code fingerprint of a run: a hash of exactly the source that can change its result.
+
+Covered: the recipe (`bench.train`), precision and memory format (`bench.runtime`), the
+measuring path (`bench.timing`, whose figures a run logs), the metrics, the model's own module
+and, transitively, every module of the project that any of these imports, found by reading
+their `import` statements (module level and inside functions) without importing anything.
+A model defined outside this repository (a plug-in package or a single file) is covered the
+same way: its file and the modules of its own package that it imports.
+
+Left out, so that editing them never invalidates a run: orchestration and presentation (the
+harness, tracking, tables, figures, the CLI) and the synthetic-data generator, whose output
+reaches the run hash through the dataset's content hash instead (docs/architecture.md,
+"The run cache").
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+import sys
+from pathlib import Path
+
+#: Where the fingerprint starts; everything of the project they import follows.
+RECIPE_MODULES = ("bench.train", "bench.runtime", "bench.timing", "bench.evaluate")
+#: Never followed: their effect on a run is hashed another way (the dataset content hash).
+NOT_FOLLOWED = frozenset({"bench.data.synth"})
+#: Top-level packages of this project.
+PROJECT_PACKAGES = ("bench", "tdl", "baselines")
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _module_file(name: str, root: Path) -> Path | None:
+    """The source file of module `name` under `root` (package `__init__.py` or module file)."""
+    base = root.joinpath(*name.split("."))
+    for candidate in (base / "__init__.py", base.with_suffix(".py")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imported_names(path: Path, module: str) -> set[str]:
+    """Every module name an `import` in `path` may refer to (absolute, relative resolved)."""
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    is_package = path.name == "__init__.py"
+    package = module if is_package else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = package.split(".")
+                base_parts = parts[: len(parts) - node.level + 1] if node.level > 1 else parts
+                base = ".".join(p for p in [*base_parts, node.module or ""] if p)
+            else:
+                base = node.module or ""
+            names.add(base)
+            # `from package import submodule` names a module too.
+            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    return {n for n in names if n}
+
+
+class _Sources:
+    """Resolves module names to files: project modules under `root`, and modules of the
+    package a model lives in (found once through importlib)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.external: dict[str, Path] = {}  # top-level package -> folder holding it
+
+    def add_external(self, module: str) -> Path | None:
+        top = module.partition(".")[0]
+        if top in PROJECT_PACKAGES:
+            return _module_file(module, self.root)
+        loaded = sys.modules.get(module)
+        origin = getattr(loaded, "__file__", None)
+        if origin is None:
+            spec = importlib.util.find_spec(module)
+            origin = spec.origin if spec else None
+        if origin is None:
+            return None
+        path = Path(origin).resolve()
+        depth = module.count(".") + (1 if path.name == "__init__.py" else 0)
+        self.external[top] = path.parents[depth]
+        return path
+
+    def file(self, module: str) -> Path | None:
+        top = module.partition(".")[0]
+        if top in PROJECT_PACKAGES:
+            return _module_file(module, self.root)
+        if top in self.external:
+            return _module_file(module, self.external[top])
+        return None
+
+    def label(self, path: Path) -> str:
+        for base in (self.root, *self.external.values()):
+            if path.is_relative_to(base):
+                return path.relative_to(base).as_posix()
+        return path.name
+
+
+def _covered(model: str | None, root: Path | None) -> tuple[_Sources, list[Path]]:
+    sources = _Sources(Path(root or PROJECT_ROOT).resolve())
+    pending: list[str] = list(RECIPE_MODULES)
+    if model is not None:
+        from bench.registry import get_entry
+
+        module = get_entry(model).factory.__module__
+        sources.add_external(module)
+        pending.append(module)
+    seen: set[str] = set()
+    files: dict[Path, None] = {}
+    while pending:
+        name = pending.pop()
+        if name in seen or name in NOT_FOLLOWED:
+            continue
+        seen.add(name)
+        path = sources.file(name)
+        if path is None:
+            continue
+        files[path] = None
+        # A module's packages run their `__init__` on import: cover those too.
+        parent = name.rpartition(".")[0]
+        if parent:
+            pending.append(parent)
+        pending.extend(_imported_names(path, name))
+    return sources, sorted(files, key=sources.label)
+
+
+def code_files(model: str | None = None, *, root: Path | None = None) -> list[str]:
+    """The covered files, as paths relative to the project (or to a plug-in's package)."""
+    sources, files = _covered(model, root)
+    return [sources.label(path) for path in files]
+
+
+def code_version(model: str | None = None, *, root: Path | None = None) -> str:
+    """16 hex digits of sha256 over the covered files' relative paths and bytes."""
+    sources, files = _covered(model, root)
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(sources.label(path).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]

@@ -1,0 +1,218 @@
+"""A regenerated table as files: the CSV (`table_frame`) and the Markdown (`render_markdown`).
+
+Generic over the declarations: every `Column` of a table gives our value (and its standard
+deviation over seeds), the paper's value and the difference, the same way for every column;
+a column the paper has no value for (`Column.in_paper` false) has no paper value and no
+difference (none in the CSV, "—" in the Markdown).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from datetime import datetime, timezone
+from typing import Any
+
+import pandas as pd
+
+from bench.config import Profile
+from bench.tables.declarations import PAPER_DIR, TABLES, Table
+from bench.tables.runbook import RowResult, RunBook, _harness
+
+_NAN = float("nan")
+
+
+def load_paper_table(number: str) -> pd.DataFrame:
+    """The paper's values of Table `number` as printed: the paper's headers, indexed by key."""
+    path = PAPER_DIR / f"table{number}.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: the paper's Table {number} is missing")
+    frame = pd.read_csv(path, dtype={"key": str}, na_values=["—"], keep_default_na=False)
+    table = TABLES[number]
+    missing = [c.header for c in table.columns if c.in_paper and c.header not in frame.columns]
+    if missing or "key" not in frame.columns:
+        raise ValueError(f"{path}: expected columns key, {missing}; got {list(frame.columns)}")
+    frame = frame.set_index("key")
+    unknown = sorted({row.key for row in table.rows} - set(frame.index))
+    if unknown:
+        raise ValueError(f"{path}: no paper values for Table {number}'s rows {unknown}")
+    return frame
+
+
+def output_suffix(split: str, seeds: int) -> str:
+    """File-name suffix: `""` for the paper's protocol and one seed, `_grouped`, `_seeds3`,
+    `condition:object=sponge` -> `_condition-object-sponge`."""
+    parts = []
+    if split != "random":
+        parts.append(re.sub(r"[^A-Za-z0-9]+", "-", split).strip("-"))
+    if seeds > 1:
+        parts.append(f"seeds{seeds}")
+    return "".join(f"_{p}" for p in parts)
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def _record(table: Table, result: RowResult, paper: pd.DataFrame, profile: Profile) -> dict:
+    """One CSV row: the row's identity, then per column ours, [std,] paper, diff."""
+    row = result.row
+    record: dict[str, Any] = {
+        "key": row.key,
+        "label": row.label,
+        "paper_label": paper.loc[row.key, table.label_header],
+        "configuration": row.describe(profile),
+        "status": result.status,
+        "seeds": len(result.finished),
+        "run_ids": ";".join(a.run_id or "" for a in result.attempts),
+    }
+    for column in table.columns:
+        ours = result.values.get(column.name, _NAN)
+        record[column.name] = ours
+        if len(result.attempts) > 1:
+            record[f"{column.name}_std"] = result.stds.get(column.name, _NAN)
+        if column.in_paper:
+            theirs = float(paper.loc[row.key, column.header])
+            record[f"{column.name}_paper"] = theirs
+            record[f"{column.name}_diff"] = ours - theirs
+    record["error"] = result.reason
+    return record
+
+
+def table_frame(table: Table, results: list[RowResult], profile: Profile) -> pd.DataFrame:
+    """The CSV of a regenerated table: ours, the paper's and the difference per column."""
+    paper = load_paper_table(table.number)
+    return pd.DataFrame.from_records([_record(table, r, paper, profile) for r in results])
+
+
+# --------------------------------------------------------------------------- Markdown
+
+
+def _cell(value: Any, number_format: str, std: Any = None, sign: bool = False) -> str:
+    """A number as the Markdown shows it; "—" where there is none (NaN or absent)."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    text = format(value, ("+" if sign else "") + number_format)
+    if std is not None and not math.isnan(std):
+        text += " ± " + format(std, number_format)
+    return text
+
+
+def _markdown_escape(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _markdown_row(cells: list[str]) -> str:
+    return "| " + " | ".join(_markdown_escape(c) for c in cells) + " |"
+
+
+def _one_or_mixed(values: list[str]) -> str:
+    unique = sorted({v for v in values if v})
+    if not unique:
+        return "unknown"
+    return unique[0] if len(unique) == 1 else "mixed: " + ", ".join(unique)
+
+
+def _scale_warning(profile: Profile) -> list[str]:
+    """The header's warning for a profile other than the paper's scale."""
+    if profile.name == "paper":
+        return []
+    return [
+        f"> **NOT the paper's scale.** Our columns come from the reduced `{profile.name}` "
+        f"profile ({profile.description}: {profile.image_size}x{profile.image_size} images, "
+        f"width {profile.width}, {profile.epochs} epochs, batch {profile.batch_size}). The "
+        "paper's columns are the paper's own numbers, at its scale (112x112, full width, "
+        "200 epochs, 400,000 real images, an RTX 2080 Ti) and on its data. Compare trends, "
+        "not digits.",
+        "",
+    ]
+
+
+def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -> list[str]:
+    """What the numbers are: profile, data, split, seeds, device, commits, notes."""
+    profile = book.profile
+    runs = [a.run for r in results for a in r.finished]
+
+    def tag(name: str) -> str:
+        return _one_or_mixed([run.data.tags.get(name, "") for run in runs])
+
+    lines = [f"# Table {table.number} ({profile.name} profile): {table.caption}", ""]
+    lines += _scale_warning(profile)
+    lines += [
+        f"- Profile: `{profile.name}` (image {profile.image_size}, width {profile.width}, "
+        f"epochs {profile.epochs}, batch {profile.batch_size}, lr {profile.lr}, target stride "
+        f"{profile.target_stride})",
+        f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
+        f"- Split: {book.split} (protocol tag {tag('bench.split')}, split hash "
+        f"{tag('bench.split_hash')})",
+        f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
+        + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
+        f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}",
+        f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {_harness().git_commit()}",
+        f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
+        f"`{book.experiment or f'visforce-{profile.name}'}`",
+    ]
+    lines += [f"- {column.note}" for column in table.columns if column.note]
+    lines.append("- Diff = ours - paper. Only FINISHED MLflow runs enter the table.")
+    lines += [f"- {note}" for note in table.notes]
+    return lines
+
+
+def _tracking_uri() -> str:
+    import mlflow
+
+    return mlflow.get_tracking_uri()
+
+
+def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -> list[str]:
+    """The table itself: per column ours (± std), the paper's and the difference."""
+    head = ["Row", table.label_header, "Status"]
+    for column in table.columns:
+        head += (
+            [column.header, f"{column.header} paper", "Diff"]
+            if column.in_paper
+            else [column.header]
+        )
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for result, (_, record) in zip(results, frame.iterrows()):
+        status = result.status + (": " + result.reason if result.reason else "")
+        cells = [result.row.key, result.row.label, status]
+        for column in table.columns:
+            name, number_format = column.name, column.number_format
+            cells.append(_cell(record[name], number_format, record.get(f"{name}_std")))
+            if column.in_paper:
+                cells += [
+                    _cell(record[f"{name}_paper"], number_format),
+                    _cell(record[f"{name}_diff"], number_format, sign=True),
+                ]
+        lines.append(_markdown_row(cells))
+    return lines
+
+
+def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
+    """Every row's MLflow run id per seed, reused or trained now, or why it has none."""
+    lines = [
+        "## Runs",
+        "",
+        "| Row | Configuration | Seed | MLflow run id | Status |",
+        "|---|---|---|---|---|",
+    ]
+    for result in results:
+        for attempt in result.attempts:
+            if attempt.run is not None:
+                state = "FINISHED, reused" if attempt.reused else "FINISHED, trained now"
+            else:
+                state = f"failed: {attempt.error}"
+            configuration = f"`{result.row.describe(book.profile)}`"
+            cells = [result.row.key, configuration, str(attempt.seed), attempt.run_id or "—"]
+            lines.append(_markdown_row([*cells, state]))
+    return lines
+
+
+def render_markdown(
+    table: Table, results: list[RowResult], frame: pd.DataFrame, book: RunBook, seeds: int
+) -> str:
+    """The Markdown of a regenerated table: what the numbers are, the table, the run ids."""
+    lines = _header(table, results, book, seeds)
+    lines += ["", *_values_table(table, results, frame), "", *_runs_table(results, book)]
+    return "\n".join(lines) + "\n"

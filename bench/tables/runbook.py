@@ -1,0 +1,210 @@
+"""The runs of a table regeneration: one harness call per configuration, read back from MLflow.
+
+`collect` asks the harness for every row of a table at every seed -- the harness reuses a
+FINISHED run with the same configuration hash and trains only what is missing -- and reads each
+column's metric from the FINISHED runs (docs/architecture.md "Runs, cache, tables"). A row with
+a contact medium (Table 3) is cross-checked against the run's predictions.csv.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import pandas as pd
+
+from bench.config import PROFILES
+from bench.tables.declarations import Row, Table
+
+
+@dataclass
+class Attempt:
+    """One row at one seed: the run it got from the harness, or why it has none."""
+
+    seed: int
+    run_id: str | None = None
+    reused: bool = False
+    error: str | None = None
+    run: Any = None  # mlflow.entities.Run, FINISHED
+
+
+@dataclass
+class RowResult:
+    """A row's attempts over the seeds and its values (mean and std over FINISHED seeds)."""
+
+    row: Row
+    attempts: list[Attempt]
+    values: dict[str, float] = field(default_factory=dict)
+    stds: dict[str, float] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def finished(self) -> list[Attempt]:
+        return [a for a in self.attempts if a.run is not None]
+
+    @property
+    def status(self) -> str:
+        done = len(self.finished)
+        if done == 0 or self.problems:
+            return "failed"
+        if done == len(self.attempts):
+            return "finished"
+        return f"partial ({done} of {len(self.attempts)} seeds)"
+
+    @property
+    def reason(self) -> str:
+        errors = [f"seed {a.seed}: {a.error}" for a in self.attempts if a.error]
+        return "; ".join(errors + self.problems)
+
+
+def _harness():
+    """`bench.harness`, looked up when needed so its `run` can be replaced in tests."""
+    return importlib.import_module("bench.harness")
+
+
+class RunBook:
+    """The runs one regeneration asked for, so a configuration is sent to the harness once.
+
+    The harness's own cache already trains a configuration only once; this keeps a table
+    regeneration from asking twice (Table 3 has four rows on one run).
+    """
+
+    def __init__(
+        self, *, profile: str, data: str | None, split: str, experiment: str | None, progress: bool
+    ) -> None:
+        if profile not in PROFILES:
+            raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+        self.profile = PROFILES[profile]
+        self.data = data
+        self.split = split
+        self.experiment = experiment
+        self.progress = progress
+        self._attempts: dict[tuple, Attempt] = {}
+        self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
+        self._mlflow = None
+
+    def attempt(self, row: Row, seed: int) -> Attempt:
+        sets = row.run_sets(self.profile)
+        key = (row.model, row.window, tuple(sorted(sets.items(), key=lambda kv: kv[0])), seed)
+        if key not in self._attempts:
+            self._attempts[key] = self._run(row, sets, seed)
+        return self._attempts[key]
+
+    def _run(self, row: Row, sets: dict[str, Any], seed: int) -> Attempt:
+        attempt = Attempt(seed=seed)
+        harness = _harness()
+        try:
+            config = harness.resolve_config(
+                row.model,
+                profile=self.profile.name,
+                data=self.data,
+                window=row.window,
+                split=self.split,
+                seed=seed,
+                sets=dict(sets),
+            )
+            outcome = harness.run(config, experiment=self.experiment, progress=self.progress)
+        except Exception as err:  # a failing row is reported, the other rows still render
+            attempt.error = f"{type(err).__name__}: {err}"
+            return attempt
+        attempt.run_id, attempt.reused = outcome.run_id, bool(outcome.reused)
+        run = self.client.get_run(outcome.run_id)
+        if run.info.status != "FINISHED":
+            reason = run.data.tags.get("bench.error", "")
+            attempt.error = f"run {outcome.run_id} is {run.info.status}, not FINISHED" + (
+                f" ({reason})" if reason else ""
+            )
+            return attempt
+        attempt.run = run
+        return attempt
+
+    @property
+    def client(self):
+        """One MLflow client, made after the harness has run (same tracking URI)."""
+        if self._mlflow is None:
+            from mlflow.tracking import MlflowClient
+
+            self._mlflow = MlflowClient()
+        return self._mlflow
+
+    def predictions(self, run_id: str, artifact: str = "predictions.csv") -> pd.DataFrame:
+        """A CSV artifact of the run: predictions.csv (one row per test sample) by default."""
+        if (run_id, artifact) not in self._predictions:
+            import mlflow
+
+            with tempfile.TemporaryDirectory() as tmp:
+                path = mlflow.artifacts.download_artifacts(
+                    run_id=run_id, artifact_path=artifact, dst_path=tmp
+                )
+                self._predictions[(run_id, artifact)] = pd.read_csv(path)
+        return self._predictions[(run_id, artifact)]
+
+    def trace(self, run_id: str) -> pd.DataFrame:
+        """The run's dense Figure 4 trace (trace.csv), or its test predictions if it has none."""
+        names = {a.path for a in self.client.list_artifacts(run_id)}
+        return self.predictions(run_id, "trace.csv" if "trace.csv" in names else "predictions.csv")
+
+
+def _run_values(book: RunBook, table: Table, row: Row, run) -> tuple[dict[str, float], list[str]]:
+    """The row's column values from one FINISHED run, and any disagreement found."""
+    metrics = run.data.metrics
+    values: dict[str, float] = {}
+    for column in table.columns:
+        value = metrics.get(column.metric.format(medium=row.medium))
+        values[column.name] = float("nan") if value is None else value * column.scale
+    problems: list[str] = []
+    if row.medium is not None:
+        problems = check_medium(book, row, run, values)
+    return values, problems
+
+
+def check_medium(book: RunBook, row: Row, run, values: dict[str, float]) -> list[str]:
+    """Table 3: recompute the medium's metrics from predictions.csv and compare.
+
+    A metric the run did not log is taken from predictions.csv; a logged one that disagrees
+    with it is reported (and the row is not shown as finished).
+    """
+    from bench.evaluate import regression_metrics
+
+    run_id = run.info.run_id
+    try:
+        predictions = book.predictions(run_id)
+    except Exception as err:
+        return [f"run {run_id}: cannot read predictions.csv ({type(err).__name__}: {err})"]
+    subset = predictions[predictions["object"].astype(str) == row.medium]
+    if subset.empty:
+        return [f"run {run_id}: predictions.csv has no test sample of object {row.medium!r}"]
+    recomputed = regression_metrics(subset["y_true"], subset["y_pred"])
+    problems = []
+    for name, expected in recomputed.items():
+        if name not in values:
+            continue
+        if math.isnan(values[name]):
+            values[name] = expected
+        elif not math.isclose(values[name], expected, rel_tol=1e-3, abs_tol=1e-6):
+            problems.append(
+                f"run {run_id}: logged test_{name}_{row.medium}={values[name]:.6g} but "
+                f"predictions.csv gives {expected:.6g}"
+            )
+    return problems
+
+
+def collect(book: RunBook, table: Table, seeds: int) -> list[RowResult]:
+    """Ask the harness for every row at seeds 0..seeds-1 and read the FINISHED runs."""
+    results = []
+    for row in table.rows:
+        result = RowResult(row=row, attempts=[book.attempt(row, seed) for seed in range(seeds)])
+        per_seed = []
+        for attempt in result.finished:
+            values, problems = _run_values(book, table, row, attempt.run)
+            per_seed.append(values)
+            result.problems += problems
+        if per_seed and not result.problems:
+            frame = pd.DataFrame(per_seed)
+            result.values = frame.mean().to_dict()
+            result.stds = frame.std(ddof=1).to_dict() if len(frame) > 1 else {}
+        results.append(result)
+    return results

@@ -1,0 +1,197 @@
+"""Every way a run can end leaves an honest state, with real processes on a real SQLite store:
+SIGTERM, SIGKILL, two runs racing on a new store, two identical runs at once, bad values,
+and `bench ui` stopped by its pid."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import psutil
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.cli import main
+from bench.config import config_hash
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    """A fresh store and cache for one test; subprocesses inherit them."""
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # two processes share the two cores
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def _bench(*argv: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bench", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+        **kwargs,
+    )
+
+
+def _smoke(*extra: str) -> list[str]:
+    return ["run", "--model", "tdl_simplified", "--profile", "smoke", *extra]
+
+
+def _runs(experiment: str = "visforce-smoke"):
+    client = MlflowClient()
+    exp = client.get_experiment_by_name(experiment)
+    return [] if exp is None else client.search_runs([exp.experiment_id])
+
+
+def _wait_for_epoch(timeout: float = 240.0):
+    """The RUNNING run once it has logged its first epoch."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        for run in _runs():
+            if run.info.status == "RUNNING" and "val_loss" in run.data.metrics:
+                return run
+        time.sleep(0.5)
+    raise AssertionError("no run logged an epoch in time")
+
+
+def test_sigterm_leaves_a_killed_run_that_its_command_resumes(store):
+    process = _bench(*_smoke("--set", "epochs=6"))
+    run = _wait_for_epoch()
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 143, err
+    ended = MlflowClient().get_run(run.info.run_id)
+    assert ended.info.status == "KILLED"
+    assert "SIGTERM" in ended.data.tags["bench.error"]
+    assert f"--resume {run.info.run_id}" in err and "Traceback" not in err
+    # The recorded command continues it, and a finished resumed run drops its error tag.
+    command = ended.data.tags["bench.resume_command"].split()
+    assert command[:2] == ["bench", "run"] and "epochs=6" in command
+    resumed = _bench(*command[1:])
+    out, err = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, err
+    done = MlflowClient().get_run(run.info.run_id)
+    assert done.info.status == "FINISHED" and "bench.error" not in done.data.tags
+    steps = [m.step for m in MlflowClient().get_metric_history(run.info.run_id, "val_loss")]
+    assert sorted(set(steps)) == list(range(6))
+
+
+def test_sigkill_is_found_stale_and_resumed(store, capsys):
+    process = _bench(*_smoke("--set", "epochs=4"))
+    run = _wait_for_epoch()
+    process.kill()
+    process.wait(timeout=30)
+    assert MlflowClient().get_run(run.info.run_id).info.status == "RUNNING"  # nobody marked it
+    assert main(["runs"]) == 0
+    assert "mark it with --stale" in capsys.readouterr().out
+    assert main(["runs", "--stale"]) == 0
+    out = capsys.readouterr().out
+    assert f"STALE   {run.info.run_id}" in out and f"--resume {run.info.run_id}" in out
+    stale = MlflowClient().get_run(run.info.run_id)
+    assert stale.info.status == "KILLED" and "process gone" in stale.data.tags["bench.error"]
+    config = harness.resolve_config("tdl_simplified", profile="smoke", sets={"epochs": 4})
+    outcome = harness.run(config, resume=run.info.run_id, progress=False)
+    resumed = MlflowClient().get_run(outcome.run_id)
+    assert resumed.info.status == "FINISHED" and "bench.error" not in resumed.data.tags
+
+
+def test_a_dead_running_run_is_marked_by_the_next_run(store):
+    config = harness.resolve_config("tdl_simplified", profile="smoke")
+    data = harness.prepare_data(config, progress=False)
+    chash = config_hash(
+        config, data_hash=data.content_hash, code=harness.code_version(config.model)
+    )
+    client = MlflowClient()
+    exp_id = harness.experiment_id("visforce-smoke")
+    ghost = client.create_run(exp_id, tags={"bench.config_hash": chash, "bench.pid": "999999",
+                                            "bench.host": socket.gethostname()})  # fmt: skip
+    harness.run(config, progress=False)
+    assert client.get_run(ghost.info.run_id).info.status == "KILLED"
+
+
+def test_two_first_runs_on_a_new_store_both_finish(store):
+    first, second = _bench(*_smoke("--seed", "1")), _bench(*_smoke("--seed", "2"))
+    results = [p.communicate(timeout=600) for p in (first, second)]
+    for process, (_, err) in zip((first, second), results):
+        assert process.returncode == 0, err
+        assert "Traceback" not in err
+    runs = _runs()
+    assert sorted(r.data.tags["bench.seed"] for r in runs) == ["1", "2"]
+    assert all(r.info.status == "FINISHED" for r in runs)
+
+
+def test_identical_configurations_at_once_train_once(store):
+    first, second = _bench(*_smoke()), _bench(*_smoke())
+    outs = [p.communicate(timeout=600) for p in (first, second)]
+    assert [p.returncode for p in (first, second)] == [0, 0], outs
+    (run,) = _runs()  # one FINISHED run, not two
+    assert run.info.status == "FINISHED"
+    assert sum("(reused)" in out for out, _ in outs) == 1
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--set", "epochs=abc"], "epochs must be an integer"),
+        (["--set", "lr=abc"], "lr must be a finite number"),
+        (["--set", "epochs=1.5"], "epochs must be an integer"),
+        (["--set", "lr=inf"], "lr must be a finite number"),
+        (["--set", "amp=fp8"], "amp must be one of off, bf16, fp16"),
+        (["--set", "threads=0"], "threads must be an integer >= 1"),
+        (["--seed", "-1"], "seed must be an integer >= 0, got -1"),
+        (["--window", "0"], "window must be an integer in [1, 32], got 0"),
+        (["--set", "dropout=1"], "dropout must be a finite number in [0, 1)"),
+        (["--split", "condition:object"], "split must be random, grouped or condition"),
+    ],
+)
+def test_bad_values_exit_2_before_any_run(store, capsys, argv, named):
+    assert main(_smoke(*argv)) == 2
+    err = capsys.readouterr().err
+    assert named in err and "Traceback" not in err
+    assert _runs() == []
+
+
+def test_thread_count_is_part_of_the_configuration(store):
+    one = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 1})
+    two = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 2})
+    assert config_hash(one, data_hash="d", code="c") != config_hash(two, data_hash="d", code="c")
+    assert harness.resolve_config("tdl_simplified", profile="smoke").threads == 1  # OMP_NUM_THREADS
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_bench_ui_leaves_no_server_behind(store, stop):
+    port = _free_port()
+    ui = _bench("ui", "--port", str(port))
+    deadline = time.time() + 120
+    while True:
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
+            break
+        except OSError:
+            assert time.time() < deadline and ui.poll() is None, ui.communicate()
+            time.sleep(0.5)
+    family = psutil.Process(ui.pid).children(recursive=True)
+    assert family  # the server runs in child processes
+    ui.send_signal(stop)
+    ui.communicate(timeout=60)
+    gone, alive = psutil.wait_procs(family, timeout=30)
+    assert alive == []
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
