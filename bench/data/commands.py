@@ -14,7 +14,7 @@ _PROBLEMS_SHOWN = 100
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     data = subparsers.add_parser(
-        "data", help="check, index or synthesise a dataset", description=__doc__
+        "data", help="check, index, synthesise or import a dataset", description=__doc__
     )
     commands = data.add_subparsers(dest="data_command", required=True, metavar="SUBCOMMAND")
 
@@ -59,6 +59,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--image-size", type=int, default=None, help="pixels (default: 128)")
     synth.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     synth.set_defaults(func=run_synth)
+
+    from bench.data.importer import add_import_parser  # numpy and the layout; cv2 on use
+
+    add_import_parser(commands)
 
 
 def _scan_or_exit(path: Path, command: str, **kwargs):
