@@ -1,0 +1,391 @@
+"""`bench register` and `bench predict`: a trained run's force model on new frames.
+
+`bench register RUN_ID --name NAME` puts the run's logged pyfunc model (`force_model`, see
+`bench.force_model`) into the MLflow model registry. `bench predict` loads that model (from a
+run or from the registry), decodes frames exactly as the frame cache does (OpenCV BGR ->
+INTER_AREA resize to the run's resolution -> RGB, `bench.data.cache.decode_frame`), slides
+the model's window over them in order and writes the force trace in newtons:
+
+    frames (a video, or every condition of a dataset folder)
+      -> one window ending at each frame with window-1 frames before it (never across a
+         condition change or a gap in the frame numbers)
+      -> batches of clips -> the model -> trace.csv (frame, time, force [, condition,
+         force_true]) and trace.png beside it.
+
+Mistakes in the arguments (an unknown run, a run without a logged model, a video that does
+not open or is shorter than the window, a bad dataset) exit with status 2 and a message that
+names the argument. Heavy imports (MLflow, torch, OpenCV) happen inside the commands, so
+`bench --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+#: Frame rate of the real dataset (docs/architecture.md "Data"), for folders without meta.json.
+DATASET_FPS = 120.0
+
+
+class UsageError(Exception):
+    """A command-line argument that cannot be honoured; the message names the argument."""
+
+
+# --------------------------------------------------------------------------- the logged model
+
+
+def logged_model_uri(run_id: str, *, argument: str = "RUN_ID") -> str:
+    """`models:/<model id>` of the force model that run `run_id` logged, or a UsageError
+    naming `argument` (unknown run, or a run from before force models were logged)."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    from bench.force_model import MODEL_NAME
+    from bench.tracking import open_store
+
+    uri = open_store()
+    client = MlflowClient()
+    try:
+        run = client.get_run(run_id)
+    except MlflowException as err:
+        raise UsageError(f"{argument} {run_id!r}: no such MLflow run in {uri}") from err
+    outputs = run.outputs.model_outputs if run.outputs else []
+    for output in outputs or []:
+        model = client.get_logged_model(output.model_id)
+        if model.name == MODEL_NAME:
+            return f"models:/{model.model_id}"
+    raise UsageError(
+        f"{argument} {run_id!r}: the run has no logged {MODEL_NAME!r} model (a run logged "
+        "before bench.force_model existed has only model/state_dict.pt); train it again "
+        "with `bench run ... --force`"
+    )
+
+
+@dataclass
+class LoadedModel:
+    """A pyfunc force model and the clip size its signature takes."""
+
+    pyfunc: object
+    uri: str
+    window: int
+    image_size: int
+
+    def predict(self, clips: np.ndarray) -> np.ndarray:
+        return np.asarray(self.pyfunc.predict(clips), dtype=np.float64).reshape(-1)
+
+
+def load_model(uri: str, device: str, *, argument: str) -> LoadedModel:
+    """Load a pyfunc force model; window and resolution come from its input signature
+    (uint8 `(-1, 3, T, S, S)`). A URI that does not load is a UsageError naming `argument`."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    from bench.tracking import open_store
+
+    open_store()
+    try:
+        model = mlflow.pyfunc.load_model(uri, model_config={"device": device})
+    except (MlflowException, OSError) as err:
+        raise UsageError(f"{argument} {uri}: cannot be loaded ({err})") from err
+    schema = model.metadata.get_input_schema()
+    shape = tuple(schema.inputs[0].shape) if schema is not None and schema.inputs else ()
+    if len(shape) != 5 or shape[1] != 3 or shape[3] != shape[4]:
+        raise UsageError(
+            f"{argument} {uri}: not a force model (expected an input signature of uint8 "
+            f"clips (-1, 3, T, S, S), got {shape or 'none'})"
+        )
+    return LoadedModel(model, uri, window=int(shape[2]), image_size=int(shape[3]))
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def to_model_frame(bgr: np.ndarray, image_size: int) -> np.ndarray:
+    """One decoded BGR image as the frame cache stores it: INTER_AREA-resized to
+    image_size x image_size (when it is not already), RGB uint8 (`decode_frame`)."""
+    import cv2
+
+    if bgr.shape[:2] != (image_size, image_size):
+        bgr = cv2.resize(bgr, (image_size, image_size), interpolation=cv2.INTER_AREA)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def open_video(path: Path, image_size: int) -> tuple[Iterator[np.ndarray], float]:
+    """(the frames of a video file as the cache would hold them, its frame rate or NaN)."""
+    import cv2
+
+    if not path.is_file():
+        raise UsageError(f"--video {path}: no such file")
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise UsageError(f"--video {path}: cannot be opened as a video")
+    fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+
+    def frames() -> Iterator[np.ndarray]:
+        try:
+            while True:
+                ok, bgr = capture.read()
+                if not ok:
+                    return
+                yield to_model_frame(bgr, image_size)
+        finally:
+            capture.release()
+
+    return frames(), fps if fps > 0 else float("nan")
+
+
+def dataset_segments(path: Path, *, allow_gaps: bool) -> tuple[pd.DataFrame, list[np.ndarray]]:
+    """(the frames table of a dataset folder, the rows of each segment: one condition with
+    consecutive frame numbers, so no window crosses a condition change or a gap)."""
+    from bench.data.layout import DatasetError, load_dataset
+    from bench.data.windows import segment_ids
+
+    try:
+        frames = load_dataset(path, allow_gaps=allow_gaps).frames
+    except (DatasetError, OSError) as err:
+        raise UsageError(f"--data {path}: {err}") from err
+    if frames.empty:
+        raise UsageError(f"--data {path}: the dataset has no frames")
+    segment = segment_ids(frames)
+    starts = np.flatnonzero(np.r_[True, segment[1:] != segment[:-1]])
+    return frames, np.split(np.arange(len(frames)), starts[1:])
+
+
+def decode_rows(frames: pd.DataFrame, rows: np.ndarray, image_size: int) -> Iterator[np.ndarray]:
+    """The frames of `rows`, decoded by the cache's own `decode_frame`, in order."""
+    from bench.data.cache import decode_frame
+
+    for path in frames["path"].to_numpy()[rows]:
+        image = decode_frame(str(path), image_size)
+        if image is None:
+            raise UsageError(f"--data: frame {path} cannot be read or does not decode")
+        yield image
+
+
+def dataset_fps(path: Path) -> float:
+    """The frame rate in the synthetic dataset's meta.json, else the real dataset's 120."""
+    try:
+        return float(json.loads((path / "meta.json").read_text())["spec"]["fps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return DATASET_FPS
+
+
+# --------------------------------------------------------------------------- the window
+
+
+def slide(
+    frames: Iterable[np.ndarray],
+    window: int,
+    batch_size: int,
+    predict: Callable[[np.ndarray], np.ndarray],
+) -> Iterator[tuple[int, float]]:
+    """(frame index, force) of every frame with window-1 frames before it, in order.
+
+    Frames are kept only as long as a window needs them (window-1 + batch_size at a time),
+    so a long video never sits in memory whole. Each batch is one (k, T, S, S, 3) array,
+    handed over as its (k, 3, T, S, S) view: the layout of the training loader's clips.
+    """
+    buffer: list[np.ndarray] = []
+    first = 0  # index of buffer[0]
+    for frame in frames:
+        buffer.append(frame)
+        if len(buffer) == window - 1 + batch_size:
+            yield from _predict_buffer(buffer, first, window, predict)
+            del buffer[:batch_size]
+            first += batch_size
+    if len(buffer) >= window:
+        yield from _predict_buffer(buffer, first, window, predict)
+
+
+def _predict_buffer(buffer, first, window, predict) -> Iterator[tuple[int, float]]:
+    stack = np.stack(buffer)  # (n, S, S, 3)
+    k = len(stack) - window + 1
+    clips = np.empty((k, window, *stack.shape[1:]), dtype=np.uint8)
+    for j in range(k):
+        clips[j] = stack[j : j + window]
+    forces = predict(clips.transpose(0, 4, 1, 2, 3))
+    for j in range(k):
+        yield first + j + window - 1, float(forces[j])
+
+
+# --------------------------------------------------------------------------- traces
+
+
+def video_trace(model: LoadedModel, path: Path, batch_size: int) -> pd.DataFrame:
+    """frame, time, force over a video: one row per frame from frame window-1 on."""
+    frames, fps = open_video(path, model.image_size)
+    rows = list(slide(frames, model.window, batch_size, model.predict))
+    if not rows:
+        raise UsageError(
+            f"--video {path}: has fewer frames than the model's window of {model.window} "
+            "(or none that decode)"
+        )
+    index = np.array([r[0] for r in rows], dtype=np.int64)
+    return pd.DataFrame({"frame": index, "time": index / fps, "force": [r[1] for r in rows]})
+
+
+def dataset_trace(model: LoadedModel, path: Path, batch_size: int, allow_gaps: bool):
+    """condition, frame, time, force, force_true over every segment of a dataset folder."""
+    frames, segments = dataset_segments(path, allow_gaps=allow_gaps)
+    fps = dataset_fps(path)
+    parts = []
+    for rows in segments:
+        decoded = decode_rows(frames, rows, model.image_size)
+        found = list(slide(decoded, model.window, batch_size, model.predict))
+        if not found:
+            continue  # a segment shorter than the window has no full window
+        at = rows[[i for i, _ in found]]
+        part = frames.loc[at, ["condition", "frame"]].reset_index(drop=True)
+        part["time"] = part["frame"] / fps
+        part["force"] = [force for _, force in found]
+        part["force_true"] = frames["force"].to_numpy()[at]
+        parts.append(part)
+    if not parts:
+        raise UsageError(
+            f"--data {path}: no condition has as many consecutive frames as the model's "
+            f"window of {model.window}"
+        )
+    return pd.concat(parts, ignore_index=True)
+
+
+def plot_force_trace(trace: pd.DataFrame, path: Path, *, title: str) -> Path:
+    """Predicted (and true, when known) force in newtons over the trace's frames, one
+    stretch per condition; matplotlib's object API on the Agg canvas, as `bench.figures`."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(9.0, 3.6), layout="constrained")
+    axes = figure.add_subplot()
+    x = np.arange(len(trace))
+    if "force_true" in trace:
+        axes.plot(x, trace["force_true"], color="black", linewidth=1.2, label="measured")
+    axes.plot(x, trace["force"], color="tab:red", linewidth=1.0, label="predicted")
+    if "condition" in trace:
+        starts = np.flatnonzero(trace["condition"].ne(trace["condition"].shift()).to_numpy())
+        for start in starts[1:]:
+            axes.axvline(start - 0.5, color="grey", linewidth=0.5, alpha=0.6)
+    axes.set_xlabel("predicted frame (in order" + (", conditions one after another)"
+                    if "condition" in trace else ")"))  # fmt: skip
+    axes.set_ylabel("force (N)")
+    axes.set_title(title, fontsize="medium")
+    axes.grid(alpha=0.3)
+    axes.legend()
+    FigureCanvasAgg(figure)
+    figure.savefig(path, format="png", dpi=120)
+    return path
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def register(subparsers) -> None:
+    r = subparsers.add_parser(
+        "register",
+        help="register a run's force model in the MLflow model registry",
+        description="Register the pyfunc force model that a `bench run` logged (force_model) "
+        "as a new version of a registered model; prints the name and version.",
+    )
+    r.add_argument("run_id", metavar="RUN_ID", help="the MLflow run that logged the model")
+    r.add_argument("--name", required=True, help="registered model name (created if new)")
+    r.set_defaults(func=_cmd_register)
+
+    p = subparsers.add_parser(
+        "predict",
+        help="force trace (newtons) of a video or a dataset with a trained model",
+        description="Slide a trained model's window over the frames of a video or of every "
+        "condition of a dataset folder and write the force trace in newtons (CSV and a PNG "
+        "beside it). With a labelled dataset, also prints RMSE and R2 in newtons.",
+    )
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", metavar="RUN_ID", help="the run whose logged model to use")
+    source.add_argument("--model-uri", help="a model URI, e.g. models:/NAME/VERSION")
+    frames = p.add_mutually_exclusive_group(required=True)
+    frames.add_argument("--video", type=Path, help="a video file (anything OpenCV opens)")
+    frames.add_argument("--data", type=Path, help="a dataset folder (the dataset layout)")
+    p.add_argument("--out", type=Path, default=Path("trace.csv"),
+                   help="trace CSV (default trace.csv here); the PNG goes beside it")  # fmt: skip
+    p.add_argument("--batch-size", type=int, default=32, help="clips per forward pass")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--allow-gaps", action="store_true",
+                   help="--data: accept frames without labels (and labels without frames)")  # fmt: skip
+    p.set_defaults(func=_cmd_predict)
+
+
+def _cmd_register(args: argparse.Namespace) -> int:
+    """`bench register RUN_ID --name NAME`: a new version of NAME from the run's model."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    try:
+        uri = logged_model_uri(args.run_id)
+        try:
+            version = mlflow.register_model(uri, args.name)
+        except MlflowException as err:
+            raise UsageError(f"--name {args.name!r}: cannot register ({err.message})") from err
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"registered {version.name} version {version.version} "
+          f"(models:/{version.name}/{version.version}) from run {args.run_id}")  # fmt: skip
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    """`bench predict`: load, trace, write, report speed (and accuracy with labels)."""
+    try:
+        if args.batch_size < 1:
+            raise UsageError(f"--batch-size: expected a positive integer, got {args.batch_size}")
+        if args.run is not None:
+            model = load_model(logged_model_uri(args.run, argument="--run"), args.device,
+                               argument="--run")  # fmt: skip
+        else:
+            model = load_model(args.model_uri, args.device, argument="--model-uri")
+        start = time.perf_counter()
+        if args.video is not None:
+            trace = video_trace(model, args.video, args.batch_size)
+        else:
+            trace = dataset_trace(model, args.data, args.batch_size, args.allow_gaps)
+        seconds = time.perf_counter() - start
+        png = _write_trace(trace, args.out, title=f"{model.uri}: {args.video or args.data}")
+    except (UsageError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{len(trace)} frames predicted in {seconds:.2f} s: "
+          f"{len(trace) / max(seconds, 1e-9):.1f} frames/s (decoding included)")  # fmt: skip
+    _report_accuracy(trace)
+    print(f"wrote {args.out} and {png}")
+    return 0
+
+
+def _write_trace(trace: pd.DataFrame, out: Path, *, title: str) -> Path:
+    """The trace as CSV at `out` and its plot beside it (same name, .png)."""
+    png = out.with_suffix(".png")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        trace.to_csv(out, index=False)
+        plot_force_trace(trace, png, title=title)
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot be written ({err.strerror or err})") from err
+    return png
+
+
+def _report_accuracy(trace: pd.DataFrame) -> None:
+    """RMSE and R2 in newtons against the labels, when the trace has them."""
+    from bench.evaluate import regression_metrics
+
+    if "force_true" not in trace or not np.isfinite(trace["force_true"]).all():
+        return
+    metrics = regression_metrics(trace["force_true"], trace["force"])
+    print(f"against the labels: RMSE {metrics['rmse']:.4f} N, R2 {metrics['r2']:.4f} "
+          f"({len(trace)} frames)")  # fmt: skip
+
+
+__all__ = ["UsageError", "dataset_trace", "logged_model_uri", "slide", "video_trace"]
