@@ -1,0 +1,257 @@
+"""`bench server`: the shared MLflow tracking server that several machines log to.
+
+docs/architecture.md, "Scaling out": every command logs to the tracking URI MLflow resolves,
+so a team shares results by pointing `MLFLOW_TRACKING_URI` at one MLflow server with a
+database backend. This command starts exactly that server -- MLflow's own `mlflow server`,
+no store of ours -- with a database as the backend store and a served artifact store
+(`--serve-artifacts`), so clients need no access to the artifact folder or the database,
+only HTTP to the server:
+
+    bench server --backend-store-uri postgresql://bench@127.0.0.1:5432/visforce \\
+                 --artifacts-destination /srv/visforce/artifacts
+    export MLFLOW_TRACKING_URI=http://127.0.0.1:5000     # printed once the server is up
+    bench run --model tdl_simplified --profile smoke
+
+The backend is any SQLAlchemy URI MLflow accepts (postgresql, mysql, mssql, sqlite);
+PostgreSQL is the documented one: it takes concurrent writers from many runs at once, where
+SQLite serialises them. `postgresql://` needs a driver: psycopg2, from
+`pip install -e ".[server]"` (used when SQLAlchemy's default, psycopg 3, is absent). Keep
+passwords out of the URI, and so out of `ps`: libpq reads `PGPASSWORD` or `~/.pgpass`.
+
+A PostgreSQL database for it, on one machine (Debian: `apt-get install postgresql`, the
+programs are in /usr/lib/postgresql/15/bin; PostgreSQL refuses to run as root, so run these
+as an ordinary user, e.g. `runuser -u postgres -- ...`):
+
+    initdb -D /srv/visforce/pg --username=bench --auth-local=peer --auth-host=scram-sha-256 \\
+           --pwprompt
+    pg_ctl -D /srv/visforce/pg -l /srv/visforce/pg.log \\
+           -o "-p 5432 -c listen_addresses=127.0.0.1" start
+    createdb -h 127.0.0.1 -p 5432 -U bench visforce
+    # ... and to stop it: pg_ctl -D /srv/visforce/pg -m fast stop
+
+MLflow creates its tables in the empty database on the first start (one process runs the
+migrations before the workers start). The server binds to 127.0.0.1 unless `--host` says
+otherwise; when it listens on other interfaces, `--allowed-hosts` names the host names that
+clients use (MLflow refuses unknown Host headers). It runs in its own process group and is
+stopped with this command however the command ends (Ctrl-C, SIGTERM, SIGHUP), as `bench ui`
+does (`bench.harness._stop_process_group`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+from bench.harness import Terminated, _stop_process_group
+
+#: Seconds between two `/health` probes while the server starts.
+_PROBE_EVERY = 0.5
+#: Interfaces that mean "every interface": clients reach them through the machine's name.
+_ANY_INTERFACE = ("0.0.0.0", "::", "")
+
+
+def backend_uri(uri: str) -> str:
+    """`uri` checked as an MLflow database backend, with a database driver that is installed;
+    else a ValueError naming the argument.
+
+    A wrong URI would otherwise fail inside the server's workers, after the command has
+    started; the checks here fail before anything is started. A `postgresql://` URI names no
+    driver, and SQLAlchemy's default for it changed (psycopg2 up to 2.0, psycopg 3 from 2.1):
+    when the default is not installed but psycopg2 (the `server` extra) is, psycopg2 is named.
+    """
+    from mlflow.exceptions import MlflowException
+    from mlflow.utils.uri import extract_db_type_from_uri
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    if not uri:
+        raise ValueError("--backend-store-uri: expected a database URI, got an empty string")
+    try:
+        dialect = make_url(uri).get_dialect()
+        extract_db_type_from_uri(uri)
+    except (ArgumentError, NoSuchModuleError, MlflowException, ValueError) as err:
+        message = getattr(err, "message", None) or str(err)
+        raise ValueError(
+            f"--backend-store-uri: {shown_uri(uri)} is not a database URI MLflow accepts "
+            f"(e.g. postgresql://USER@HOST:PORT/DB): {message}"
+        ) from None
+    try:
+        dialect.import_dbapi()
+    except ImportError as err:
+        import importlib.util
+
+        scheme = urllib.parse.urlparse(uri).scheme
+        if scheme == "postgresql" and importlib.util.find_spec("psycopg2") is not None:
+            return "postgresql+psycopg2" + uri[len(scheme) :]
+        raise ValueError(
+            f"--backend-store-uri: {shown_uri(uri)} needs the Python module {err.name!r}, "
+            'which is not installed; for PostgreSQL: pip install -e ".[server]" (psycopg2)'
+        ) from None
+    return uri
+
+
+def shown_uri(uri: str) -> str:
+    """`uri` with its password hidden, for messages (a URI may carry one)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return repr(make_url(uri).render_as_string(hide_password=True))
+    except (ArgumentError, ValueError):
+        return "the given URI"
+
+
+def artifacts_destination(value: str | None) -> str:
+    """Where the server keeps artifacts: a URI (`s3://...`, `file:///...`) as given, a path
+    made absolute (the server must not depend on its working directory); the default is
+    `./mlartifacts`, MLflow's own default, made absolute."""
+    if value is not None and not value.strip():
+        raise ValueError("--artifacts-destination: expected a folder or a URI, got ''")
+    scheme = urllib.parse.urlparse(value).scheme if value else ""
+    if len(scheme) > 1:  # a one-letter "scheme" is a Windows drive, i.e. a path
+        return value
+    folder = Path(value or "mlartifacts").expanduser().resolve()
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"--artifacts-destination: {folder} exists and is not a folder")
+    return str(folder)
+
+
+def tracking_url(host: str, port: int) -> str:
+    """The `MLFLOW_TRACKING_URI` clients use: the machine's name when the server listens on
+    every interface, else the bound address (IPv6 in brackets)."""
+    name = socket.gethostname() if host in _ANY_INTERFACE else host
+    return f"http://[{name}]:{port}" if ":" in name else f"http://{name}:{port}"
+
+
+def _probe_url(host: str, port: int) -> str:
+    """The address this machine probes for `/health` (loopback for "every interface")."""
+    local = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(host, host)
+    return (f"http://[{local}]:{port}" if ":" in local else f"http://{local}:{port}") + "/health"
+
+
+def check_port(host: str, port: int) -> None:
+    """Refuse a port outside 1..65535 or one already taken on `host`, naming `--port`: a
+    taken port would otherwise show only as a traceback of a server worker."""
+    if not 0 < port < 65536:
+        raise ValueError(f"--port: expected 1..65535, got {port}")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind((host, port))
+        except OSError as err:
+            raise ValueError(f"--port: cannot listen on {host}:{port} ({err.strerror})") from None
+
+
+def server_command(args: argparse.Namespace, backend: str, destination: str) -> list[str]:
+    """The `python -m mlflow server` command line for the parsed `bench server` arguments,
+    with `backend` (from `backend_uri`) as the backend store and `destination` (from
+    `artifacts_destination`) as the served artifact store."""
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers: expected at least 1, got {args.workers}")
+    command = [
+        sys.executable, "-m", "mlflow", "server",
+        "--backend-store-uri", backend,
+        "--serve-artifacts",
+        "--artifacts-destination", destination,
+        "--host", args.host,
+        "--port", str(args.port),
+    ]  # fmt: skip
+    if args.workers is not None:
+        command += ["--workers", str(args.workers)]
+    if args.allowed_hosts:
+        command += ["--allowed-hosts", args.allowed_hosts]
+    return command
+
+
+def wait_until_ready(server: subprocess.Popen, url: str) -> bool:
+    """Poll `url` (the server's `/health`) until it answers 200: True; False if the server
+    exits first. MLflow runs its database migrations before it listens, so the first start
+    on an empty database takes a while."""
+    while server.poll() is None:
+        try:
+            with urllib.request.urlopen(url, timeout=2) as response:
+                if response.status == 200:
+                    return True
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(_PROBE_EVERY)
+    return False
+
+
+def _cmd_server(args: argparse.Namespace) -> int:
+    """Start the server as a child process group, announce its URL once `/health` answers,
+    and stop the group however this command ends (the pattern of `bench ui`)."""
+    try:
+        backend = backend_uri(args.backend_store_uri)
+        destination = artifacts_destination(args.artifacts_destination)
+        command = server_command(args, backend, destination)
+        check_port(args.host, args.port)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"starting the MLflow server: backend {shown_uri(backend)}, "
+          f"artifacts {destination}", flush=True)  # fmt: skip
+
+    def stop(signum=None, frame=None):
+        raise Terminated(signal.Signals(signum).name if signum else "")
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    server = None
+    try:
+        server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
+        if not wait_until_ready(server, _probe_url(args.host, args.port)):
+            print(f"error: the MLflow server exited with status {server.returncode} before "
+                  "it answered /health (its messages are above)", file=sys.stderr)  # fmt: skip
+            return 1
+        print("ready; log to it with:", flush=True)
+        print(f"export MLFLOW_TRACKING_URI={tracking_url(args.host, args.port)}", flush=True)
+        return server.wait()
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP as `Terminated`: a requested stop
+        return 0
+    finally:
+        if server is not None:
+            _stop_process_group(server)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def register(subparsers) -> None:
+    """`bench server --backend-store-uri URI [--artifacts-destination D] [--host H] ...`."""
+    p = subparsers.add_parser(
+        "server",
+        help="start the shared MLflow tracking server (database backend, served artifacts)",
+        description="Start `mlflow server` with a database backend store (PostgreSQL: "
+        "postgresql://USER@HOST:PORT/DB) and served artifacts, then print the "
+        "MLFLOW_TRACKING_URI to log to it. Stopped with this command (Ctrl-C, SIGTERM).",
+    )
+    p.add_argument(
+        "--backend-store-uri",
+        required=True,
+        metavar="URI",
+        help="SQLAlchemy database URI, e.g. postgresql://USER@HOST:PORT/DB",
+    )
+    p.add_argument(
+        "--artifacts-destination",
+        default=None,
+        metavar="PATH_OR_URI",
+        help="where served artifacts are stored (default ./mlartifacts)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--workers", type=int, default=None, help="server workers (MLflow's default)")
+    p.add_argument(
+        "--allowed-hosts",
+        default=None,
+        help="Host headers MLflow accepts, comma-separated (needed beyond localhost/private IPs)",
+    )
+    p.set_defaults(func=_cmd_server)
