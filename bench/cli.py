@@ -13,6 +13,8 @@ _COMMAND_MODULES = (
     "bench.perf",  # bench list, bench perf models
     "bench.harness",  # bench run, bench time, bench ui
     "bench.tables",  # bench table N
+    "bench.predict",  # bench register, bench predict
+    "bench.server",  # bench server (shared MLflow tracking server)
 )
 
 

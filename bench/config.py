@@ -38,6 +38,12 @@ class Profile:
     description: str
     amp: str = "off"  # autocast precision of training, evaluation and timing
     channels_last: bool = False
+    # The stopping rule: stop when validation loss has not improved by more than `min_delta`
+    # for `patience` epochs (0: train the whole budget); `epochs` is the budget.
+    patience: int = 0
+    min_delta: float = 0.0
+    schedule: str = "none"  # learning rate over the budget: none | cosine | onecycle
+    seeds: int = 1  # training seeds a table reports (mean +- std over seeds 0..seeds-1)
 
 
 PROFILES: dict[str, Profile] = {
@@ -60,7 +66,7 @@ PROFILES: dict[str, Profile] = {
         image_size=48,
         width=0.25,
         window=32,
-        epochs=6,
+        epochs=20,  # the budget; the stopping rule usually ends training first
         batch_size=32,
         lr=1e-3,
         target_stride=8,
@@ -70,6 +76,9 @@ PROFILES: dict[str, Profile] = {
         # per-frame baselines most); recorded with every run like any other setting.
         amp="bf16",
         channels_last=True,
+        patience=3,
+        min_delta=1e-4,
+        seeds=3,
     ),
     "paper": Profile(
         name="paper",
@@ -87,6 +96,7 @@ PROFILES: dict[str, Profile] = {
 }
 
 AMP_MODES = ("off", "bf16", "fp16")
+SCHEDULES = ("none", "cosine", "onecycle")
 SPLIT_PROTOCOLS = ("random", "grouped", "condition:KEY=VALUE")
 
 
@@ -114,6 +124,9 @@ class RunConfig:
     shift: float = 0.125
     amp: str = "off"  # autocast precision: off | bf16 | fp16
     channels_last: bool = False  # channels_last(_3d) memory format
+    patience: int = 0  # epochs without improvement that stop training; 0: never
+    min_delta: float = 0.0  # the improvement of validation MSE that counts
+    schedule: str = "none"  # learning rate: none | cosine (per epoch) | onecycle (per batch)
     allow_gaps: bool = False
     data_seed: int = 0  # seed of the synthetic dataset (when no --data)
     timing_repeats: int = 10
@@ -226,6 +239,9 @@ CONSTRAINTS: dict[str, Constraint] = {
     "shift": Constraint("number", 0, 1, high_open=True),
     "amp": Constraint("choice", choices=AMP_MODES),
     "channels_last": Constraint("bool"),
+    "patience": Constraint("int", 0),
+    "min_delta": Constraint("number", 0),
+    "schedule": Constraint("choice", choices=SCHEDULES),
     "allow_gaps": Constraint("bool"),
     "data_seed": Constraint("int", 0),
     "timing_repeats": Constraint("int", 1),

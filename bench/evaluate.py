@@ -60,3 +60,26 @@ def final_metrics(predictions: pd.DataFrame) -> dict[str, float]:
             metrics[f"test_r2_{factor}{value}"] = values["r2"]
             metrics[f"test_rmse_{factor}{value}"] = values["rmse"]
     return metrics
+
+
+def trace_lag(y_true, y_pred, max_lag: int = 20) -> float:
+    """Frames by which a prediction trace lags the truth: the shift L in -max_lag..max_lag
+    maximising the correlation of `y_pred[t]` with `y_true[t - L]` (positive: late).
+
+    NaN when the trace is shorter than `2 * max_lag + 2` frames or either side is constant.
+    """
+    y_true = np.asarray(y_true, dtype=np.float64)
+    y_pred = np.asarray(y_pred, dtype=np.float64)
+    n = len(y_true)
+    if n != len(y_pred) or n < 2 * max_lag + 2:
+        return float("nan")
+    best, best_corr = float("nan"), -np.inf
+    for lag in range(-max_lag, max_lag + 1):
+        a = y_true[: n - lag] if lag >= 0 else y_true[-lag:]
+        b = y_pred[lag:] if lag >= 0 else y_pred[: n + lag]
+        if a.std() == 0 or b.std() == 0:
+            continue
+        corr = float(np.corrcoef(a, b)[0, 1])
+        if corr > best_corr:
+            best, best_corr = float(lag), corr
+    return best

@@ -64,6 +64,9 @@ def _profile_values(profile: str) -> dict:
         "timing_repeats": prof.timing_repeats,
         "amp": prof.amp,
         "channels_last": prof.channels_last,
+        "patience": prof.patience,
+        "min_delta": prof.min_delta,
+        "schedule": prof.schedule,
         "threads": default_threads(),
     }
 
@@ -367,12 +370,16 @@ def _train_and_log(
             "train_samples_per_s": state.train_samples / max(state.train_seconds, 1e-9),
             "train_minutes": trained.train_wall_seconds / 60,
             "best_epoch": float(state.best_epoch),
+            # How training ended: the stopping rule (converged) or the epoch budget.
+            "epochs_trained": float(state.epoch),
+            "converged": 1.0 if state.stopped_by == "rule" else 0.0,
             "n_train": float(len(split.train)),
             "n_val": float(len(split.val)),
             "n_test": float(len(split.test)),
         }
     )
     mlflow.log_metrics(metrics)
+    mlflow.set_tag("bench.stopped_by", state.stopped_by or "budget")
     _log_artifacts(config, data, trained, chash, code)
     return metrics
 
@@ -383,6 +390,7 @@ def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, c
     import torch
 
     from bench.figures import plot_loss_curve, plot_trace
+    from bench.force_model import log_force_model
 
     description = {
         "config": config.to_dict(),
@@ -413,6 +421,7 @@ def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, c
                 mlflow.log_artifact(str(sidecar), artifact_path="split")
         torch.save(trained.state.best_weights, out / "state_dict.pt")
         mlflow.log_artifact(str(out / "state_dict.pt"), artifact_path="model")
+        log_force_model(config, data, trained, description, out / "state_dict.pt")
 
 
 # --------------------------------------------------------------------------- commands
@@ -505,18 +514,21 @@ def _cmd_ui(args: argparse.Namespace) -> int:
     print(f"MLflow UI for {uri} on http://127.0.0.1:{args.port}", flush=True)
     command = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
                "--host", "127.0.0.1", "--port", str(args.port)]  # fmt: skip
-    server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
 
     def stop(signum=None, frame=None):
         raise Terminated(signal.Signals(signum).name if signum else "")
 
+    # Handlers first: a signal that arrives while the server starts still stops it.
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    server = None
     try:
+        server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
         return server.wait()
     except KeyboardInterrupt:
         return 0
     finally:
-        _stop_process_group(server)
+        if server is not None:
+            _stop_process_group(server)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 

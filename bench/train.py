@@ -4,8 +4,9 @@
     frames        decode_frames      decode every frame once into the uint8 cache
     normalise     fit_normalisation  force min-max and image mean/std from the training fold
     model         build_model        the registered model on the run's `Runtime`, seeded
-    optimiser     build_optimizer    Adam on MSE (paper Sec. 4.1)
-    fit           fit                train, validate, checkpoint every epoch, keep the best
+    optimiser     build_optimizer    Adam on MSE (paper Sec. 4.1), and build_schedule (lr)
+    fit           fit                train, validate, checkpoint every epoch, keep the best,
+                                     until the stopping rule or the epoch budget ends it
     test          test_best          best-validation weights on the test fold, Figure 4 trace
 
 `train_and_test` runs the steps after `decode_frames` top to bottom; the harness calls
@@ -36,7 +37,7 @@ from tqdm.auto import tqdm
 from bench.config import MAX_WINDOW, RunConfig
 from bench.data.augment import HybridAugment
 from bench.data.normalize import ForceScaler, ImageStats, standardize
-from bench.evaluate import final_metrics, regression_metrics
+from bench.evaluate import final_metrics, regression_metrics, trace_lag
 from bench.runtime import Runtime
 
 # --------------------------------------------------------------------------- data
@@ -150,6 +151,32 @@ def build_optimizer(config: RunConfig, model: nn.Module) -> torch.optim.Optimize
     return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
 
+@dataclass
+class Schedule:
+    """The learning rate over the epoch budget: cosine annealing stepped per epoch, or
+    one-cycle (warm-up then annealing, Smith 2018) stepped per batch; `none` keeps lr."""
+
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    per_batch: bool
+
+    def state_dict(self) -> dict:
+        return self.scheduler.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.scheduler.load_state_dict(state)
+
+
+def build_schedule(config: RunConfig, optimizer, batches_per_epoch: int) -> Schedule | None:
+    if config.schedule == "cosine":
+        cosine = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs)
+        return Schedule(cosine, per_batch=False)
+    if config.schedule == "onecycle":
+        total = config.epochs * max(1, batches_per_epoch)
+        cycle = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=config.lr, total_steps=total)
+        return Schedule(cycle, per_batch=True)
+    return None
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 
@@ -164,15 +191,40 @@ class TrainState:
     history: list[dict] = field(default_factory=list)  # one record per completed epoch
     train_seconds: float = 0.0
     train_samples: int = 0
+    epochs_without_improvement: int = 0
+    stopped_by: str | None = None  # "rule" (early stopping) or "budget" (max epochs)
+
+    def end_epoch(self, record: dict, model: nn.Module, min_delta: float) -> None:
+        """Book a finished epoch; keep the weights when validation MSE improved by more
+        than `min_delta` (the stopping rule's notion of improvement)."""
+        self.epoch = record["epoch"] + 1
+        self.history.append(record)
+        self.train_seconds += record["epoch_seconds"]
+        if record["val_loss"] < self.best_val_loss - min_delta:
+            self.best_val_loss = record["val_loss"]
+            self.best_epoch = record["epoch"]
+            self.best_weights = copy.deepcopy({k: v.cpu() for k, v in model.state_dict().items()})
+            self.epochs_without_improvement = 0
+        else:
+            self.epochs_without_improvement += 1
+
+    def should_stop(self, patience: int, epochs: int) -> bool:
+        """The stopping rule (`patience` epochs without improvement), else the budget."""
+        if patience > 0 and self.epochs_without_improvement >= patience:
+            self.stopped_by = "rule"
+        elif self.epoch >= epochs:
+            self.stopped_by = "budget"
+        return self.stopped_by is not None
 
 
-def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState) -> None:
+def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState, schedule=None):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict() if schedule is not None else None,
             "state": state.__dict__,
             "torch_rng": torch.get_rng_state(),
         },
@@ -181,10 +233,12 @@ def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState) 
     tmp.replace(path)  # a crash mid-write never leaves a torn checkpoint
 
 
-def load_checkpoint(path: Path, model: nn.Module, optimizer) -> TrainState:
+def load_checkpoint(path: Path, model: nn.Module, optimizer, schedule=None) -> TrainState:
     payload = torch.load(path, map_location="cpu", weights_only=False)
     model.load_state_dict(payload["model"])
     optimizer.load_state_dict(payload["optimizer"])
+    if schedule is not None and payload.get("schedule") is not None:
+        schedule.load_state_dict(payload["schedule"])
     torch.set_rng_state(payload["torch_rng"])
     return TrainState(**payload["state"])
 
@@ -233,6 +287,7 @@ def train_one_epoch(
     augment: HybridAugment | None,
     generator: torch.Generator,
     *,
+    schedule: Schedule | None = None,
     progress: bool = True,
     desc: str = "train",
 ) -> tuple[float, int, float]:
@@ -251,6 +306,8 @@ def train_one_epoch(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if schedule is not None and schedule.per_batch:
+            schedule.scheduler.step()
         total += loss.item() * len(targets)
         count += len(targets)
     return total / max(count, 1), count, time.perf_counter() - start
@@ -290,50 +347,46 @@ def fit(
     stats: ImageStats,
     checkpoint: Path,
     on_epoch_end: Callable[[dict], None],
+    schedule: Schedule | None = None,
     progress: bool = True,
 ) -> TrainState:
-    """Train from `state.epoch` to `config.epochs`, validating and checkpointing every epoch.
+    """Train from `state.epoch` until the stopping rule or the budget (`config.epochs`) ends
+    it, validating and checkpointing after every epoch.
 
     `on_epoch_end(record)` receives each epoch's record (train_loss, val_loss, val_rmse,
-    val_r2, epoch_seconds) after the checkpoint is written, so a crash in logging never loses
-    a finished epoch.
+    val_r2, epoch_seconds, lr) after the checkpoint is written, so a crash in logging never
+    loses a finished epoch.
     """
     augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
     val_loader = batches.loader(batches.data.split.val)
     epochs = config.epochs
-    bar = tqdm(range(state.epoch, epochs), desc="epochs", initial=state.epoch, total=epochs,
-               disable=not progress)  # fmt: skip
-    for epoch in bar:
+    bar = tqdm(total=epochs, desc="epochs", initial=state.epoch, disable=not progress)
+    while not state.should_stop(config.patience, epochs):
+        epoch = state.epoch
         # Order and augmentation of an epoch depend on (seed, epoch) alone, so a resumed run
         # sees the same batches as an uninterrupted one.
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
         train_loader = batches.loader(batches.data.split.train, shuffle=True, epoch=epoch)
+        lr = optimizer.param_groups[0]["lr"]
         train_loss, samples, seconds = train_one_epoch(
             model, train_loader, optimizer, runtime, stats, augment, generator,
-            progress=progress, desc=f"epoch {epoch + 1}/{epochs}",
+            schedule=schedule, progress=progress, desc=f"epoch {epoch + 1}/{epochs}",
         )  # fmt: skip
+        if schedule is not None and not schedule.per_batch:
+            schedule.scheduler.step()
         _, y_true, y_pred = predict(model, val_loader, runtime, stats, progress=progress,
                                     desc="validate")  # fmt: skip
         val = regression_metrics(y_true, y_pred)
-        record = {
-            "epoch": epoch,
-            "train_loss": train_loss,
-            "val_loss": val["mse"],
-            "val_rmse": val["rmse"],
-            "val_r2": val["r2"],
-            "epoch_seconds": seconds,
-        }
-        state.epoch = epoch + 1
-        state.history.append(record)
-        state.train_seconds += seconds
+        record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val["mse"],
+                  "val_rmse": val["rmse"], "val_r2": val["r2"], "epoch_seconds": seconds,
+                  "lr": lr}  # fmt: skip
         state.train_samples += samples
-        if val["mse"] < state.best_val_loss:
-            state.best_val_loss = val["mse"]
-            state.best_epoch = epoch
-            state.best_weights = copy.deepcopy({k: v.cpu() for k, v in model.state_dict().items()})
-        save_checkpoint(checkpoint, model, optimizer, state)
+        state.end_epoch(record, model, config.min_delta)
+        save_checkpoint(checkpoint, model, optimizer, state, schedule)
         on_epoch_end(record)
+        bar.update(1)
         bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val['mse']:.4f}", r2=f"{val['r2']:.3f}")
+    bar.close()
     return state
 
 
@@ -416,7 +469,10 @@ def test_best(
                                              progress=False)  # fmt: skip
     trace = prediction_frame(data, rows_t, trace_true, trace_pred)
     trace.insert(len(FRAME_COLUMNS), "role", roles)
-    return TestResult(predictions, trace, final_metrics(predictions))
+    metrics = final_metrics(predictions)
+    # How late the prediction follows the truth over the 100-frame trace (Table 5 (6)).
+    metrics["trace_lag_frames"] = trace_lag(trace["y_true"], trace["y_pred"])
+    return TestResult(predictions, trace, metrics)
 
 
 test_best.__test__ = False  # not a pytest test
@@ -453,11 +509,13 @@ def train_and_test(
     batches = Batches(config, data, targets)
     model = build_model(config, runtime)
     optimizer = build_optimizer(config, model)
-    state = load_checkpoint(checkpoint, model, optimizer) if resume else TrainState()
+    batches_per_epoch = -(-len(data.split.train) // config.batch_size)
+    schedule = build_schedule(config, optimizer, batches_per_epoch)
+    state = load_checkpoint(checkpoint, model, optimizer, schedule) if resume else TrainState()
     start = time.perf_counter()
     state = fit(model, optimizer, state, config=config, batches=batches, runtime=runtime,
                 stats=norm.image, checkpoint=checkpoint, on_epoch_end=on_epoch_end,
-                progress=progress)  # fmt: skip
+                schedule=schedule, progress=progress)  # fmt: skip
     train_wall = time.perf_counter() - start
     result = test_best(model, state, batches, runtime, norm, progress=progress)
     return Trained(model, state, norm, result, train_wall)

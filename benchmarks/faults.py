@@ -28,6 +28,10 @@ from pathlib import Path
 SMOKE = ["--model", "tdl_simplified", "--profile", "smoke"]
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @dataclass
 class Store:
     """A tracking store, a cache and the environment of the processes that use them."""
@@ -48,9 +52,11 @@ class Store:
                               cwd=self.root, capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
     def start(self, *argv: str) -> subprocess.Popen:
+        # SIGINT back to its default: a suite started in the background (nohup, `&`)
+        # passes an ignored SIGINT on to its children, and Ctrl-C could not be tried.
         return subprocess.Popen([sys.executable, "-m", "bench", *argv], env=self.env,
                                 cwd=self.root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)  # fmt: skip
+                                text=True, preexec_fn=_default_sigint)  # fmt: skip
 
     def runs(self) -> list:
         os.environ["MLFLOW_TRACKING_URI"] = self.env["MLFLOW_TRACKING_URI"]
@@ -292,16 +298,18 @@ def fault_ui(store: Store) -> Outcome:
             probe.bind(("127.0.0.1", 0))
             port = probe.getsockname()[1]
         ui = store.start("ui", "--port", str(port))
-        deadline = time.time() + 120
-        while time.time() < deadline:
+        deadline = time.time() + 300
+        while True:
             try:
                 urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
                 break
             except OSError:
+                if time.time() > deadline:
+                    raise RuntimeError("the MLflow UI did not answer within 300 s") from None
                 time.sleep(0.5)
         family = psutil.Process(ui.pid).children(recursive=True)
         ui.send_signal(stop)
-        ui.communicate(timeout=60)
+        ui.communicate(timeout=120)
         _, alive = psutil.wait_procs(family, timeout=30)
         notes.append(f"{signal.Signals(stop).name}: {len(family)} server processes, "
                      f"{len(alive)} left")  # fmt: skip

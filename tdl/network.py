@@ -60,9 +60,15 @@ from bench.contract import (
 from bench.registry import register_model
 
 PATHWAYS = ("both", "scene", "action")
+#: Where each pathway's sampling is anchored in the window: "start" is the paper's Eq. 4-5
+#: (first frame of the window), "end" aligns each pathway's last frame with the labelled
+#: (last) frame of the window.
+ANCHORS = ("start", "end")
 
 
-def pathway_indices(window: int, alpha: int, beta: int) -> tuple[list[int], list[int]]:
+def pathway_indices(
+    window: int, alpha: int, beta: int, anchor: str = "start"
+) -> tuple[list[int], list[int]]:
     """Frame indices (0-based) each pathway takes from a window, paper Eq. 4-5.
 
     Eq. 4 (scene pathway): frames 1, 1 + alpha, ..., 1 + window - alpha (1-based), i.e.
@@ -72,7 +78,16 @@ def pathway_indices(window: int, alpha: int, beta: int) -> tuple[list[int], list
 
     >>> pathway_indices(32, 16, 8)
     ([0, 16], [0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30])
+
+    Eq. 4-5 start at the window's first frame, so with window 32 and alpha 16 the scene
+    pathway's newest frame is 15 frames older than the labelled one. ``anchor="end"`` shifts
+    each pathway so that its last frame is the window's last frame:
+
+    >>> pathway_indices(32, 16, 8, anchor="end")
+    ([15, 31], [1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31])
     """
+    if anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
     for name, value in (("window", window), ("alpha", alpha), ("beta", beta)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -99,7 +114,11 @@ def pathway_indices(window: int, alpha: int, beta: int) -> tuple[list[int], list
             f"window = {window} is not a multiple of alpha = {alpha} (Eq. 4 samples the "
             f"window uniformly)"
         )
-    return list(range(0, window, alpha)), list(range(0, window, action_interval))
+    scene_start, action_start = (alpha - 1, action_interval - 1) if anchor == "end" else (0, 0)
+    return (
+        list(range(scene_start, window, alpha)),
+        list(range(action_start, window, action_interval)),
+    )
 
 
 class Stem(nn.Sequential):
@@ -208,11 +227,16 @@ class Lateral(nn.Module):
     """Lateral connection (Sec. 3.2.2): time-strided Conv3d on action features, BN, ReLU.
 
     Its output has the scene pathway's frame count and is concatenated onto the scene
-    features by the network.
+    features by the network. `offset` action frames are skipped first, so that with
+    ``anchor="end"`` the conv's centres fall on the action frames that coincide with scene
+    frames (the paper's anchor "start" needs none: frame 0 is shared).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel: int, stride: int, offset: int = 0
+    ) -> None:
         super().__init__()
+        self.offset = offset
         self.conv = nn.Conv3d(
             in_channels,
             out_channels,
@@ -225,7 +249,7 @@ class Lateral(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, action_features: torch.Tensor) -> torch.Tensor:
-        return self.act(self.norm(self.conv(action_features)))
+        return self.act(self.norm(self.conv(action_features[:, :, self.offset :])))
 
 
 class TDLNetwork(nn.Module):
@@ -250,12 +274,16 @@ class TDLNetwork(nn.Module):
         laterals: Sequence[Lateral] | None,
         head_features: int,
         dropout: float,
+        anchor: str = "start",
     ) -> None:
         super().__init__()
         self.window = window
         self.in_channels = in_channels
         self.scene_interval = alpha
         self.action_interval = alpha // beta
+        # First sampled frame of each pathway (Eq. 4-5: 0; anchor "end": interval - 1).
+        self.scene_offset = alpha - 1 if anchor == "end" else 0
+        self.action_offset = alpha // beta - 1 if anchor == "end" else 0
         self.scene_stem = scene_stem
         self.action_stem = action_stem
         self.scene_stages = nn.ModuleList(scene_stages) if scene_stages is not None else None
@@ -271,7 +299,10 @@ class TDLNetwork(nn.Module):
                 f"clip must have shape (B, {self.in_channels}, window={self.window}, H, W), "
                 f"got {tuple(clip.shape)}"
             )
-        return clip[:, :, :: self.scene_interval], clip[:, :, :: self.action_interval]
+        return (
+            clip[:, :, self.scene_offset :: self.scene_interval],
+            clip[:, :, self.action_offset :: self.action_interval],
+        )
 
     def forward(self, clip: torch.Tensor) -> torch.Tensor:
         scene_frames, action_frames = self.sample_pathways(clip)
@@ -310,6 +341,7 @@ def create_tdl(
     base_width: int = 64,
     depths: Sequence[int] = (3, 4, 6, 3),
     pathways: str = "both",
+    anchor: str = "start",
     in_channels: int = 3,
     scene_stem_kernel: Sequence[int] = (1, 7, 7),
     action_stem_kernel: Sequence[int] = (5, 7, 7),
@@ -363,6 +395,8 @@ def create_tdl(
         depths: bottlenecks per stage (ResNet-50: 3, 4, 6, 3).
         pathways: "both" (the paper), or "scene" / "action" alone without laterals
             (Table 5 ablations (1) and (2)).
+        anchor: "start" samples Eq. 4-5 from the window's first frame (the paper); "end"
+            shifts each pathway so its last sampled frame is the labelled last frame.
         lateral_kernel, lateral_stride, lateral_ratio: the lateral convolution; the stride
             defaults to ``beta`` and must map action frames onto scene frames.
         dropout: dropout rate before the linear layer, in [0, 1).
@@ -378,6 +412,7 @@ def create_tdl(
     check_positive_int(name, "beta", beta)
     check_positive_number(name, "gamma", gamma)
     check_choice(name, "pathways", pathways, PATHWAYS)
+    check_choice(name, "anchor", anchor, ANCHORS)
     check_positive_int(name, "base_width", base_width)
     check_positive_int(name, "in_channels", in_channels)
     check_positive_int(name, "lateral_kernel", lateral_kernel)
@@ -397,16 +432,17 @@ def create_tdl(
         name, "action_stem_kernel", action_stem_kernel, length=3
     )
     try:
-        scene_idx, action_idx = pathway_indices(window, alpha, beta)
+        scene_idx, action_idx = pathway_indices(window, alpha, beta, anchor)
     except ValueError as err:
         raise ValueError(f"{name}: {err}") from None
     use_scene = pathways in ("both", "scene")
     use_action = pathways in ("both", "action")
     use_laterals = pathways == "both"
     lateral_stride = beta if lateral_stride is None else lateral_stride
+    lateral_offset = lateral_stride - 1 if anchor == "end" else 0
     if use_laterals:
         lateral_reduction = (lateral_kernel, lateral_stride, lateral_kernel // 2)
-        lateral_frames = reduced_extent(len(action_idx), [lateral_reduction])[-1]
+        lateral_frames = reduced_extent(len(action_idx) - lateral_offset, [lateral_reduction])[-1]
         if lateral_frames != len(scene_idx):
             raise ValueError(
                 f"{name}: the lateral connection does not map action frames onto scene frames: "
@@ -461,7 +497,13 @@ def create_tdl(
     laterals = None
     if use_laterals:
         laterals = [
-            Lateral(action_in[stage], lateral_channels[stage], lateral_kernel, lateral_stride)
+            Lateral(
+                action_in[stage],
+                lateral_channels[stage],
+                lateral_kernel,
+                lateral_stride,
+                lateral_offset,
+            )  # fmt: skip
             for stage in range(4)
         ]
     head_features = (scene_out[3] if use_scene else 0) + (action_out[3] if use_action else 0)
@@ -477,6 +519,7 @@ def create_tdl(
         laterals=laterals,
         head_features=head_features,
         dropout=dropout,
+        anchor=anchor,
     )
     initialise_weights(model, residual_blocks=RESIDUAL_BLOCKS if zero_init_residual else None)
     return model

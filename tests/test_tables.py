@@ -17,6 +17,7 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 import pytest
+from mlflow.tracking import MlflowClient
 
 from bench import harness, tables
 from bench.config import PROFILES
@@ -180,6 +181,9 @@ def test_output_suffix():
     assert output_suffix("grouped", 1) == "_grouped"
     assert output_suffix("condition:object=sponge", 1) == "_condition-object-sponge"
     assert output_suffix("random", 3) == "_seeds3"
+    # The profile's own number of seeds needs no suffix; another number does.
+    assert output_suffix("random", 3, default_seeds=3) == ""
+    assert output_suffix("grouped", 1, default_seeds=3) == "_grouped_seeds1"
 
 
 # --------------------------------------------------------------------------- a stand-in harness
@@ -245,6 +249,10 @@ class FakeHarness:
         metrics["infer_ms_per_sample_b1"] = 4.25 + index
         for name, value in metrics.items():
             self.client.log_metric(run_id, name, value)
+        # How training ended: 3 of a budget of 5 epochs; odd seeds stopped by the rule.
+        self.client.log_metric(run_id, "epochs_trained", 3)
+        self.client.log_param(run_id, "epochs", 5)
+        self.client.set_tag(run_id, "bench.stopped_by", "rule" if config.seed % 2 else "budget")
         for epoch, loss in enumerate((0.09, 0.05, 0.03), start=1):
             self.client.log_metric(run_id, "train_loss", loss, step=epoch)
             self.client.log_metric(run_id, "val_loss", loss + 0.01, step=epoch)
@@ -367,7 +375,7 @@ def test_table1_csv_equals_the_logged_metrics(fake, tracking):
 
 
 def test_table1_rows_are_trained_with_their_configuration(fake, tracking):
-    regenerate("1", profile="quick", out_dir=tracking / "results", progress=False)
+    regenerate("1", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
     trained = {(c.model, c.window, c.sets) for c in fake.trainings}
     assert ("tdl_full", 32, (("train_fraction", 0.1),)) in trained
     assert ("tdl_simplified", 16, ()) in trained
@@ -387,10 +395,10 @@ def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, tracki
         "t3d_resnet50",
     ]
     regenerate("5", profile="smoke", out_dir=out, progress=False)
-    assert len(fake.trainings) == 12 + 3  # (1), (2), (3) only
+    assert len(fake.trainings) == 12 + 4  # (1), (2), (3) and our (6) only
     regenerate("3", profile="smoke", out_dir=out, progress=False)
     regenerate("1", profile="smoke", out_dir=out, progress=False)
-    assert len(fake.trainings) == 15
+    assert len(fake.trainings) == 16
     t1 = pd.read_csv(out / "smoke" / "table1.csv", dtype={"key": str}).set_index("key")
     t2 = pd.read_csv(out / "smoke" / "table2.csv", dtype={"key": str}).set_index("key")
     t5 = pd.read_csv(out / "smoke" / "table5.csv", dtype={"key": str}).set_index("key")
@@ -407,9 +415,10 @@ def test_all_writes_every_table_and_both_figures_training_each_configuration_onc
         [f"table{n}.{ext}" for n in "12345" for ext in ("csv", "md")]
         + ["figure3.png", "figure4.png"]
     )
-    # 9 (Table 1) + 3 (Table 2's baselines) + 0 (Table 3) + 8 (Table 4) + 3 (Table 5 (1)-(3))
-    assert len(fake.trainings) == 23
-    assert len(set(fake.trainings)) == 23
+    # 9 (Table 1) + 3 (Table 2's baselines) + 0 (Table 3) + 8 (Table 4) + 4 (Table 5 (1)-(3)
+    # and our (6))
+    assert len(fake.trainings) == 24
+    assert len(set(fake.trainings)) == 24
 
 
 def test_a_failing_row_renders_as_failed_and_the_others_render(tracking, monkeypatch):
@@ -488,15 +497,16 @@ def test_seeds_give_mean_and_std(fake, tracking):
 
 
 def test_table4_trains_its_rows_with_scaled_batch_sizes(fake, tracking):
-    regenerate("1", profile="quick", out_dir=tracking / "results", progress=False)
+    regenerate("1", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
     before = len(fake.trainings)
-    regenerate("4", profile="quick", out_dir=tracking / "results", progress=False)
+    regenerate("4", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
     table4 = fake.trainings[before:]
     assert len(table4) == 8  # the baseline row is Table 1 (h)
     assert ("tdl_simplified", (("alpha", 8), ("batch_size", 16))) in {
         (c.model, c.sets) for c in table4
     }
-    text = (tracking / "results" / "quick" / "table4.md").read_text()
+    # One seed where the quick profile reports three: the file name says so.
+    text = (tracking / "results" / "quick" / "table4_seeds1.md").read_text()
     assert "IS the Table 1 (h) run" in text
 
 
@@ -610,3 +620,26 @@ def test_end_to_end_smoke_tables_reuse_runs_and_skip_failed_ones(
     regenerate("3", profile="smoke", out_dir=out, progress=False)
     assert len(trained) == 2
     assert set(table("3")["run_ids"]) == {trained[1]}
+
+
+def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, tracking):
+    md_path = regenerate(
+        "5", profile="smoke", seeds=2, out_dir=tracking / "results", progress=False
+    )
+    frame = pd.read_csv(md_path.with_suffix(".csv"), dtype={"key": str}).set_index("key")
+    text = md_path.read_text()
+    # Mean and sample std over the two seeds, from the runs' own metrics.
+    r2 = {}
+    for key in frame.index:
+        ids = frame.loc[key, "run_ids"].split(";")
+        r2[key] = [MlflowClient().get_run(i).data.metrics["test_r2"] for i in ids]
+        assert frame.loc[key, "r2"] == pytest.approx(np.mean(r2[key]))
+        assert frame.loc[key, "r2_std"] == pytest.approx(np.std(r2[key], ddof=1))
+    assert " ± " in text
+    # How training ended, per row: seed 0 by the budget, seed 1 by the rule (the fake's).
+    assert frame.loc["1", "training"] == "epochs 3, 3 of 5; budget 1/2, rule 1/2"
+    assert "## Does the order hold seed by seed?" in text
+    ranked = sorted(r2, key=lambda k: np.mean(r2[k]), reverse=True)
+    upper, lower = ranked[0], ranked[1]
+    holds = sum(a > b for a, b in zip(r2[upper], r2[lower]))
+    assert f"- ({upper}) above ({lower}): {holds} of 2 seeds" in text

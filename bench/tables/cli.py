@@ -32,7 +32,7 @@ def regenerate(
     *,
     profile: str = "quick",
     data: str | None = None,
-    seeds: int = 1,
+    seeds: int | None = None,
     split: str = "random",
     experiment: str | None = None,
     out_dir: Path = Path("results"),
@@ -45,19 +45,23 @@ def regenerate(
     and the number of seeds, see `output_suffix`); Table 1 and "all" also write
     `figure3{suffix}.png` and `figure4{suffix}.png` from the Table 1 (h) run. Returns the
     Markdown file of the table, or the folder for "all". `on_table` is called with each
-    Markdown path and its row results as soon as that table is written.
+    Markdown path and its row results as soon as that table is written. `seeds`: training
+    seeds 0..seeds-1 per row, by default the profile's (`Profile.seeds`).
     """
     numbers = list(TABLES) if table == "all" else [str(table)]
     unknown = [n for n in numbers if n not in TABLES]
     if unknown:
         raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
-    if seeds < 1:
-        raise ValueError(f"--seeds: expected at least 1, got {seeds}")
+    if profile not in PROFILES:
+        raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+    seeds = PROFILES[profile].seeds if seeds is None else seeds
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
     book = RunBook(
         profile=profile, data=data, split=split, experiment=experiment, progress=progress
     )
     folder = Path(out_dir) / profile
-    suffix = output_suffix(split, seeds)
+    suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
     last = folder
     for number in numbers:
         last, results = _regenerate_table(book, number, seeds, folder, suffix)
@@ -90,7 +94,8 @@ def _command(args: argparse.Namespace) -> int:
     )
     if args.which in ("1", "all"):
         folder = target if args.which == "all" else target.parent
-        suffix = output_suffix(args.split, args.seeds)
+        default = PROFILES[args.profile].seeds
+        suffix = output_suffix(args.split, args.seeds or default, default)
         for name in ("figure3", "figure4"):
             path = folder / f"{name}{suffix}.png"
             if path.exists():
@@ -113,7 +118,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("which", choices=[*TABLES, "all"], help="table number, or all")
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
-    parser.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per row")
+    parser.add_argument(
+        "--seeds", type=int, default=None, help="seeds 0..N-1 per row (default: the profile's)"
+    )
     parser.add_argument("--split", default="random", help="random | grouped | condition:KEY=VALUE")
     parser.add_argument(
         "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"

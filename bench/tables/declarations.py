@@ -119,6 +119,16 @@ INFER_B1 = Column(
     number_format=".4e",
     in_paper=False,
 )
+#: How many frames the prediction lags the truth over the Figure 4 trace (ours).
+LAG = Column(
+    "lag_frames",
+    "Lag (frames)",
+    "trace_lag_frames",
+    number_format=".1f",
+    in_paper=False,
+    note="Lag (frames): the shift of the predicted trace against the true one over the "
+    "100-frame Figure 4 trace that correlates best (positive: the prediction is late).",
+)
 
 
 def medium_column(column: Column) -> Column:
@@ -318,9 +328,21 @@ TABLES: dict[str, Table] = {
             dataclasses.replace(
                 _T1["h"], key="5", label="(5) = (4) + lightweight design (= Table 1 (h))"
             ),
+            Row(
+                "6",
+                "(6) = (5), each pathway's last frame at the labelled frame (anchor=end; "
+                "not in the paper)",
+                "tdl_simplified",
+                sets=(("anchor", "end"),),
+            ),
         ),
-        columns=(R2, *_INFERENCE),
-        notes=("Rows (4) and (5) are the same runs as Table 1 (g) and (h).",),
+        columns=(R2, *_INFERENCE, LAG),
+        notes=(
+            "Rows (4) and (5) are the same runs as Table 1 (g) and (h).",
+            "Row (6) is ours: Eq. 4-5 sample from the window's first frame, so with window 32 "
+            "and alpha 16 the scene pathway's newest frame is 15 frames older than the "
+            "labelled one; anchor=end aligns every pathway's last frame with it.",
+        ),
     ),
 }
 

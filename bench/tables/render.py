@@ -17,7 +17,7 @@ import pandas as pd
 
 from bench.config import Profile
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import RowResult, RunBook, _harness
+from bench.tables.runbook import RowResult, RunBook, _harness, order_agreement
 
 _NAN = float("nan")
 
@@ -39,13 +39,14 @@ def load_paper_table(number: str) -> pd.DataFrame:
     return frame
 
 
-def output_suffix(split: str, seeds: int) -> str:
-    """File-name suffix: `""` for the paper's protocol and one seed, `_grouped`, `_seeds3`,
-    `condition:object=sponge` -> `_condition-object-sponge`."""
+def output_suffix(split: str, seeds: int, default_seeds: int = 1) -> str:
+    """File-name suffix: `""` for the paper's protocol and the profile's number of seeds,
+    `_grouped`, `_seeds1` (another number of seeds), `condition:object=sponge` ->
+    `_condition-object-sponge`."""
     parts = []
     if split != "random":
         parts.append(re.sub(r"[^A-Za-z0-9]+", "-", split).strip("-"))
-    if seeds > 1:
+    if seeds != default_seeds:
         parts.append(f"seeds{seeds}")
     return "".join(f"_{p}" for p in parts)
 
@@ -63,6 +64,7 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame, profile: Profi
         "configuration": row.describe(profile),
         "status": result.status,
         "seeds": len(result.finished),
+        "training": result.training(),
         "run_ids": ";".join(a.run_id or "" for a in result.attempts),
     }
     for column in table.columns:
@@ -139,14 +141,21 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
     lines += _scale_warning(profile)
     lines += [
         f"- Profile: `{profile.name}` (image {profile.image_size}, width {profile.width}, "
-        f"epochs {profile.epochs}, batch {profile.batch_size}, lr {profile.lr}, target stride "
-        f"{profile.target_stride})",
+        f"batch {profile.batch_size}, lr {profile.lr}, schedule {profile.schedule}, target "
+        f"stride {profile.target_stride}, precision {profile.amp}); training stops when "
+        + (
+            f"validation MSE has not improved by more than {profile.min_delta} for "
+            f"{profile.patience} epochs (the rule) or after {profile.epochs} epochs (the budget)"
+            if profile.patience
+            else f"its budget of {profile.epochs} epochs is spent (no stopping rule)"
+        ),
         f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
         f"- Split: {book.split} (protocol tag {tag('bench.split')}, split hash "
         f"{tag('bench.split_hash')})",
         f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
-        f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}",
+        f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "
+        f"{tag('bench.threads')} (part of each run's configuration)",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {_harness().git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
@@ -159,14 +168,22 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
 
 
 def _tracking_uri() -> str:
+    """The tracking URI without this machine's paths: `sqlite:///mlflow.db`, or a server's
+    scheme, host and port."""
+    from urllib.parse import urlsplit
+
     import mlflow
 
-    return mlflow.get_tracking_uri()
+    uri = mlflow.get_tracking_uri()
+    if uri.startswith("sqlite:"):
+        return "sqlite:///" + uri.rsplit("/", 1)[-1]
+    parts = urlsplit(uri)
+    return f"{parts.scheme}://{parts.hostname or ''}" + (f":{parts.port}" if parts.port else "")
 
 
 def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -> list[str]:
     """The table itself: per column ours (± std), the paper's and the difference."""
-    head = ["Row", table.label_header, "Status"]
+    head = ["Row", table.label_header, "Status", "Training"]
     for column in table.columns:
         head += (
             [column.header, f"{column.header} paper", "Diff"]
@@ -176,7 +193,7 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for result, (_, record) in zip(results, frame.iterrows()):
         status = result.status + (": " + result.reason if result.reason else "")
-        cells = [result.row.key, result.row.label, status]
+        cells = [result.row.key, result.row.label, status, result.training()]
         for column in table.columns:
             name, number_format = column.name, column.number_format
             cells.append(_cell(record[name], number_format, record.get(f"{name}_std")))
@@ -187,6 +204,19 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
                 ]
         lines.append(_markdown_row(cells))
     return lines
+
+
+def _order_lines(results: list[RowResult], seeds: int) -> list[str]:
+    """For each pair of neighbouring rows in R2 order, in how many seeds the order holds."""
+    pairs = order_agreement(results) if seeds > 1 else []
+    if not pairs:
+        return []
+    lines = ["## Does the order hold seed by seed?", "",
+             "Rows in descending mean R2; for each neighbouring pair, the seeds in which the "
+             "upper row's R2 is above the lower row's.", ""]  # fmt: skip
+    for upper, lower, holds, common in pairs:
+        lines.append(f"- ({upper}) above ({lower}): {holds} of {common} seeds")
+    return [*lines, ""]
 
 
 def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
@@ -214,5 +244,7 @@ def render_markdown(
 ) -> str:
     """The Markdown of a regenerated table: what the numbers are, the table, the run ids."""
     lines = _header(table, results, book, seeds)
-    lines += ["", *_values_table(table, results, frame), "", *_runs_table(results, book)]
+    lines += ["", *_values_table(table, results, frame), ""]
+    lines += _order_lines(results, seeds)
+    lines += _runs_table(results, book)
     return "\n".join(lines) + "\n"

@@ -40,6 +40,19 @@ class RowResult:
     values: dict[str, float] = field(default_factory=dict)
     stds: dict[str, float] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    per_seed: dict[int, dict[str, float]] = field(default_factory=dict)  # seed -> values
+
+    def training(self) -> str:
+        """How training ended, per FINISHED seed: `epochs 9, 12, 14 of 20; rule 3/3`."""
+        runs = [a.run for a in self.finished]
+        if not runs:
+            return "—"
+        epochs = [r.data.metrics.get("epochs_trained") for r in runs]
+        shown = ", ".join("?" if e is None else str(int(e)) for e in epochs)
+        budget = sorted({r.data.params.get("epochs", "?") for r in runs})
+        ended = [r.data.tags.get("bench.stopped_by", "budget") for r in runs]
+        counts = ", ".join(f"{how} {ended.count(how)}/{len(ended)}" for how in sorted(set(ended)))
+        return f"epochs {shown} of {'/'.join(budget)}; {counts}"
 
     @property
     def finished(self) -> list[Attempt]:
@@ -197,14 +210,28 @@ def collect(book: RunBook, table: Table, seeds: int) -> list[RowResult]:
     results = []
     for row in table.rows:
         result = RowResult(row=row, attempts=[book.attempt(row, seed) for seed in range(seeds)])
-        per_seed = []
         for attempt in result.finished:
             values, problems = _run_values(book, table, row, attempt.run)
-            per_seed.append(values)
+            result.per_seed[attempt.seed] = values
             result.problems += problems
-        if per_seed and not result.problems:
-            frame = pd.DataFrame(per_seed)
+        if result.per_seed and not result.problems:
+            frame = pd.DataFrame(list(result.per_seed.values()))
             result.values = frame.mean().to_dict()
             result.stds = frame.std(ddof=1).to_dict() if len(frame) > 1 else {}
         results.append(result)
     return results
+
+
+def order_agreement(
+    results: list[RowResult], column: str = "r2"
+) -> list[tuple[str, str, int, int]]:
+    """Neighbouring rows in descending mean `column` order, and in how many of their common
+    seeds the upper row's value is above the lower one's: (upper, lower, holds, seeds)."""
+    ranked = [r for r in results if column in r.values and r.values[column] == r.values[column]]
+    ranked.sort(key=lambda r: r.values[column], reverse=True)
+    pairs = []
+    for upper, lower in zip(ranked, ranked[1:]):
+        seeds = sorted(set(upper.per_seed) & set(lower.per_seed))
+        holds = sum(upper.per_seed[s][column] > lower.per_seed[s][column] for s in seeds)
+        pairs.append((upper.row.key, lower.row.key, holds, len(seeds)))
+    return pairs

@@ -1,0 +1,140 @@
+"""Training to a stated stopping rule: early stopping, the epoch budget, lr schedules, and
+the anchor of TDL's sampling."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn as nn
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.cli import main
+from bench.registry import create_model
+from bench.train import TrainState, build_schedule
+
+
+def _record(epoch: int, val_loss: float) -> dict:
+    return {"epoch": epoch, "val_loss": val_loss, "epoch_seconds": 1.0}
+
+
+def test_stopping_rule_by_hand():
+    model = nn.Linear(1, 1)
+    state = TrainState()
+    stops = []
+    # min_delta 0.001: 0.3995 is no improvement on 0.4, nor are 0.41 and 0.42.
+    for epoch, loss in enumerate([0.5, 0.4, 0.3995, 0.41, 0.42]):
+        state.end_epoch(_record(epoch, loss), model, min_delta=0.001)
+        stops.append(state.should_stop(patience=2, epochs=10))
+    assert stops == [False, False, False, True, True]
+    assert state.stopped_by == "rule" and state.best_epoch == 1 and state.best_val_loss == 0.4
+    assert state.epoch == 5 and state.train_seconds == 5.0
+
+
+def test_budget_ends_training_without_a_rule():
+    state = TrainState()
+    for epoch, loss in enumerate([0.5, 0.6, 0.7]):
+        state.end_epoch(_record(epoch, loss), nn.Linear(1, 1), min_delta=0.0)
+    assert not TrainState().should_stop(patience=0, epochs=3)
+    assert state.should_stop(patience=0, epochs=3) and state.stopped_by == "budget"
+
+
+def test_cosine_and_onecycle_schedules():
+    config = harness.resolve_config("tdl_simplified", profile="smoke", sets={"epochs": 4})
+    model = nn.Linear(1, 1)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    cosine = build_schedule(config.__class__(**{**config.to_dict(), "schedule": "cosine"}),
+                            optimizer, batches_per_epoch=5)  # fmt: skip
+    lrs = []
+    for _ in range(4):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        cosine.scheduler.step()
+    # lr_k = lr * (1 + cos(pi k / T)) / 2 with T = 4 epochs
+    assert lrs == pytest.approx([1e-3 * (1 + math.cos(math.pi * k / 4)) / 2 for k in range(4)])
+    onecycle = build_schedule(config.__class__(**{**config.to_dict(), "schedule": "onecycle"}),
+                              torch.optim.Adam(model.parameters(), lr=1e-3), 5)  # fmt: skip
+    assert onecycle.per_batch and onecycle.scheduler.total_steps == 4 * 5
+    assert build_schedule(config, optimizer, 5) is None  # schedule "none"
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+@pytest.mark.slow
+def test_a_run_logs_how_it_stopped_and_its_history_agrees(store):
+    config = harness.resolve_config(
+        "tdl_simplified", profile="smoke", sets={"epochs": 6, "patience": 1, "min_delta": 0.0}
+    )
+    outcome = harness.run(config, progress=False)
+    run = MlflowClient().get_run(outcome.run_id)
+    losses = [m.value for m in sorted(MlflowClient().get_metric_history(run.info.run_id,
+                                                                      "val_loss"),
+                                      key=lambda m: m.step)]  # fmt: skip
+    trained = int(run.data.metrics["epochs_trained"])
+    assert trained == len(losses)
+    best = min(range(len(losses)), key=losses.__getitem__)
+    assert run.data.metrics["best_epoch"] == best
+    # patience 1: it stops right after the first epoch that does not improve.
+    worse = [i for i in range(1, len(losses)) if losses[i] >= min(losses[:i])]
+    if worse:
+        assert run.data.tags["bench.stopped_by"] == "rule" and trained == worse[0] + 1
+        assert run.data.metrics["converged"] == 1.0
+    else:
+        assert run.data.tags["bench.stopped_by"] == "budget" and trained == 6
+
+
+@pytest.mark.slow
+def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypatch):
+    import bench.train
+
+    sets = {"epochs": 3, "schedule": "onecycle"}
+    config = harness.resolve_config("tdl_simplified", profile="smoke", sets=sets)
+    whole = harness.run(config, progress=False).metrics
+    real, calls = bench.train.train_one_epoch, {"n": 0}
+
+    def interrupt_second(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bench.train, "train_one_epoch", interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        harness.run(config, force=True, progress=False)
+    monkeypatch.setattr(bench.train, "train_one_epoch", real)
+    client = MlflowClient()
+    killed = [r for r in client.search_runs([harness.experiment_id("visforce-smoke")])
+              if r.info.status == "KILLED"]  # fmt: skip
+    resumed = harness.run(config, resume=killed[0].info.run_id, progress=False).metrics
+    for name in ("test_r2", "test_rmse", "best_epoch"):
+        assert resumed[name] == whole[name], name
+
+
+def test_anchor_end_puts_each_pathways_last_frame_on_the_labelled_frame():
+    clip = torch.arange(32, dtype=torch.float32).view(1, 1, 32, 1, 1).expand(1, 3, 32, 32, 32)
+    for anchor, scene, action_last in (("start", [0, 16], 30), ("end", [15, 31], 31)):
+        model = create_model("tdl_simplified", window=32, image_size=32, width=0.125,
+                             anchor=anchor)  # fmt: skip
+        scene_frames, action_frames = model.sample_pathways(clip)
+        assert scene_frames[0, 0, :, 0, 0].tolist() == scene
+        assert action_frames[0, 0, -1, 0, 0].item() == action_last
+        # The laterals read the action frames that coincide with the scene frames.
+        lateral = model.laterals[0]
+        actions = action_frames[0, 0, :, 0, 0].tolist()
+        centres = [actions[lateral.offset + lateral.conv.stride[0] * k] for k in range(2)]
+        assert centres == scene
+    with pytest.raises(ValueError, match="anchor"):
+        create_model("tdl_simplified", anchor="middle")
+
+
+@pytest.mark.slow
+def test_bench_run_with_anchor_end(store):
+    assert main(["run", "--model", "tdl_simplified", "--profile", "smoke",
+                 "--set", "anchor=end"]) == 0  # fmt: skip
