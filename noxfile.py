@@ -1,5 +1,7 @@
 """Developer and user entry points: `nox -s tests`, `nox -s lint`, `nox -s table1` ... `tables`."""
 
+import os
+
 import nox
 
 nox.options.reuse_existing_virtualenvs = True
@@ -11,6 +13,18 @@ def tests(session: nox.Session) -> None:
     """Run the test suite (CPU, synthetic data made by the tests)."""
     session.install("-e", ".[dev]")
     session.run("pytest", *session.posargs)
+
+
+@nox.session(reuse_venv=True)
+def e2e(session: nox.Session) -> None:
+    """Browser test of `bench ui` in headless Chromium (tests/e2e; not part of `tests`).
+
+    Needs Chromium and chromedriver (Debian: chromium, chromium-driver). Screenshots go to
+    $E2E_SCREENSHOTS, by default .nox/e2e-screenshots."""
+    session.install("-e", ".[dev,e2e]")
+    shots = os.environ.get("E2E_SCREENSHOTS") or os.path.abspath(".nox/e2e-screenshots")
+    env = {"VISFORCE_E2E": "1", "E2E_SCREENSHOTS": shots}
+    session.run("pytest", "tests/e2e", *session.posargs, env=env)
 
 
 @nox.session(reuse_venv=True)

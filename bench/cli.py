@@ -1,9 +1,18 @@
-"""The `bench` command. Each area adds its own subcommands through `register(subparsers)`."""
+"""The `bench` command. Each area adds its own subcommands through `register(subparsers)`.
+
+`--model-file PATH` (repeatable) loads a file whose import registers models, for every
+subcommand and anywhere on the command line (`bench --model-file m.py run --model mine`,
+`bench run --model-file m.py --model mine`): `main` takes it out of the arguments before
+argparse sees them, so no subcommand has to declare it. The files of the environment
+variable `VISFORCE_MODEL_FILES` are loaded the same way, and the files given on the command
+line are added to it, so that subprocesses find the same models.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # Modules that contribute subcommands, each with `register(subparsers)`; a subcommand sets
@@ -18,9 +27,24 @@ _COMMAND_MODULES = (
 )
 
 
+MODEL_FILE_OPTION = "--model-file"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    # No abbreviations on the top level: `--model-f` must not pass for `--model-file`, which
+    # `main` takes out of the arguments (it is declared here for `bench --help` only).
     parser = argparse.ArgumentParser(
-        prog="bench", description="visforce-bench: visual force-estimation benchmark suite"
+        prog="bench",
+        description="visforce-bench: visual force-estimation benchmark suite",
+        allow_abbrev=False,
+    )
+    parser.add_argument(
+        MODEL_FILE_OPTION,
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="load models from a Python file (repeatable; also after the subcommand, and "
+        "from the os.pathsep-separated list in $VISFORCE_MODEL_FILES)",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module_name in _COMMAND_MODULES:
@@ -34,7 +58,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def split_model_files(argv: list[str]) -> tuple[list[str], list[str]]:
+    """The `--model-file PATH` / `--model-file=PATH` values in `argv`, and `argv` without
+    them. Everything after a bare `--` is left alone. Raises ValueError for an option
+    without a path."""
+    files: list[str] = []
+    rest: list[str] = []
+    tokens = iter(argv)
+    for token in tokens:
+        if token == "--":
+            rest += [token, *tokens]
+            break
+        if token == MODEL_FILE_OPTION:
+            path = next(tokens, None)
+        elif token.startswith(MODEL_FILE_OPTION + "="):
+            path = token.partition("=")[2]
+        else:
+            rest.append(token)
+            continue
+        if not path:
+            raise ValueError(f"{MODEL_FILE_OPTION} needs a path to a Python file")
+        files.append(path)
+    return files, rest
+
+
+def load_model_files(files: list[str]) -> None:
+    """Load the files of `VISFORCE_MODEL_FILES`, then `files`; then put all of them, as
+    absolute paths, in `VISFORCE_MODEL_FILES`, so subprocesses of this command load them
+    too. Raises ModelFileError (naming the file) for a file that is missing or fails to
+    import."""
+    from bench import registry
+
+    from_env = registry.model_files_from_env()
+    for path in from_env:
+        try:
+            registry.load_model_file(path)
+        except registry.ModelFileError as err:
+            reason = f"{err.reason} (named in ${registry.MODEL_FILES_ENV})"
+            raise registry.ModelFileError(path, reason) from err
+    for path in files:
+        registry.load_model_file(path)
+    if files:  # every file loaded so far, the variable's own included, as absolute paths
+        loaded = registry.loaded_model_files()
+        os.environ[registry.MODEL_FILES_ENV] = os.pathsep.join(loaded)
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        files, argv = split_model_files(list(sys.argv[1:] if argv is None else argv))
+        load_model_files(files)
+    except (ValueError, ImportError) as err:  # ImportError: bench.registry.ModelFileError
+        print(f"bench: {err}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -71,7 +71,8 @@ PROFILES: dict[str, Profile] = {
         lr=1e-3,
         target_stride=8,
         timing_repeats=10,
-        description="the nine models of Table 1 on a 2-core CPU in about half an hour",
+        description="Table 1 at reduced scale on a CPU: three seeds, each to the stopping "
+        "rule or a 20-epoch budget",
         # bf16 autocast with channels_last: 2-3x faster training on a CPU with AMX (the heavy
         # per-frame baselines most); recorded with every run like any other setting.
         amp="bf16",

@@ -149,3 +149,28 @@ def plot_trace(predictions: pd.DataFrame, path: str | Path, *, n: int = 100, tit
     axes.grid(alpha=0.3)
     axes.legend(loc="upper right")
     return _save(figure, path)
+
+
+def plot_budget(curves: dict[str, pd.DataFrame], path: str | Path, *, title: str = "") -> Path:
+    """Validation R2 against cumulative training seconds, one line per model (benchopt-style
+    convergence curves): who learns fast, and where each levels off.
+
+    `curves` maps a label to a frame with columns `seconds` (cumulative) and `val_r2`.
+    """
+    if not curves:
+        raise ValueError("curves: expected at least one model's curve, got none")
+    figure = Figure(figsize=(7.5, 4.5))
+    axes = figure.add_subplot()
+    for label, curve in curves.items():
+        _require_columns(curve, ("seconds", "val_r2"), f"curves[{label!r}]")
+        axes.plot(curve["seconds"], curve["val_r2"], marker="o", markersize=3, label=label)
+    axes.set_xlabel("cumulative training time (s)")
+    axes.set_ylabel("validation R2")
+    axes.set_xscale("log")
+    low = min(float(c["val_r2"].min()) for c in curves.values())
+    axes.set_ylim(max(low, -0.5) - 0.05, 1.0)
+    axes.grid(True, alpha=0.3)
+    axes.legend(fontsize=7, loc="lower right")
+    axes.set_title(title or "Validation R2 by training time", fontsize=9)
+    figure.tight_layout()
+    return _save(figure, path)

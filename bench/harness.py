@@ -194,6 +194,16 @@ def _existing_outcome(exp_id: str, chash: str, force: bool, resume: str | None):
     return None
 
 
+def find_run(config: RunConfig, *, experiment: str | None = None):
+    """The FINISHED run of `config`, or None: the run cache's lookup, never training."""
+    import mlflow
+
+    data = prepare_data(config, progress=False)
+    chash = config_hash(config, data_hash=data.content_hash, code=code_version(config.model))
+    found = mlflow.get_experiment_by_name(experiment or f"visforce-{config.profile}")
+    return None if found is None else find_finished_run(found.experiment_id, chash)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM or SIGHUP (what `timeout`, schedulers and `kill` send), handled as Ctrl-C."""
 
@@ -282,9 +292,8 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
     from bench.tracking import Heartbeat, process_tags
 
     mlflow.set_system_metrics_sampling_interval(5)
-    run_name = f"{config.model}-{config.profile}-w{config.window}-s{config.seed}"
     active = mlflow.start_run(run_id=resume, experiment_id=None if resume else exp_id,
-                              run_name=None if resume else run_name,
+                              run_name=None if resume else _run_name(config),
                               log_system_metrics=True)  # fmt: skip
     run_id = active.info.run_id
     try:
@@ -292,6 +301,7 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
             mlflow.set_tags({**_tags(config, data, runtime, chash, code, run_id), **process_tags()})
             if resume is None:
                 mlflow.log_params(flatten(config))
+                _describe_new_run(config, data, exp_id, run_id)
             with Heartbeat(run_id):
                 metrics = _train_and_log(config, data, runtime, run_id, chash, code, resume,
                                          progress)  # fmt: skip
@@ -313,6 +323,93 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
     mlflow.end_run("FINISHED")
     print(_summary(run_id, "FINISHED", metrics))
     return RunOutcome(run_id, "FINISHED", False, metrics)
+
+
+#: MLflow's limit on run names (characters).
+_MAX_RUN_NAME = 250
+
+
+def _differences(config: RunConfig) -> dict:
+    """What sets this run apart from its profile: the model arguments, then every setting
+    that differs from the profile's value (or RunConfig's default), and a split other than
+    `random`. Window and seed are left out (the run name shows them), and so are the
+    settings that never change a name's meaning (threads, device, workers, data)."""
+    base = RunConfig(model=config.model, profile=config.profile, data=config.data,
+                     split="random", seed=config.seed, **_profile_values(config.profile))  # fmt: skip
+    skipped = {"window", "seed", "threads", "device", "num_workers", "data"}
+    changed = dict(config.model_args)
+    for key in SETTABLE:
+        value = getattr(config, key)
+        if key not in skipped and not _same_value(value, getattr(base, key)):
+            changed[key] = value
+    if config.split != base.split:
+        changed["split"] = config.split
+    return changed
+
+
+def _run_name(config: RunConfig) -> str:
+    """`model-profile-wWINDOW-sSEED` and then `-key=value` for each difference from the
+    profile, so that runs of one table (e.g. the Table 5 ablations) are told apart in the
+    MLflow UI. A name over MLflow's limit keeps its first whole parts and ends with how
+    many were left out and a hash of all of them, so two long names still differ."""
+    import hashlib
+
+    def text(value) -> str:
+        if isinstance(value, (list, tuple)):
+            return ",".join(map(str, value))
+        return str(value).replace(" ", "")
+
+    head = f"{config.model}-{config.profile}-w{config.window}-s{config.seed}"
+    parts = [f"{key}={text(value)}" for key, value in _differences(config).items()]
+    name = "-".join([head, *parts])
+    if len(name) <= _MAX_RUN_NAME:
+        return name
+    digest = hashlib.sha256(name.encode()).hexdigest()[:8]
+    room = _MAX_RUN_NAME - 20  # room for the suffix "-+NNNmore-<digest>"
+    kept, count = head[:room], 0
+    for part in parts:
+        if len(kept) + 1 + len(part) > room:
+            break
+        kept, count = f"{kept}-{part}", count + 1
+    return f"{kept}-+{len(parts) - count}more-{digest}"
+
+
+def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id: str) -> None:
+    """What the MLflow UI shows about a new run: its dataset as a run input (the runs
+    table's Dataset column and filter; digest = the start of the content hash, as MLflow
+    limits digests to 36 characters), its description, and the experiment's description
+    when it has none yet (the experiment was just created by `run`)."""
+    import mlflow
+    from mlflow.data.dataset_source_registry import get_dataset_source_from_json
+    from mlflow.data.meta_dataset import MetaDataset
+
+    source = get_dataset_source_from_json(json.dumps({"uri": str(data.path)}), "local")
+    dataset = MetaDataset(source, name=data.name, digest=data.content_hash[:16])
+    mlflow.log_input(dataset, context=config.split, tags={"bench.data_hash": data.content_hash})
+    profile = PROFILES[config.profile]
+    changed = ", ".join(f"`{k}={v}`" for k, v in _differences(config).items()) or "nothing"
+    mlflow.set_tag("mlflow.note.content", "\n".join([
+        f"**{config.model}** on the **{profile.name}** profile ({profile.description}).",
+        "",
+        f"- dataset: `{data.name}` (`{data.path}`), content hash `{data.content_hash}`",
+        f"- split: `{config.split}` (manifest sha256 `{data.split_hash}`)",
+        f"- seed: {config.seed}, window: {config.window}",
+        f"- differs from the profile: {changed}",
+        f"- resume: `{resume_command(config, run_id)}`",
+    ]))  # fmt: skip
+    client = mlflow.MlflowClient()
+    experiment = client.get_experiment(exp_id)
+    if "mlflow.note.content" not in experiment.tags:
+        # Plain text: the experiments list shows it unrendered.
+        client.set_experiment_tag(exp_id, "mlflow.note.content", (
+            f"visforce-bench runs, created for the {profile.name} profile "
+            f"({profile.description}). One run per configuration (model and its arguments, "
+            "window, split, seed, settings), each with its test metrics, timings, "
+            "loss_curve.png (Figure 3), trace.png (Figure 4) and best weights. Tables are "
+            f"built from its FINISHED runs: bench table N --profile {profile.name}."
+        ))  # fmt: skip
+    if "mlflow.experimentKind" not in experiment.tags:  # the UI's classic training view
+        client.set_experiment_tag(exp_id, "mlflow.experimentKind", "custom_model_development")
 
 
 def _tags(config: RunConfig, data: PreparedData, runtime, chash: str, code: str, run_id: str):
@@ -467,6 +564,10 @@ def register(subparsers) -> None:
 
     u = subparsers.add_parser("ui", help="start the MLflow UI on 127.0.0.1")
     u.add_argument("--port", type=int, default=5000)
+    u.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    u.add_argument(
+        "--experiment", default=None, help="show this experiment (default visforce-<profile>)"
+    )
     u.set_defaults(func=_cmd_ui)
 
     r = subparsers.add_parser("runs", help="list RUNNING runs; --stale marks dead ones KILLED")
@@ -504,14 +605,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_ui(args: argparse.Namespace) -> int:
     """The MLflow UI as a child process group, stopped with this command however it ends
-    (Ctrl-C, SIGTERM, SIGHUP): no server is left behind serving."""
+    (Ctrl-C, SIGTERM, SIGHUP): no server is left behind serving. Prints the URL of the
+    default experiment's runs page in MLflow's classic training view. A tracking server
+    (an http(s) tracking URI) already serves the UI: its URL is printed, nothing started."""
     import os
     import subprocess
 
     import mlflow
 
     uri = mlflow.get_tracking_uri()
-    print(f"MLflow UI for {uri} on http://127.0.0.1:{args.port}", flush=True)
+    # The experiment shown: --experiment, else visforce-<--profile> (default quick).
+    profile = getattr(args, "profile", None) or "quick"
+    name = getattr(args, "experiment", None) or f"visforce-{profile}"
+    if uri.startswith(("http://", "https://")):
+        print(f"MLflow UI of the tracking server: {_ui_url(uri, name)}", flush=True)
+        return 0
+    url = _ui_url(f"http://127.0.0.1:{args.port}", name, local=True)
+    print(f"MLflow UI for {uri} on {url}", flush=True)
     command = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
                "--host", "127.0.0.1", "--port", str(args.port)]  # fmt: skip
 
@@ -531,6 +641,44 @@ def _cmd_ui(args: argparse.Namespace) -> int:
             _stop_process_group(server)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
+    """The UI address of `experiment`'s runs page, `BASE/#/experiments/ID?workflowType=
+    machine_learning` (MLflow 3 opens in its GenAI view without the parameter), or of the
+    experiments list when the experiment does not exist (or the server does not answer).
+
+    The id is read from the tracking store when `local`, else asked of the server at `base`
+    over its REST API with a short timeout (MlflowClient retries for minutes against a
+    server that is down)."""
+    import urllib.parse
+    import urllib.request
+
+    base = base.rstrip("/")
+    found = None
+    try:
+        if local:
+            from mlflow.tracking import MlflowClient
+
+            from bench.tracking import open_store
+
+            open_store()  # a new SQLite store is initialised by one process at a time
+            known = MlflowClient().get_experiment_by_name(experiment)
+            found = known.experiment_id if known and known.lifecycle_stage == "active" else None
+        else:
+            query = urllib.parse.urlencode({"experiment_name": experiment})
+            url = f"{base}/api/2.0/mlflow/experiments/get-by-name?{query}"
+            with urllib.request.urlopen(url, timeout=5) as answer:
+                known = json.load(answer)["experiment"]
+            found = (
+                known["experiment_id"]
+                if known.get("lifecycle_stage", "active") == "active"
+                else None
+            )
+    except Exception:  # no such experiment, an unreadable store, a server that is down
+        found = None
+    page = f"experiments/{found}" if found else "experiments"
+    return f"{base}/#/{page}?workflowType=machine_learning"
 
 
 def _stop_process_group(process, grace: float = 10.0) -> None:

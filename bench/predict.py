@@ -358,6 +358,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     except (UsageError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyError as err:  # a model of a plug-in that is not loaded in this process
+        print(f"error: {err.args[0]} (load a model of your own with --model-file or its "
+              "entry point)", file=sys.stderr)  # fmt: skip
+        return 2
     print(f"{len(trace)} frames predicted in {seconds:.2f} s: "
           f"{len(trace) / max(seconds, 1e-9):.1f} frames/s (decoding included)")  # fmt: skip
     _report_accuracy(trace)

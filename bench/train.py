@@ -35,8 +35,9 @@ import torch.nn as nn
 from tqdm.auto import tqdm
 
 from bench.config import MAX_WINDOW, RunConfig
-from bench.data.augment import HybridAugment
+from bench.data.augment import HybridAugment, affine_warp
 from bench.data.normalize import ForceScaler, ImageStats, standardize
+from bench.distributed import Distributed
 from bench.evaluate import final_metrics, regression_metrics, trace_lag
 from bench.runtime import Runtime
 
@@ -253,6 +254,31 @@ class Batches:
     config: RunConfig
     data: PreparedData
     targets: np.ndarray  # normalised force of every frame
+    dist: Distributed = field(default_factory=Distributed)
+
+    def training(self, epoch: int):
+        """The training batches of `epoch`: the (seed, epoch) order; under DDP this rank's
+        slice of each global batch, tagged with its place in the batch."""
+        if not self.dist.active:
+            return self.loader(self.data.split.train, shuffle=True, epoch=epoch)
+        return self._sharded(epoch)
+
+    def _sharded(self, epoch: int):
+        from torch.utils.data import DataLoader
+
+        from bench.data.loader import ClipDataset, make_loader
+
+        rows = self.data.split.train
+        # The single-process loader's order, read off an index-only twin of it.
+        order = make_loader(_Indices(len(rows)), self.config.batch_size, shuffle=True,
+                            seed=self.config.seed, epoch=epoch)  # fmt: skip
+        shards = self.dist.shard([list(batch) for batch in order])
+        dataset = ClipDataset(self.data.cache, self.data.frames, rows, self.config.window,
+                              self.targets)  # fmt: skip
+        loader = DataLoader(dataset, batch_sampler=[idx for idx, _, _ in shards],
+                            collate_fn=_as_is, num_workers=self.config.num_workers)  # fmt: skip
+        for batch, (_, offset, size) in zip(loader, shards):
+            yield {**batch, "shard": (offset, size)}
 
     def loader(self, rows, *, shuffle: bool = False, epoch: int = 0):
         from bench.data.loader import ClipDataset, make_loader
@@ -270,10 +296,39 @@ class Batches:
         )
 
 
+class _Indices(torch.utils.data.Dataset):
+    """0..n-1, so a loader twin yields the batch order of the real one."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> int:
+        return i
+
+    def __getitems__(self, indices):
+        return list(indices)
+
+
+def _as_is(batch):
+    return batch
+
+
 def _prepare(batch: dict, runtime: Runtime, stats: ImageStats, augment=None, generator=None):
-    """uint8 clips -> standardised (augmented) float clips on the device, in the model's layout."""
+    """uint8 clips -> standardised (augmented) float clips on the device, in the model's layout.
+
+    A DDP shard draws the transforms of its whole global batch and keeps its own rows, so
+    every clip gets the transform it gets in a single process.
+    """
     clips = standardize(batch["clip"].to(runtime.device, non_blocking=True), stats)
-    if augment is not None:
+    if augment is not None and "shard" in batch and (augment.rotation_deg or augment.shift):
+        offset, size = batch["shard"]
+        angle, shift = augment.sample(size, generator)
+        rows = slice(offset, offset + clips.shape[0])
+        clips = affine_warp(clips, angle[rows].to(clips.device), shift[rows].to(clips.device))
+    elif augment is not None:
         clips = augment(clips, generator)
     return runtime.inputs(clips), batch["target"].to(runtime.device).float()
 
@@ -288,14 +343,16 @@ def train_one_epoch(
     generator: torch.Generator,
     *,
     schedule: Schedule | None = None,
+    dist: Distributed | None = None,
     progress: bool = True,
     desc: str = "train",
 ) -> tuple[float, int, float]:
-    """One pass over `loader`; returns (mean MSE, samples, seconds)."""
+    """One pass over `loader`; returns (mean MSE, samples, seconds), over all ranks."""
     model.train()
     loss_fn = nn.MSELoss()
     total, count = 0.0, 0
     start = time.perf_counter()
+    world = dist.world if dist is not None else 1
     for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
         clips, targets = _prepare(batch, runtime, stats, augment, generator)
         with runtime.autocast():
@@ -304,13 +361,20 @@ def train_one_epoch(
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss became {loss.item()} (try a lower lr)")
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        if "shard" in batch:
+            # DDP averages gradients over ranks; weighting each shard by its share of the
+            # global batch makes that average the gradient of the global batch's mean loss.
+            (loss * (len(targets) * world / batch["shard"][1])).backward()
+        else:
+            loss.backward()
         optimizer.step()
         if schedule is not None and schedule.per_batch:
             schedule.scheduler.step()
         total += loss.item() * len(targets)
         count += len(targets)
-    return total / max(count, 1), count, time.perf_counter() - start
+    if dist is not None and dist.active:
+        total, count = dist.sum(total, count)
+    return total / max(count, 1), int(count), time.perf_counter() - start
 
 
 @torch.inference_mode()
@@ -336,6 +400,17 @@ def predict(
     return np.concatenate(rows), np.concatenate(y_true), np.concatenate(y_pred)
 
 
+def _validate(model, loader, runtime, stats, batches: Batches, progress: bool) -> dict:
+    """Validation metrics, computed on rank 0 and handed to every rank (so that all of them
+    keep the same best epoch and stop at the same epoch)."""
+    val = None
+    if batches.dist.is_main:
+        _, y_true, y_pred = predict(model, loader, runtime, stats, progress=progress,
+                                    desc="validate")  # fmt: skip
+        val = regression_metrics(y_true, y_pred)
+    return batches.dist.broadcast(val)
+
+
 def fit(
     model: nn.Module,
     optimizer,
@@ -348,42 +423,44 @@ def fit(
     checkpoint: Path,
     on_epoch_end: Callable[[dict], None],
     schedule: Schedule | None = None,
+    trainer: nn.Module | None = None,
     progress: bool = True,
 ) -> TrainState:
     """Train from `state.epoch` until the stopping rule or the budget (`config.epochs`) ends
     it, validating and checkpointing after every epoch.
 
-    `on_epoch_end(record)` receives each epoch's record (train_loss, val_loss, val_rmse,
-    val_r2, epoch_seconds, lr) after the checkpoint is written, so a crash in logging never
-    loses a finished epoch.
+    `trainer` is the module the training pass runs (the DDP wrapper of `model` under
+    torchrun; `model` itself otherwise). `on_epoch_end(record)` receives each epoch's record
+    (train_loss, val_loss, val_rmse, val_r2, epoch_seconds, lr) after the checkpoint is
+    written, so a crash in logging never loses a finished epoch.
     """
     augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
     val_loader = batches.loader(batches.data.split.val)
-    epochs = config.epochs
+    epochs, dist = config.epochs, batches.dist
     bar = tqdm(total=epochs, desc="epochs", initial=state.epoch, disable=not progress)
     while not state.should_stop(config.patience, epochs):
         epoch = state.epoch
         # Order and augmentation of an epoch depend on (seed, epoch) alone, so a resumed run
         # sees the same batches as an uninterrupted one.
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        train_loader = batches.loader(batches.data.split.train, shuffle=True, epoch=epoch)
         lr = optimizer.param_groups[0]["lr"]
         train_loss, samples, seconds = train_one_epoch(
-            model, train_loader, optimizer, runtime, stats, augment, generator,
-            schedule=schedule, progress=progress, desc=f"epoch {epoch + 1}/{epochs}",
+            trainer or model, batches.training(epoch), optimizer, runtime, stats, augment,
+            generator, schedule=schedule, dist=dist, progress=progress,
+            desc=f"epoch {epoch + 1}/{epochs}",
         )  # fmt: skip
         if schedule is not None and not schedule.per_batch:
             schedule.scheduler.step()
-        _, y_true, y_pred = predict(model, val_loader, runtime, stats, progress=progress,
-                                    desc="validate")  # fmt: skip
-        val = regression_metrics(y_true, y_pred)
+        val = _validate(model, val_loader, runtime, stats, batches, progress)
         record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val["mse"],
                   "val_rmse": val["rmse"], "val_r2": val["r2"], "epoch_seconds": seconds,
                   "lr": lr}  # fmt: skip
         state.train_samples += samples
         state.end_epoch(record, model, config.min_delta)
-        save_checkpoint(checkpoint, model, optimizer, state, schedule)
-        on_epoch_end(record)
+        if dist.is_main:
+            save_checkpoint(checkpoint, model, optimizer, state, schedule)
+            on_epoch_end(record)
+        dist.barrier()
         bar.update(1)
         bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val['mse']:.4f}", r2=f"{val['r2']:.3f}")
     bar.close()
@@ -500,14 +577,20 @@ def train_and_test(
     checkpoint: Path,
     resume: bool = False,
     on_epoch_end: Callable[[dict], None] = lambda record: None,
+    dist: Distributed | None = None,
     progress: bool = True,
 ) -> Trained:
-    """Normalise, build, fit and test one run (after `prepare_data` and `decode_frames`)."""
+    """Normalise, build, fit and test one run (after `prepare_data` and `decode_frames`).
+
+    Under torchrun (`dist` active) every rank trains its shard through DDP; rank 0 alone
+    tests, and the other ranks hand back no test result."""
+    dist = dist or Distributed()
     norm = fit_normalisation(data)
     targets = np.asarray(norm.force.transform(data.frames["force"].to_numpy(np.float64)),
                          dtype=np.float32)  # fmt: skip
-    batches = Batches(config, data, targets)
+    batches = Batches(config, data, targets, dist)
     model = build_model(config, runtime)
+    trainer = _data_parallel(model, runtime) if dist.active else None
     optimizer = build_optimizer(config, model)
     batches_per_epoch = -(-len(data.split.train) // config.batch_size)
     schedule = build_schedule(config, optimizer, batches_per_epoch)
@@ -515,7 +598,18 @@ def train_and_test(
     start = time.perf_counter()
     state = fit(model, optimizer, state, config=config, batches=batches, runtime=runtime,
                 stats=norm.image, checkpoint=checkpoint, on_epoch_end=on_epoch_end,
-                schedule=schedule, progress=progress)  # fmt: skip
+                schedule=schedule, trainer=trainer, progress=progress)  # fmt: skip
     train_wall = time.perf_counter() - start
-    result = test_best(model, state, batches, runtime, norm, progress=progress)
+    result = (
+        test_best(model, state, batches, runtime, norm, progress=progress) if dist.is_main else None
+    )
     return Trained(model, state, norm, result, train_wall)
+
+
+def _data_parallel(model: nn.Module, runtime: Runtime) -> nn.Module:
+    """`model` wrapped in DistributedDataParallel (gradients all-reduced, buffers from
+    rank 0); on GPUs it runs on this rank's device."""
+    from torch.nn.parallel import DistributedDataParallel
+
+    ids = [runtime.device.index] if runtime.device.type == "cuda" else None
+    return DistributedDataParallel(model, device_ids=ids)

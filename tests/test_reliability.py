@@ -33,6 +33,12 @@ def store(tmp_path, monkeypatch):
     return tmp_path
 
 
+def _default_sigint() -> None:
+    # A test run started in the background (nohup, `&`, some CI runners) hands an ignored
+    # SIGINT to its children; Ctrl-C is only meaningful with the default disposition.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _bench(*argv: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "bench", *argv],
@@ -40,6 +46,7 @@ def _bench(*argv: str, **kwargs) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         env=os.environ.copy(),
+        preexec_fn=_default_sigint,
         **kwargs,
     )
 
@@ -179,7 +186,7 @@ def _free_port() -> int:
 def test_bench_ui_leaves_no_server_behind(store, stop):
     port = _free_port()
     ui = _bench("ui", "--port", str(port))
-    deadline = time.time() + 120
+    deadline = time.time() + 300
     while True:
         try:
             urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
@@ -188,10 +195,17 @@ def test_bench_ui_leaves_no_server_behind(store, stop):
             assert time.time() < deadline and ui.poll() is None, ui.communicate()
             time.sleep(0.5)
     family = psutil.Process(ui.pid).children(recursive=True)
-    assert family  # the server runs in child processes
-    ui.send_signal(stop)
-    ui.communicate(timeout=60)
-    gone, alive = psutil.wait_procs(family, timeout=30)
-    assert alive == []
+    try:
+        assert family  # the server runs in child processes
+        ui.send_signal(stop)
+        ui.communicate(timeout=60)
+        gone, alive = psutil.wait_procs(family, timeout=30)
+        assert alive == []
+    finally:  # never leave a server behind, even when the test fails
+        for process in [psutil.Process(ui.pid), *family] if ui.poll() is None else family:
+            try:
+                process.kill()
+            except psutil.NoSuchProcess:
+                pass
     with pytest.raises(OSError):
         urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)

@@ -220,6 +220,10 @@ class FakeHarness:
             raise ValueError(f"the scene pathway gets no frame ({model})")
         return FakeConfig(model, profile, window, split, seed, tuple(sorted(sets.items())))
 
+    def find_run(self, config, *, experiment=None):
+        """The run cache's lookup without training, as `harness.find_run`."""
+        return self.client.get_run(self.cache[config]) if config in self.cache else None
+
     def experiment(self, name):
         found = self.client.get_experiment_by_name(name)
         if found is not None:
@@ -256,6 +260,8 @@ class FakeHarness:
         for epoch, loss in enumerate((0.09, 0.05, 0.03), start=1):
             self.client.log_metric(run_id, "train_loss", loss, step=epoch)
             self.client.log_metric(run_id, "val_loss", loss + 0.01, step=epoch)
+            self.client.log_metric(run_id, "val_r2", 1 - 10 * loss, step=epoch)
+            self.client.log_metric(run_id, "epoch_seconds", 2.0 + index, step=epoch)
         path = self.artifacts.parent / f"predictions-{run_id}" / "predictions.csv"
         path.parent.mkdir(parents=True)
         predictions.to_csv(path, index=False)
@@ -316,6 +322,7 @@ def tracking(tmp_path, monkeypatch):
 def _install(monkeypatch, fake: FakeHarness) -> FakeHarness:
     monkeypatch.setattr(harness, "resolve_config", fake.resolve_config)
     monkeypatch.setattr(harness, "run", fake.run)
+    monkeypatch.setattr(harness, "find_run", fake.find_run, raising=False)
     return fake
 
 
@@ -413,7 +420,7 @@ def test_all_writes_every_table_and_both_figures_training_each_configuration_onc
     names = sorted(p.name for p in folder.iterdir())
     assert names == sorted(
         [f"table{n}.{ext}" for n in "12345" for ext in ("csv", "md")]
-        + ["figure3.png", "figure4.png"]
+        + ["figure3.png", "figure4.png", "figure_budget.png"]
     )
     # 9 (Table 1) + 3 (Table 2's baselines) + 0 (Table 3) + 8 (Table 4) + 4 (Table 5 (1)-(3)
     # and our (6))
@@ -544,7 +551,18 @@ def test_tables_module_reads_paper_dir():
 
 def test_every_row_has_paper_values_and_every_paper_row_a_row():
     for number, table in TABLES.items():
-        assert set(load_paper_table(number).index) == {row.key for row in table.rows}
+        if table.in_paper:
+            assert set(load_paper_table(number).index) == {row.key for row in table.rows}
+    assert not TABLES["holdout"].in_paper  # ours: no paper file to read
+
+
+def test_holdout_table_declares_every_object_and_light_for_three_models():
+    rows = TABLES["holdout"].rows
+    assert len(rows) == 3 * (4 + 3)
+    splits = {row.split for row in rows if row.model == "tdl_simplified"}
+    assert splits == {
+        f"condition:object={o}" for o in ("papercup", "sponge", "stapler", "tube")
+    } | {f"condition:lux={lux}" for lux in (350, 550, 750)}
 
 
 # --------------------------------------------------------------------------- end to end
@@ -643,3 +661,24 @@ def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, trac
     upper, lower = ranked[0], ranked[1]
     holds = sum(a > b for a, b in zip(r2[upper], r2[lower]))
     assert f"- ({upper}) above ({lower}): {holds} of 2 seeds" in text
+
+
+def test_holdout_and_grouped_tables_on_smoke(fake, tracking):
+    out = tracking / "results"
+    # The random-split Table 1 first, then the grouped one reads it for the inflation.
+    regenerate("1", profile="smoke", out_dir=out, progress=False)
+    md = regenerate("1", profile="smoke", split="grouped", out_dir=out, progress=False)
+    grouped = pd.read_csv(md.with_suffix(".csv"), dtype={"key": str}).set_index("key")
+    random = pd.read_csv(out / "smoke" / "table1.csv", dtype={"key": str}).set_index("key")
+    for key in grouped.index:
+        assert grouped.loc[key, "r2_random"] == pytest.approx(random.loc[key, "r2"])
+        assert grouped.loc[key, "inflation"] == pytest.approx(
+            random.loc[key, "r2"] - grouped.loc[key, "r2"]
+        )
+    assert "Inflation (R2 random - R2 here)" in md.read_text()
+    before = len(fake.trainings)
+    held = regenerate("holdout", profile="smoke", out_dir=out, progress=False)
+    assert len(fake.trainings) == before + 21
+    assert {c.split for c in fake.trainings[before:]} >= {"condition:object=sponge"}
+    text = held.read_text()
+    assert "A table of ours" in text and "| tdl_simplified-objectsponge |" in text

@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from bench.config import PROFILES
-from bench.tables.declarations import TABLES
-from bench.tables.figures import write_figures
+from bench.tables.custom import load_rows_table
+from bench.tables.declarations import PAPER_TABLES, TABLES
+from bench.tables.figures import write_budget_figure, write_figures
+from bench.tables.parallel import (
+    DEFAULT_TIME_LIMIT_MIN,
+    EXECUTORS,
+    ParallelOptions,
+    SubmissionError,
+    describe_threads,
+    table_threads,
+    train_missing,
+)
 from bench.tables.render import output_suffix, render_markdown, table_frame
 from bench.tables.runbook import RowResult, RunBook, collect
 
@@ -20,8 +31,9 @@ def _regenerate_table(
     results = collect(book, table, seeds)
     frame = table_frame(table, results, book.profile)
     folder.mkdir(parents=True, exist_ok=True)
-    csv_path = folder / f"table{number}{suffix}.csv"
-    md_path = folder / f"table{number}{suffix}.md"
+    stem = table.file_stem or f"table{number}"
+    csv_path = folder / f"{stem}{suffix}.csv"
+    md_path = folder / f"{stem}{suffix}.md"
     frame.to_csv(csv_path, index=False)
     md_path.write_text(render_markdown(table, results, frame, book, seeds), encoding="utf-8")
     return md_path, results
@@ -38,6 +50,8 @@ def regenerate(
     out_dir: Path = Path("results"),
     progress: bool = True,
     on_table: Callable[[Path, list[RowResult]], None] | None = None,
+    threads: int | None = None,
+    parallel: ParallelOptions | None = None,
 ) -> Path:
     """Train the missing rows of Table `table` ("1".."5" or "all") and write its files.
 
@@ -47,8 +61,14 @@ def regenerate(
     Markdown file of the table, or the folder for "all". `on_table` is called with each
     Markdown path and its row results as soon as that table is written. `seeds`: training
     seeds 0..seeds-1 per row, by default the profile's (`Profile.seeds`).
+
+    `threads`: every run's `threads` setting, which is part of its configuration hash (None:
+    the harness's default, `default_threads()`). `parallel`: first train the configurations
+    without a FINISHED run as submitit jobs (`bench.tables.parallel`), then render as above,
+    which then reuses their runs; without `threads`, K local jobs use `cores // K` each, and
+    so does the rendering (`table_threads`).
     """
-    numbers = list(TABLES) if table == "all" else [str(table)]
+    numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
     unknown = [n for n in numbers if n not in TABLES]
     if unknown:
         raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
@@ -57,9 +77,11 @@ def regenerate(
     seeds = PROFILES[profile].seeds if seeds is None else seeds
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
-    book = RunBook(
-        profile=profile, data=data, split=split, experiment=experiment, progress=progress
-    )
+    threads = table_threads(parallel, threads)
+    book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
+                   progress=progress, threads=threads)  # fmt: skip
+    if parallel is not None:
+        train_missing(book, [TABLES[n] for n in numbers], seeds, parallel, threads)
     folder = Path(out_dir) / profile
     suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
     last = folder
@@ -69,11 +91,47 @@ def regenerate(
             on_table(last, results)
     if "1" in numbers:
         write_figures(book, folder, suffix)
+        write_budget_figure(book, folder, suffix)
     return folder if table == "all" else last
+
+
+def _parallel_options(args: argparse.Namespace) -> ParallelOptions | None:
+    """`--jobs` and its companions as ParallelOptions; None without `--jobs`. Raises
+    ValueError, naming the option, for a companion without `--jobs` or a bad value."""
+    given = {"--executor": args.executor, "--partition": args.partition,
+             "--gpus-per-job": args.gpus_per_job, "--time-limit": args.time_limit,
+             "--cpus-per-job": args.cpus_per_job}  # fmt: skip
+    if args.jobs is None:
+        for name, value in given.items():
+            if value is not None:
+                raise ValueError(f"{name}: only with --jobs K (parallel training)")
+        return None
+    return ParallelOptions(
+        jobs=args.jobs,
+        executor=args.executor or "local",
+        partition=args.partition,
+        gpus_per_job=args.gpus_per_job,
+        time_limit_min=DEFAULT_TIME_LIMIT_MIN if args.time_limit is None else args.time_limit,
+        cpus_per_job=args.cpus_per_job,
+    )
 
 
 def _command(args: argparse.Namespace) -> int:
     failed: list[str] = []
+    try:
+        if args.rows is not None:
+            if args.which is not None:
+                raise ValueError(f"--rows: give either a table ({args.which}) or --rows, not both")
+            custom = load_rows_table(args.rows)
+            TABLES[custom.number] = custom  # declared for this command, rendered like the rest
+            args.which = custom.number
+        elif args.which is None:
+            raise ValueError("expected a table (1..5, all, holdout) or --rows FILE.toml")
+        parallel = _parallel_options(args)
+        print(describe_threads(parallel, args.threads), flush=True)
+    except ValueError as err:
+        print(f"bench table: error: {err}", file=sys.stderr)
+        return 2
 
     def show(md_path: Path, results: list[RowResult]) -> None:
         print(md_path.read_text(encoding="utf-8"))
@@ -82,21 +140,18 @@ def _command(args: argparse.Namespace) -> int:
             f"{md_path.stem} ({r.row.key}): {r.reason}" for r in results if r.status != "finished"
         )
 
-    target = regenerate(
-        args.which,
-        profile=args.profile,
-        data=args.data,
-        seeds=args.seeds,
-        split=args.split,
-        experiment=args.experiment,
-        out_dir=Path(args.out),
-        on_table=show,
-    )
+    try:
+        target = regenerate(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
+                            split=args.split, experiment=args.experiment, out_dir=Path(args.out),
+                            on_table=show, threads=args.threads, parallel=parallel)  # fmt: skip
+    except SubmissionError as err:
+        print(f"bench table: error: {err}", file=sys.stderr)
+        return 2
     if args.which in ("1", "all"):
         folder = target if args.which == "all" else target.parent
         default = PROFILES[args.profile].seeds
         suffix = output_suffix(args.split, args.seeds or default, default)
-        for name in ("figure3", "figure4"):
+        for name in ("figure3", "figure4", "figure_budget"):
             path = folder / f"{name}{suffix}.png"
             if path.exists():
                 print(f"wrote {path}")
@@ -115,7 +170,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "rows that have no FINISHED run through the harness, then writes "
         "<out>/<profile>/tableN.csv and .md with the paper's values beside ours.",
     )
-    parser.add_argument("which", choices=[*TABLES, "all"], help="table number, or all")
+    parser.add_argument(
+        "which",
+        nargs="?",
+        choices=[*TABLES, "all"],
+        help="table number, all (Tables 1-5), or holdout (held-out objects and lights)",
+    )
+    parser.add_argument(
+        "--rows",
+        default=None,
+        metavar="FILE.toml",
+        help="a table of your own: one row per line (key, label, model, window, settings); "
+        "written as <out>/<profile>/<file stem>.csv and .md",
+    )
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
     parser.add_argument(
@@ -126,4 +193,70 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"
     )
     parser.add_argument("--out", default="results", help="output folder (default results)")
+    parser.add_argument(
+        "--threads",
+        type=_at_least(1),
+        default=None,
+        metavar="T",
+        help="CPU threads of every run (its `threads` setting). threads is part of each run's "
+        "configuration hash, so a table asks for runs with exactly this count: runs trained "
+        "with another count are other runs. Default: the serial default (OMP_NUM_THREADS, "
+        "else this process's cores); with --jobs K --executor local, cores // K (at least "
+        "1), for the jobs and the rendering alike; with --executor slurm, --cpus-per-job "
+        "(else 1). The count in use is printed first; to render such a table again (or "
+        "extend it) without training anew, pass the same --threads.",
+    )
+    _register_parallel(parser)
     parser.set_defaults(func=_command)
+
+
+def _at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= `low` (argparse names the option in its error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _register_parallel(parser: argparse.ArgumentParser) -> None:
+    """`--jobs K [--executor local|slurm] [--partition P] [--gpus-per-job G] ...`."""
+    group = parser.add_argument_group(
+        "parallel training (submitit)",
+        "With --jobs K, the table's configurations (rows x seeds) without a FINISHED run are "
+        "first trained as submitit jobs, one `bench run` per configuration, K at a time, all "
+        "logging to the same MLflow tracking store (MLFLOW_TRACKING_URI; for Slurm a shared "
+        "server, and VISFORCE_CACHE on a shared filesystem); the table is then rendered from "
+        "the store as without --jobs. Job logs and results are kept in "
+        "$VISFORCE_CACHE/submitit/<time>-<pid>/. A failed job's rows render as failed and "
+        "the command exits 1. Each local job gets --threads (default cores // K) threads, "
+        "as its threads setting and OMP_NUM_THREADS.",
+    )
+    group.add_argument(
+        "--jobs", type=_at_least(1), default=None, metavar="K",
+        help="train the missing configurations as submitit jobs, at most K at once",
+    )  # fmt: skip
+    group.add_argument(
+        "--executor", choices=EXECUTORS, default=None,
+        help="local: submitit.LocalExecutor on this machine (default); slurm: "
+        "submitit.AutoExecutor(cluster='slurm'), one job array",
+    )  # fmt: skip
+    group.add_argument("--partition", default=None, metavar="P", help="Slurm partition")
+    group.add_argument(
+        "--gpus-per-job", type=_at_least(0), default=None, metavar="G",
+        help="GPUs per job (gpus_per_node; default: Slurm 0, local jobs see this process's GPUs)",
+    )  # fmt: skip
+    group.add_argument(
+        "--time-limit", type=_at_least(1), default=None, metavar="MIN",
+        help=f"wall-clock limit per job in minutes (timeout_min; default {DEFAULT_TIME_LIMIT_MIN})",
+    )  # fmt: skip
+    group.add_argument(
+        "--cpus-per-job", type=_at_least(1), default=None, metavar="C",
+        help="Slurm CPUs per job (cpus_per_task; default: the runs' --threads)",
+    )  # fmt: skip

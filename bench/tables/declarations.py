@@ -51,6 +51,8 @@ class Row:
     batch size the paper's row used (Table 4): ours is the profile's batch size scaled by
     `paper_batch_size / 32`, so a row at the paper's 32 runs at the profile's own batch size.
     `medium`, when set, makes the row read that contact medium's test metrics (Table 3).
+    `split`, when set, is the row's own split protocol (the hold-out table); otherwise the
+    regeneration's `--split` applies.
     """
 
     key: str
@@ -60,6 +62,7 @@ class Row:
     sets: tuple[tuple[str, object], ...] = ()
     paper_batch_size: int = PAPER_BATCH_SIZE
     medium: str | None = None
+    split: str | None = None
 
     def run_sets(self, profile: Profile) -> dict[str, Any]:
         """The `sets` argument of `resolve_config` for this row under `profile`."""
@@ -75,6 +78,8 @@ class Row:
         parts += [f"{k}={format_setting(v)}" for k, v in sorted(self.run_sets(profile).items())]
         if self.medium:
             parts.append(f"object={self.medium}")
+        if self.split:
+            parts.append(f"split={self.split}")
         return " ".join(parts)
 
 
@@ -146,6 +151,8 @@ class Table:
     rows: tuple[Row, ...]
     columns: tuple[Column, ...]
     notes: tuple[str, ...] = ()
+    in_paper: bool = True  # False: a table of ours, with no `results/paper/` values
+    file_stem: str | None = None  # output file name without suffix (default tableN)
 
     def row(self, key: str) -> Row:
         for row in self.rows:
@@ -345,6 +352,45 @@ TABLES: dict[str, Table] = {
         ),
     ),
 }
+
+#: The Tables of the paper, as `bench table all` regenerates them.
+PAPER_TABLES = tuple(TABLES)
+
+#: The hold-out table (ours, chuazh-style generalisation): TDL simplified and the two
+#: strongest baselines of the quick Table 1, each trained on all conditions but one object
+#: (or one illumination) and tested on the held-out ones.
+HOLDOUT_MODELS = ("tdl_simplified", "c3d_attention_lstm", "resnet50")
+HOLDOUT_CONDITIONS = (
+    *(("object", obj) for obj in MEDIA),
+    *(("lux", lux) for lux in (350, 550, 750)),
+)
+_R2_OURS = Column("r2", "R2", "test_r2", in_paper=False)
+_RMSE_OURS = Column("rmse", "RMSE", "test_rmse", in_paper=False)
+TABLES["holdout"] = Table(
+    number="holdout",
+    caption="Held-out conditions: trained without one object or one illumination, tested on it "
+    "(not in the paper).",
+    label_header="Model, held out",
+    rows=tuple(
+        Row(
+            f"{model}-{key}{value}",
+            f"{model}, {key} {value} held out",
+            model,
+            split=f"condition:{key}={value}",
+        )  # fmt: skip
+        for model in HOLDOUT_MODELS
+        for key, value in HOLDOUT_CONDITIONS
+    ),
+    columns=(_R2_OURS, _RMSE_OURS),
+    notes=(
+        "Every row trains on the other conditions (8 of the 9 remaining folds, the 9th for "
+        "validation) and tests on every target of the held-out object or light: no frame of a "
+        "held-out condition is seen in training.",
+        "Compare R2 with the random-split Table 1 row of the same model (leakage and "
+        "generalisation) and with the noise floor of the data.",
+    ),
+    in_paper=False,
+)
 
 #: The run whose loss curves and prediction trace are Figures 3 and 4: Table 1 (h).
 FIGURE_ROW = ("1", "h")

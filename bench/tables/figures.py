@@ -1,4 +1,5 @@
-"""Figures 3 and 4 of a regeneration: loss curves and prediction trace of the `FIGURE_ROW` run."""
+"""Figures of a regeneration: Figures 3 and 4 (loss curves and prediction trace of the
+`FIGURE_ROW` run) and the budget view (validation R2 by training time, every Table 1 row)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,30 @@ def write_figures(book: RunBook, folder: Path, suffix: str) -> list[Path]:
             title=f"Figure 4: predicted vs true force ({scale}, run {run_id[:8]})",
         ),
     ]
+
+
+def write_budget_figure(book: RunBook, folder: Path, suffix: str) -> Path | None:
+    """`figure_budget{suffix}.png`: validation R2 against cumulative training seconds of
+    every Table 1 row's seed-0 run, from its logged per-epoch metrics."""
+    from bench.figures import plot_budget
+
+    curves = {}
+    for row in TABLES["1"].rows:
+        attempt = book.attempt(row, 0)
+        if attempt.run is None:
+            continue
+        run_id = attempt.run.info.run_id
+        r2 = {m.step: m.value for m in book.client.get_metric_history(run_id, "val_r2")}
+        seconds = {m.step: m.value for m in book.client.get_metric_history(run_id, "epoch_seconds")}
+        steps = sorted(set(r2) & set(seconds))
+        if steps:
+            curves[row.label] = pd.DataFrame(
+                {
+                    "seconds": pd.Series([seconds[s] for s in steps]).cumsum(),
+                    "val_r2": [r2[s] for s in steps],
+                }  # fmt: skip
+            )
+    if not curves:
+        return None
+    title = f"Validation R2 by training time ({book.profile.name} profile, seed 0)"
+    return plot_budget(curves, folder / f"figure_budget{suffix}.png", title=title)

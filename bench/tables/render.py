@@ -54,13 +54,13 @@ def output_suffix(split: str, seeds: int, default_seeds: int = 1) -> str:
 # --------------------------------------------------------------------------- CSV
 
 
-def _record(table: Table, result: RowResult, paper: pd.DataFrame, profile: Profile) -> dict:
+def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile: Profile) -> dict:
     """One CSV row: the row's identity, then per column ours, [std,] paper, diff."""
     row = result.row
     record: dict[str, Any] = {
         "key": row.key,
         "label": row.label,
-        "paper_label": paper.loc[row.key, table.label_header],
+        "paper_label": "" if paper is None else paper.loc[row.key, table.label_header],
         "configuration": row.describe(profile),
         "status": result.status,
         "seeds": len(result.finished),
@@ -76,13 +76,17 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame, profile: Profi
             theirs = float(paper.loc[row.key, column.header])
             record[f"{column.name}_paper"] = theirs
             record[f"{column.name}_diff"] = ours - theirs
+    if result.r2_random is not None:
+        # Leakage: how much the random split flatters the row (paper protocol vs this one).
+        record["r2_random"] = result.r2_random
+        record["inflation"] = result.r2_random - result.values.get("r2", _NAN)
     record["error"] = result.reason
     return record
 
 
 def table_frame(table: Table, results: list[RowResult], profile: Profile) -> pd.DataFrame:
     """The CSV of a regenerated table: ours, the paper's and the difference per column."""
-    paper = load_paper_table(table.number)
+    paper = load_paper_table(table.number) if table.in_paper else None
     return pd.DataFrame.from_records([_record(table, r, paper, profile) for r in results])
 
 
@@ -162,9 +166,42 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"`{book.experiment or f'visforce-{profile.name}'}`",
     ]
     lines += [f"- {column.note}" for column in table.columns if column.note]
-    lines.append("- Diff = ours - paper. Only FINISHED MLflow runs enter the table.")
+    lines += _noise_floor_line(runs)
+    lines.append(
+        "- Diff = ours - paper. Only FINISHED MLflow runs enter the table."
+        if table.in_paper
+        else "- A table of ours: the paper has no such table. Only FINISHED MLflow runs enter it."
+    )
     lines += [f"- {note}" for note in table.notes]
     return lines
+
+
+def _noise_floor_line(runs: list) -> list[str]:
+    """The synthetic data's noise floor (meta.json): the best R2 the load-cell noise allows."""
+    meta = _synthetic_meta(runs[0]) if runs else None
+    floor = (meta or {}).get("noise_floor", {})
+    if "r2" not in floor:
+        return []
+    return [f"- Noise floor of the synthetic data (meta.json): R2 {floor['r2']:.4f}, "
+            f"MSE {floor.get('mse', float('nan')):.5f} on normalised force; no model can do "
+            "better given the load-cell noise."]  # fmt: skip
+
+
+def _synthetic_meta(run) -> dict | None:
+    """meta.json of the synthetic dataset a run trained on, or None (real data)."""
+    import json
+
+    data = run.data.params.get("data", "")
+    if not data.startswith("synthetic:"):
+        return None
+    from bench.data.synth import ensure_synthetic
+
+    _, profile, seed = data.split(":")
+    try:
+        path = ensure_synthetic(profile, seed=int(seed[4:]), progress=False)
+        return json.loads((path / "meta.json").read_text())
+    except Exception:  # the floor is context, not a result: leave it out when unreadable
+        return None
 
 
 def _tracking_uri() -> str:
@@ -190,6 +227,9 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
             if column.in_paper
             else [column.header]
         )
+    leakage = "inflation" in frame.columns
+    if leakage:
+        head += ["R2 random split", "Inflation (R2 random - R2 here)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for result, (_, record) in zip(results, frame.iterrows()):
         status = result.status + (": " + result.reason if result.reason else "")
@@ -202,6 +242,11 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
                     _cell(record[f"{name}_paper"], number_format),
                     _cell(record[f"{name}_diff"], number_format, sign=True),
                 ]
+        if leakage:
+            cells += [
+                _cell(record["r2_random"], ".4f"),
+                _cell(record["inflation"], ".4f", sign=True),
+            ]
         lines.append(_markdown_row(cells))
     return lines
 

@@ -41,6 +41,7 @@ class RowResult:
     stds: dict[str, float] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     per_seed: dict[int, dict[str, float]] = field(default_factory=dict)  # seed -> values
+    r2_random: float | None = None  # mean R2 of the same row on the random split (leakage)
 
     def training(self) -> str:
         """How training ended, per FINISHED seed: `epochs 9, 12, 14 of 20; rule 3/3`."""
@@ -86,7 +87,14 @@ class RunBook:
     """
 
     def __init__(
-        self, *, profile: str, data: str | None, split: str, experiment: str | None, progress: bool
+        self,
+        *,
+        profile: str,
+        data: str | None,
+        split: str,
+        experiment: str | None,
+        progress: bool,
+        threads: int | None = None,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
@@ -95,30 +103,61 @@ class RunBook:
         self.split = split
         self.experiment = experiment
         self.progress = progress
+        # Every run's `threads` setting (part of its hash); None: the harness's default.
+        self.threads = threads
         self._attempts: dict[tuple, Attempt] = {}
         self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
         self._mlflow = None
 
     def attempt(self, row: Row, seed: int) -> Attempt:
         sets = row.run_sets(self.profile)
-        key = (row.model, row.window, tuple(sorted(sets.items(), key=lambda kv: kv[0])), seed)
+        split = row.split or self.split
+        key = (row.model, row.window, tuple(sorted(sets.items(), key=lambda kv: kv[0])), seed,
+               split)  # fmt: skip
         if key not in self._attempts:
-            self._attempts[key] = self._run(row, sets, seed)
+            self._attempts[key] = self._run(row, sets, seed, split)
         return self._attempts[key]
 
-    def _run(self, row: Row, sets: dict[str, Any], seed: int) -> Attempt:
+    def _config(self, row: Row, sets: dict[str, Any], seed: int, split: str):
+        return _harness().resolve_config(**self._arguments(row, sets, seed, split))
+
+    def _arguments(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> dict:
+        """The keyword arguments of `resolve_config` for `row` at `seed`, the book's
+        `threads` (when given) among its `sets`."""
+        sets = dict(sets) if self.threads is None else {**sets, "threads": self.threads}
+        return dict(model=row.model, profile=self.profile.name, data=self.data,
+                    window=row.window, split=split, seed=seed, sets=sets)  # fmt: skip
+
+    def key(self, row: Row, seed: int) -> tuple:
+        """What `attempt` files `row` at `seed` under: rows with one key share one run."""
+        sets = row.run_sets(self.profile)
+        return (row.model, row.window, tuple(sorted(sets.items(), key=lambda kv: kv[0])), seed,
+                row.split or self.split)  # fmt: skip
+
+    def arguments(self, row: Row, seed: int) -> dict:
+        """The keyword arguments of `resolve_config` that `attempt` resolves `row` with at
+        `seed` (so a job elsewhere resolves the very same configuration)."""
+        return self._arguments(row, row.run_sets(self.profile), seed, row.split or self.split)
+
+    def record(self, row: Row, seed: int, attempt: Attempt) -> None:
+        """Take `attempt` as the outcome of `row` at `seed`: `attempt` then returns it and
+        asks the harness nothing (a job that failed elsewhere renders as failed)."""
+        self._attempts[self.key(row, seed)] = attempt
+
+    def lookup(self, row: Row, seed: int, split: str):
+        """The FINISHED run of `row` at `seed` under another split, without training; None
+        when there is none (the grouped Table 1's inflation reads the random runs)."""
+        try:
+            config = self._config(row, row.run_sets(self.profile), seed, split)
+            return _harness().find_run(config, experiment=self.experiment)
+        except Exception:  # no run to compare with is no error of this table
+            return None
+
+    def _run(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> Attempt:
         attempt = Attempt(seed=seed)
         harness = _harness()
         try:
-            config = harness.resolve_config(
-                row.model,
-                profile=self.profile.name,
-                data=self.data,
-                window=row.window,
-                split=self.split,
-                seed=seed,
-                sets=dict(sets),
-            )
+            config = self._config(row, sets, seed, split)
             outcome = harness.run(config, experiment=self.experiment, progress=self.progress)
         except Exception as err:  # a failing row is reported, the other rows still render
             attempt.error = f"{type(err).__name__}: {err}"
@@ -214,6 +253,10 @@ def collect(book: RunBook, table: Table, seeds: int) -> list[RowResult]:
             values, problems = _run_values(book, table, row, attempt.run)
             result.per_seed[attempt.seed] = values
             result.problems += problems
+        if book.split != "random" and any(c.name == "r2" for c in table.columns):
+            reference = [book.lookup(row, seed, "random") for seed in range(seeds)]
+            r2 = [run.data.metrics.get("test_r2") for run in reference if run is not None]
+            result.r2_random = sum(r2) / len(r2) if r2 else float("nan")
         if result.per_seed and not result.problems:
             frame = pd.DataFrame(list(result.per_seed.values()))
             result.values = frame.mean().to_dict()

@@ -1,0 +1,118 @@
+"""Two studies that say how far the reduced quick profile can be believed.
+
+    python benchmarks/studies.py precision [--profile quick] [--seeds 3]
+    python benchmarks/studies.py fidelity  [--profile quick] [--factor 4]
+
+precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
+  the seeds; the profile keeps bf16 only if, for all three, bf16's mean test R2 is within one
+  fp32 seed-std of fp32's mean. Writes `results/<profile>/precision.md`.
+fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified at the profile's budget and at
+  `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
+  the two rankings. Writes `results/<profile>/fidelity.md`.
+
+Every number comes from a FINISHED MLflow run that the harness trains or reuses (same cache as
+`bench run`), and each report lists its run ids.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import statistics
+from pathlib import Path
+
+from bench import harness
+from bench.config import PROFILES
+from bench.tracking import git_commit
+
+PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
+FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
+
+
+def _run(model: str, profile: str, seed: int, sets: dict) -> dict:
+    config = harness.resolve_config(model, profile=profile, seed=seed, sets=sets)
+    outcome = harness.run(config, progress=False)
+    return {"run_id": outcome.run_id, **outcome.metrics}
+
+
+def kendall_tau(first: list[str], second: list[str]) -> float:
+    """Kendall's tau-a between two rankings of the same items (1: same order, -1: reversed)."""
+    position = {item: i for i, item in enumerate(second)}
+    pairs = list(itertools.combinations(first, 2))
+    concordant = sum(position[a] < position[b] for a, b in pairs)
+    return (2 * concordant - len(pairs)) / len(pairs) if pairs else float("nan")
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    std = statistics.stdev(values) if len(values) > 1 else float("nan")
+    return statistics.fmean(values), std
+
+
+def precision(profile: str, seeds: int) -> list[str]:
+    lines = [f"# Precision: bf16 autocast against fp32 ({profile} profile, seeds 0-{seeds - 1})",
+             "", f"Code commit {git_commit()}. Test R2, mean ± sample std over seeds; seconds "
+             "of training per run (mean).", "",
+             "| Model | fp32 R2 | bf16 R2 | bf16 - fp32 | within one fp32 std | fp32 s | bf16 s | runs |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    verdicts = []
+    for model in PRECISION_MODELS:
+        runs = {amp: [_run(model, profile, s, {"amp": amp}) for s in range(seeds)]
+                for amp in ("off", "bf16")}  # fmt: skip
+        (m32, s32), (m16, _) = (_mean_std([r["test_r2"] for r in runs[a]]) for a in ("off", "bf16"))
+        close = abs(m16 - m32) <= s32
+        verdicts.append(close)
+        seconds = {a: statistics.fmean(r["train_minutes"] * 60 for r in runs[a]) for a in runs}
+        ids = ", ".join(r["run_id"][:8] for a in runs for r in runs[a])
+        lines.append(f"| {model} | {m32:.4f} ± {s32:.4f} | {m16:.4f} | {m16 - m32:+.4f} | "
+                     f"{'yes' if close else 'no'} | {seconds['off']:.0f} | {seconds['bf16']:.0f} "
+                     f"| {ids} |")  # fmt: skip
+    keep = all(verdicts)
+    lines += ["", f"Rule: keep bf16 only if it is within one fp32 seed-std for all three: "
+              f"**{'keep bf16' if keep else 'train in fp32'}** (the profile now uses "
+              f"`amp={PROFILES[profile].amp}`)."]  # fmt: skip
+    return lines
+
+
+def fidelity(profile: str, factor: int) -> list[str]:
+    budget = PROFILES[profile].epochs
+    short = {m: _run(m, profile, 0, {}) for m in FIDELITY_MODELS}
+    long = {m: _run(m, profile, 0, {"epochs": budget * factor, "patience": 0})
+            for m in FIDELITY_MODELS}  # fmt: skip
+    rank_short = sorted(FIDELITY_MODELS, key=lambda m: -short[m]["test_r2"])
+    rank_long = sorted(FIDELITY_MODELS, key=lambda m: -long[m]["test_r2"])
+    tau = kendall_tau(rank_short, rank_long)
+    lines = [f"# Fidelity of the {profile} profile: its ranking against {factor}x the budget",
+             "", f"Code commit {git_commit()}. Seed 0; `{profile}`: its own budget ({budget} "
+             f"epochs, stopping rule as the profile sets it); long: {budget * factor} epochs, no "
+             "stopping rule.", "",
+             f"| Model | R2 {profile} | epochs | rank | R2 long | epochs | rank | runs |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for m in FIDELITY_MODELS:
+        lines.append(f"| {m} | {short[m]['test_r2']:.4f} | {short[m]['epochs_trained']:.0f} | "
+                     f"{rank_short.index(m) + 1} | {long[m]['test_r2']:.4f} | "
+                     f"{long[m]['epochs_trained']:.0f} | {rank_long.index(m) + 1} | "
+                     f"{short[m]['run_id'][:8]}, {long[m]['run_id'][:8]} |")  # fmt: skip
+    lines += ["", f"Kendall's tau between the two rankings: **{tau:+.3f}** (1: same order)."]
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", choices=("precision", "fidelity"))
+    parser.add_argument("--profile", default="quick", choices=list(PROFILES))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--factor", type=int, default=4)
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args()
+    if args.study == "precision":
+        lines = precision(args.profile, args.seeds)
+    else:
+        lines = fidelity(args.profile, args.factor)
+    path = Path(args.out) / args.profile / f"{args.study}.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(path.read_text())
+
+
+if __name__ == "__main__":
+    main()

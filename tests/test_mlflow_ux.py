@@ -1,0 +1,137 @@
+"""What the MLflow UI shows of a run: a name that says what differs from the profile, a
+description, the dataset as a run input (the runs table's Dataset column), an experiment
+description, and the UI address that `bench ui` prints."""
+
+from __future__ import annotations
+
+import dataclasses
+import http.server
+import json
+import threading
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.cli import main
+
+
+@pytest.fixture(scope="module")
+def tracking(tmp_path_factory):
+    """One tracking store and cache for the module."""
+    root = tmp_path_factory.mktemp("ux")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
+    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
+    mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
+    yield root
+    mp.undo()
+
+
+@pytest.mark.slow
+def test_ablation_run_is_named_described_and_has_its_dataset(tracking):
+    argv = ["run", "--model", "tdl_full", "--profile", "smoke", "--set", "pathways=scene",
+            "--set", "augment=false"]  # fmt: skip
+    assert main(argv) == 0
+    client = MlflowClient()
+    experiment = client.get_experiment_by_name("visforce-smoke")
+    (found,) = client.search_runs([experiment.experiment_id])
+    run = client.get_run(found.info.run_id)
+    name, tags = run.info.run_name, run.data.tags
+    assert name.startswith("tdl_full-smoke-w32-s0-"), name
+    assert "pathways=scene" in name and "augment=False" in name, name
+    note = tags["mlflow.note.content"]
+    assert "smoke" in note and harness.PROFILES["smoke"].description in note
+    assert tags["bench.data_hash"] in note and tags["bench.resume_command"] in note
+    assert "pathways=scene" in note and "augment=False" in note
+    (dataset_input,) = run.inputs.dataset_inputs
+    dataset = dataset_input.dataset
+    assert dataset.name == tags["bench.data_name"] == "synthetic-smoke"
+    assert dataset.digest == tags["bench.data_hash"][:16]
+    recorded = json.loads(
+        Path(client.download_artifacts(run.info.run_id, "config.json")).read_text()
+    )
+    assert dataset.source_type == "local"
+    assert json.loads(dataset.source) == {"uri": recorded["data"]["path"]}
+    input_tags = {tag.key: tag.value for tag in dataset_input.tags}
+    assert input_tags["mlflow.data.context"] == "random"
+    assert input_tags["bench.data_hash"] == tags["bench.data_hash"]
+    described = client.get_experiment(experiment.experiment_id).tags
+    assert "smoke" in described["mlflow.note.content"]
+    assert described["mlflow.experimentKind"] == "custom_model_development"
+    page = harness._ui_url("http://127.0.0.1:5000", "visforce-smoke", local=True)
+    assert page == (
+        f"http://127.0.0.1:5000/#/experiments/{experiment.experiment_id}"
+        "?workflowType=machine_learning"
+    )
+
+
+def _config(model: str = "tdl_full", **kwargs):
+    return harness.resolve_config(model, profile="smoke", **kwargs)
+
+
+def test_run_names_show_what_differs_from_the_profile():
+    assert harness._run_name(_config("tdl_simplified")) == "tdl_simplified-smoke-w32-s0"
+    ablation = _config(sets={"pathways": "scene", "augment": False})
+    assert harness._run_name(ablation) == "tdl_full-smoke-w32-s0-pathways=scene-augment=False"
+    # A setting equal to the profile's, and threads, say nothing; a split other than random does.
+    other = _config(seed=2, split="condition:object=sponge", sets={"threads": 2, "epochs": 2})
+    assert harness._run_name(other) == "tdl_full-smoke-w32-s2-split=condition:object=sponge"
+
+
+def test_a_very_long_run_name_is_cut_to_mlflows_limit_and_stays_distinct():
+    base = _config()
+    many = {f"argument_{i}": "v" * 30 for i in range(20)}
+    long = dataclasses.replace(base, model_args=many)
+    other = dataclasses.replace(base, model_args={**many, "argument_19": "w" * 30})
+    names = [harness._run_name(long), harness._run_name(other)]
+    assert all(len(name) <= 250 for name in names) and names[0] != names[1]
+    assert names[0].startswith("tdl_full-smoke-w32-s0-argument_0=" + "v" * 30 + "-")
+    assert "more-" in names[0]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _no_server(*args, **kwargs):
+    raise AssertionError("bench ui started a server although a tracking server serves the UI")
+
+
+def test_bench_ui_with_a_tracking_server_prints_its_url_and_starts_nothing(monkeypatch, capsys):
+    class Answer(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # the REST call that finds an experiment's id by its name
+            known = "get-by-name" in self.path and "visforce-quick" in self.path
+            self.send_response(200 if known else 404)
+            self.end_headers()
+            self.wfile.write(json.dumps({"experiment": {"experiment_id": "7"}}).encode())
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Answer)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        uri = f"http://127.0.0.1:{server.server_port}"
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+        monkeypatch.setattr("subprocess.Popen", _no_server)
+        assert main(["ui"]) == 0
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert f"{uri}/#/experiments/7?workflowType=machine_learning" in capsys.readouterr().out
+
+
+def test_bench_ui_with_a_tracking_server_that_is_down_prints_the_experiments_list(
+    monkeypatch, capsys
+):
+    uri = f"http://127.0.0.1:{_free_port()}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setattr("subprocess.Popen", _no_server)
+    assert main(["ui", "--port", "5999"]) == 0
+    assert f"{uri}/#/experiments?workflowType=machine_learning" in capsys.readouterr().out
