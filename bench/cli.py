@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = argv  # the command as given (`bench run --nproc N` starts it again)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt as err:

@@ -44,6 +44,7 @@ class Profile:
     min_delta: float = 0.0
     schedule: str = "none"  # learning rate over the budget: none | cosine | onecycle
     seeds: int = 1  # training seeds a table reports (mean +- std over seeds 0..seeds-1)
+    threads: int | None = None  # CPU threads of a run; None: `default_threads()`
 
 
 PROFILES: dict[str, Profile] = {
@@ -59,6 +60,9 @@ PROFILES: dict[str, Profile] = {
         target_stride=2,
         timing_repeats=3,
         description="seconds per model; for tests and CI",
+        # One thread: as fast as two at this size, and unaffected by a busy neighbour
+        # (benchmarks/contention.py: 0.95x of its time alone, against 3.3x for two threads).
+        threads=1,
     ),
     "quick": Profile(
         name="quick",
@@ -135,6 +139,10 @@ class RunConfig:
     # same run on 1 and on 2 threads differs in the last digits and then beyond: the count
     # is part of the result, hashed and recorded (docs/architecture.md, "The run cache").
     threads: int = 1
+    # Processes of one DDP run (torchrun's WORLD_SIZE): BatchNorm statistics are per rank, so
+    # the result depends on it; hashed like the thread count.
+    world_size: int = 1
+    sync_bn: bool = False  # SyncBatchNorm across ranks (GPUs only)
     model_args: dict[str, Any] = field(default_factory=dict)
     # Not part of the result: excluded from the hash.
     device: str = "auto"
@@ -162,7 +170,7 @@ NOT_HASHED = frozenset({"device", "num_workers"})
 SETTABLE = tuple(
     f.name
     for f in fields(RunConfig)
-    if f.name not in {"model", "profile", "data", "split", "model_args"}
+    if f.name not in {"model", "profile", "data", "split", "model_args", "world_size"}
 )
 
 
@@ -247,6 +255,8 @@ CONSTRAINTS: dict[str, Constraint] = {
     "data_seed": Constraint("int", 0),
     "timing_repeats": Constraint("int", 1),
     "threads": Constraint("int", 1),
+    "world_size": Constraint("int", 1),
+    "sync_bn": Constraint("bool"),
     "device": Constraint("text"),
     "num_workers": Constraint("int", 0),
 }
@@ -257,6 +267,11 @@ def validate(config: RunConfig) -> None:
     key; types are checked before ranges. Runs before anything is trained or logged."""
     for name, constraint in CONSTRAINTS.items():
         constraint.check(name, getattr(config, name))
+    if config.world_size > config.batch_size:
+        raise ValueError(
+            f"batch_size must be at least the number of processes ({config.world_size}): the "
+            f"global batch is split across them, got {config.batch_size}"
+        )
     split = config.split
     if split not in {"random", "grouped"} and not (
         isinstance(split, str) and split.startswith("condition:") and "=" in split

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import sys
 import tempfile
@@ -67,7 +68,8 @@ def _profile_values(profile: str) -> dict:
         "patience": prof.patience,
         "min_delta": prof.min_delta,
         "schedule": prof.schedule,
-        "threads": default_threads(),
+        "threads": prof.threads or default_threads(),
+        "world_size": int(os.environ.get("WORLD_SIZE", "1")),
     }
 
 
@@ -262,10 +264,14 @@ def run(
     One configuration trains once: a second process asking for it at the same time waits
     (a lock per config hash) and then reuses the first one's run.
     """
+    from bench.distributed import Distributed
     from bench.runtime import Runtime
     from bench.tracking import file_lock, open_store
     from bench.train import decode_frames
 
+    dist = Distributed.from_env(resolve_device_type(config.device))
+    if not dist.is_main:
+        return _follow_rank_zero(config, dist, resume)
     data = prepare_data(config, progress=progress)
     code = code_version(config.model)
     chash = config_hash(config, data_hash=data.content_hash, code=code)
@@ -278,10 +284,38 @@ def run(
         _wait_for_twins(exp_id, chash, resume)
         existing = _existing_outcome(exp_id, chash, force, resume)
         if existing is not None:
+            dist.broadcast(None)  # the other ranks have nothing to train
             return existing
-        runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads)
+        runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads,
+                                 dist)  # fmt: skip
+        if config.sync_bn and runtime.device.type != "cuda":
+            raise ValueError("sync_bn=true needs GPUs (SyncBatchNorm has no CPU implementation)")
         decode_frames(config, data, progress=progress)  # bad images fail here, before any run
         return _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress)
+
+
+def resolve_device_type(device: str) -> str:
+    from bench.runtime import resolve_device
+
+    return resolve_device(device).type
+
+
+def _follow_rank_zero(config: RunConfig, dist, resume: str | None) -> RunOutcome:
+    """A rank other than 0 under torchrun: wait for rank 0's run (it prepared the data and
+    the frame cache and started the MLflow run), then train this rank's shards of it."""
+    from bench.runtime import Runtime
+    from bench.train import decode_frames, train_and_test
+
+    run_id = dist.broadcast(None)
+    if run_id is None:
+        return RunOutcome("", "FINISHED", True, {})
+    data = prepare_data(config, progress=False)
+    decode_frames(config, data, progress=False)
+    runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads,
+                             dist)  # fmt: skip
+    train_and_test(config, data, runtime, checkpoint=checkpoint_path(run_id),
+                   resume=resume is not None, progress=False)  # fmt: skip
+    return RunOutcome(run_id, "FINISHED", False, {})
 
 
 def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -> RunOutcome:
@@ -296,6 +330,7 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
                               run_name=None if resume else _run_name(config),
                               log_system_metrics=True)  # fmt: skip
     run_id = active.info.run_id
+    runtime.dist.broadcast(run_id)  # under torchrun: the other ranks train this run
     try:
         with _signals_as_interrupt():
             mlflow.set_tags({**_tags(config, data, runtime, chash, code, run_id), **process_tags()})
@@ -551,6 +586,13 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="processes of one DDP run (starts torchrun --nproc-per-node N; gloo on CPU, "
+        "nccl on GPUs)",
+    )
+    p.add_argument(
         "--allow-gaps",
         action="store_true",
         help="accept frames without labels (and labels without frames)",
@@ -576,9 +618,32 @@ def register(subparsers) -> None:
     r.set_defaults(func=_cmd_runs)
 
 
+def _torchrun(nproc: int, given: list[str]) -> int:
+    """Run this very command again under torchrun with `nproc` processes on this machine
+    (model files reach the ranks through VISFORCE_MODEL_FILES)."""
+    import subprocess
+
+    argv, skip = [], False
+    for word in given:
+        if skip:
+            skip = False
+        elif word == "--nproc":
+            skip = True
+        elif not word.startswith("--nproc="):
+            argv.append(word)
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+               f"--nproc-per-node={nproc}", "-m", "bench", *argv]  # fmt: skip
+    return subprocess.call(command)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from bench.data.layout import DatasetError
 
+    if args.nproc < 1:
+        print(f"error: --nproc must be >= 1, got {args.nproc}", file=sys.stderr)
+        return 2
+    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        return _torchrun(args.nproc, getattr(args, "argv", sys.argv[1:]))
     try:
         sets = parse_sets(args.set)
         if args.allow_gaps:
@@ -717,6 +782,8 @@ def resume_command(config: RunConfig, run_id: str) -> str:
         if key not in ("window", "seed", "device", "num_workers") and value != getattr(base, key):
             words += ["--set", f"{key}={value}"]
     words += [item for k, v in config.model_args.items() for item in ("--set", f"{k}={v}")]
+    if config.world_size > 1:
+        words += ["--nproc", str(config.world_size)]
     return shlex.join([*words, "--resume", run_id])
 
 

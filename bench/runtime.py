@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import platform
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
+
+from bench.distributed import Distributed
 
 AMP_MODES = ("off", "bf16", "fp16")
 
@@ -53,11 +55,13 @@ def apply_channels_last(model: nn.Module) -> nn.Module:
 
 @dataclass(frozen=True)
 class Runtime:
-    """Device, autocast precision (`amp`: off | bf16 | fp16) and memory format of a run."""
+    """Device, autocast precision (`amp`: off | bf16 | fp16), memory format and, under
+    torchrun, this process's place among the ranks of a run."""
 
     device: torch.device
     amp: str = "off"
     channels_last: bool = False
+    dist: Distributed = field(default_factory=Distributed)
 
     def __post_init__(self) -> None:
         if self.amp not in AMP_MODES:
@@ -72,12 +76,19 @@ class Runtime:
         amp: str = "off",
         channels_last: bool = False,
         threads: int | None = None,
+        dist: Distributed | None = None,
     ) -> Runtime:
         """The runtime of a run; `threads` sets torch's intra-op thread count, which changes
-        a CPU run's numbers (it is part of the run's configuration)."""
+        a CPU run's numbers (it is part of the run's configuration). Under torchrun on GPUs
+        each rank takes the GPU of its local rank."""
         if threads is not None:
             torch.set_num_threads(threads)
-        return cls(resolve_device(device), amp, channels_last)
+        dist = dist or Distributed()
+        resolved = resolve_device(device)
+        if dist.active and resolved.type == "cuda":
+            resolved = torch.device("cuda", dist.local_rank)
+            torch.cuda.set_device(resolved)
+        return cls(resolved, amp, channels_last, dist)
 
     def autocast(self):
         """The autocast context of the run's precision (a no-op for amp=off)."""

@@ -584,7 +584,7 @@ def train_and_test(
 
     Under torchrun (`dist` active) every rank trains its shard through DDP; rank 0 alone
     tests, and the other ranks hand back no test result."""
-    dist = dist or Distributed()
+    dist = dist or runtime.dist
     norm = fit_normalisation(data)
     targets = np.asarray(norm.force.transform(data.frames["force"].to_numpy(np.float64)),
                          dtype=np.float32)  # fmt: skip

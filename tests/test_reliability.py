@@ -169,11 +169,15 @@ def test_bad_values_exit_2_before_any_run(store, capsys, argv, named):
     assert _runs() == []
 
 
-def test_thread_count_is_part_of_the_configuration(store):
+def test_thread_count_is_part_of_the_configuration(store, monkeypatch):
     one = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 1})
     two = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 2})
     assert config_hash(one, data_hash="d", code="c") != config_hash(two, data_hash="d", code="c")
-    assert harness.resolve_config("tdl_simplified", profile="smoke").threads == 1  # OMP_NUM_THREADS
+    # smoke fixes one thread (as fast, and immune to a busy neighbour); other profiles take
+    # OMP_NUM_THREADS, else the cores this process may use.
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert harness.resolve_config("tdl_simplified", profile="smoke").threads == 1
+    assert harness.resolve_config("tdl_simplified", profile="quick").threads == 2
 
 
 def _free_port() -> int:
