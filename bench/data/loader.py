@@ -136,6 +136,9 @@ def make_loader(
         raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
     generator = torch.Generator()
     generator.manual_seed(int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0]))
+    # With workers: keep them across the loader's epochs and let each prepare batches ahead,
+    # so a GPU is not left waiting for clips (order and seeds do not depend on either).
+    ahead = {"persistent_workers": True, "prefetch_factor": 4} if num_workers > 0 else {}
     return DataLoader(
         dataset,
         batch_size=batch_size,
@@ -146,6 +149,7 @@ def make_loader(
         pin_memory=torch.cuda.is_available(),
         drop_last=drop_last,
         worker_init_fn=_seed_worker,
+        **ahead,
     )
 
 
