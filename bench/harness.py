@@ -673,8 +673,6 @@ def _cmd_ui(args: argparse.Namespace) -> int:
     (Ctrl-C, SIGTERM, SIGHUP): no server is left behind serving. Prints the URL of the
     default experiment's runs page in MLflow's classic training view. A tracking server
     (an http(s) tracking URI) already serves the UI: its URL is printed, nothing started."""
-    import os
-    import subprocess
 
     import mlflow
 
@@ -690,17 +688,28 @@ def _cmd_ui(args: argparse.Namespace) -> int:
     command = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
                "--host", "127.0.0.1", "--port", str(args.port)]  # fmt: skip
 
+    try:
+        with server_process_group(command) as server:
+            return server.wait()
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP as `Terminated`: a requested stop
+        return 0
+
+
+@contextlib.contextmanager
+def server_process_group(command: list[str]):
+    """`command` started as a server in its own process group, stopped (the whole group)
+    however the `with` block ends. SIGTERM and SIGHUP arrive as `Terminated`; the handlers
+    are installed before the server starts, so a signal during its start still stops it."""
+    import subprocess
+
     def stop(signum=None, frame=None):
         raise Terminated(signal.Signals(signum).name if signum else "")
 
-    # Handlers first: a signal that arrives while the server starts still stops it.
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
     server = None
     try:
         server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
-        return server.wait()
-    except KeyboardInterrupt:
-        return 0
+        yield server
     finally:
         if server is not None:
             _stop_process_group(server)

@@ -34,14 +34,12 @@ migrations before the workers start). The server binds to 127.0.0.1 unless `--ho
 otherwise; when it listens on other interfaces, `--allowed-hosts` names the host names that
 clients use (MLflow refuses unknown Host headers). It runs in its own process group and is
 stopped with this command however the command ends (Ctrl-C, SIGTERM, SIGHUP), as `bench ui`
-does (`bench.harness._stop_process_group`).
+does (`bench.harness.server_process_group`).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -51,7 +49,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
-from bench.harness import Terminated, _stop_process_group
+from bench.harness import server_process_group
 
 #: Seconds between two `/health` probes while the server starts.
 _PROBE_EVERY = 0.5
@@ -202,27 +200,18 @@ def _cmd_server(args: argparse.Namespace) -> int:
     print(f"starting the MLflow server: backend {shown_uri(backend)}, "
           f"artifacts {destination}", flush=True)  # fmt: skip
 
-    def stop(signum=None, frame=None):
-        raise Terminated(signal.Signals(signum).name if signum else "")
-
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    server = None
     try:
-        server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
-        if not wait_until_ready(server, _probe_url(args.host, args.port)):
-            print(f"error: the MLflow server exited with status {server.returncode} before "
-                  "it answered /health (its messages are above)", file=sys.stderr)  # fmt: skip
-            return 1
-        print("ready; log to it with:", flush=True)
-        print(f"export MLFLOW_TRACKING_URI={tracking_url(args.host, args.port)}", flush=True)
-        return server.wait()
+        with server_process_group(command) as server:
+            if not wait_until_ready(server, _probe_url(args.host, args.port)):
+                print(f"error: the MLflow server exited with status {server.returncode} "
+                      "before it answered /health (its messages are above)",
+                      file=sys.stderr)  # fmt: skip
+                return 1
+            print("ready; log to it with:", flush=True)
+            print(f"export MLFLOW_TRACKING_URI={tracking_url(args.host, args.port)}", flush=True)
+            return server.wait()
     except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP as `Terminated`: a requested stop
         return 0
-    finally:
-        if server is not None:
-            _stop_process_group(server)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def register(subparsers) -> None:
