@@ -409,6 +409,25 @@ def _run_name(config: RunConfig) -> str:
     return f"{kept}-+{len(parts) - count}more-{digest}"
 
 
+def _log_dataset_input(dataset, context: str, content_hash: str, attempts: int = 4) -> None:
+    """`mlflow.log_input`, tolerant of a racing run: two runs logging the same new dataset
+    at once make the store's dataset insert collide (a unique-key error); the retry finds
+    the dataset the other run created and only links it. A description never fails a run:
+    after the last attempt the error is kept in the tag `bench.dataset_input_error`."""
+    import mlflow
+
+    for attempt in range(attempts):
+        try:
+            mlflow.log_input(dataset, context=context, tags={"bench.data_hash": content_hash})
+            return
+        except Exception as err:  # MlflowException / RestException from the store
+            if attempt == attempts - 1:
+                mlflow.set_tag("bench.dataset_input_error", f"{type(err).__name__}: {err}"[:500])
+                print(f"warning: the dataset input was not logged ({err})", file=sys.stderr)
+                return
+            time.sleep(0.3 * (attempt + 1))
+
+
 def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id: str) -> None:
     """What the MLflow UI shows about a new run: its dataset as a run input (the runs
     table's Dataset column and filter; digest = the start of the content hash, as MLflow
@@ -420,7 +439,7 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
 
     source = get_dataset_source_from_json(json.dumps({"uri": str(data.path)}), "local")
     dataset = MetaDataset(source, name=data.name, digest=data.content_hash[:16])
-    mlflow.log_input(dataset, context=config.split, tags={"bench.data_hash": data.content_hash})
+    _log_dataset_input(dataset, config.split, data.content_hash)
     profile = PROFILES[config.profile]
     changed = ", ".join(f"`{k}={v}`" for k, v in _differences(config).items()) or "nothing"
     mlflow.set_tag("mlflow.note.content", "\n".join([

@@ -135,3 +135,29 @@ def test_bench_ui_with_a_tracking_server_that_is_down_prints_the_experiments_lis
     monkeypatch.setattr("subprocess.Popen", _no_server)
     assert main(["ui", "--port", "5999"]) == 0
     assert f"{uri}/#/experiments?workflowType=machine_learning" in capsys.readouterr().out
+
+
+def test_dataset_input_survives_a_racing_run(monkeypatch):
+    """Two runs logging the same new dataset at once collide in the store (a unique-key
+    error); the retry links the dataset, and a lasting failure never fails the run."""
+    import mlflow
+
+    calls, tags = [], {}
+    monkeypatch.setattr(harness.time, "sleep", lambda seconds: None)
+    monkeypatch.setattr(mlflow, "set_tag", lambda key, value: tags.__setitem__(key, value))
+
+    def collide_once(dataset, context=None, tags=None):
+        calls.append(context)
+        if len(calls) == 1:
+            raise RuntimeError('duplicate key value violates unique constraint "dataset_pk"')
+
+    monkeypatch.setattr(mlflow, "log_input", collide_once)
+    harness._log_dataset_input("dataset", "random", "c0ffee")
+    assert calls == ["random", "random"] and "bench.dataset_input_error" not in tags
+
+    def always(dataset, context=None, tags=None):
+        raise RuntimeError("store down")
+
+    monkeypatch.setattr(mlflow, "log_input", always)
+    harness._log_dataset_input("dataset", "random", "c0ffee", attempts=3)
+    assert tags["bench.dataset_input_error"] == "RuntimeError: store down"
