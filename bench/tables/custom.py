@@ -16,31 +16,22 @@ arguments), rendered like Tables 1-5 with the same run cache::
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
-from bench.tables.declarations import Column, Row, Table
+from bench.tables.declarations import INFER_B1, INFER_B32, MAE, R2, RMSE, Row, Table
 
 ROW_KEYS = ("key", "label", "model", "window", "settings", "split")
-COLUMNS = (
-    Column("rmse", "RMSE", "test_rmse", in_paper=False),
-    Column("mae", "MAE", "test_mae", in_paper=False),
-    Column("r2", "R2", "test_r2", in_paper=False),
-    Column(
-        "infer_s",
-        "Inference time b32 (s)",
-        "infer_ms_per_sample_b32",
-        scale=1e-3,
-        number_format=".4e",
-        in_paper=False,
-    ),  # fmt: skip
-    Column(
-        "infer_s_b1",
-        "Inference time b1 (s)",
-        "infer_ms_per_sample_b1",
-        scale=1e-3,
-        number_format=".4e",
-        in_paper=False,
-    ),  # fmt: skip
+#: The paper tables' metric columns, read as ours (no paper value beside them).
+COLUMNS = tuple(
+    dataclasses.replace(column, in_paper=False, **extra)
+    for column, extra in (
+        (RMSE, {}),
+        (MAE, {}),
+        (R2, {}),
+        (INFER_B32, {"header": "Inference time b32 (s)"}),
+        (INFER_B1, {}),
+    )
 )
 
 

@@ -364,8 +364,8 @@ HOLDOUT_CONDITIONS = (
     *(("object", obj) for obj in MEDIA),
     *(("lux", lux) for lux in (350, 550, 750)),
 )
-_R2_OURS = Column("r2", "R2", "test_r2", in_paper=False)
-_RMSE_OURS = Column("rmse", "RMSE", "test_rmse", in_paper=False)
+_R2_OURS = dataclasses.replace(R2, in_paper=False)
+_RMSE_OURS = dataclasses.replace(RMSE, in_paper=False)
 TABLES["holdout"] = Table(
     number="holdout",
     caption="Held-out conditions: trained without one object or one illumination, tested on it "
