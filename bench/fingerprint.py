@@ -7,6 +7,9 @@ their `import` statements (module level and inside functions) without importing 
 A model defined outside this repository (a plug-in package or a single file) is covered the
 same way: its file and the modules of its own package that it imports.
 
+What is hashed of each file is its syntax tree without docstrings (`normalised_source`):
+comments, docstrings and formatting never change a fingerprint; a changed statement does.
+
 Left out, so that editing them never invalidates a run: orchestration and presentation (the
 harness, tracking, tables, figures, the CLI) and the synthetic-data generator, whose output
 reaches the run hash through the dataset's content hash instead (docs/architecture.md,
@@ -135,11 +138,32 @@ def code_files(model: str | None = None, *, root: Path | None = None) -> list[st
     return [sources.label(path) for path in files]
 
 
+def _without_docstrings(tree: ast.AST) -> ast.AST:
+    """`tree` with the docstring of the module and of every class and function removed."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            body = node.body
+            if (body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):  # fmt: skip
+                node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def normalised_source(path: Path) -> str:
+    """What the fingerprint hashes of a file: its syntax tree without docstrings, comments,
+    formatting or line numbers, so that only an edit of what the code does changes it."""
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    return ast.dump(_without_docstrings(tree), annotate_fields=False, include_attributes=False)
+
+
 def code_version(model: str | None = None, *, root: Path | None = None) -> str:
-    """16 hex digits of sha256 over the covered files' relative paths and bytes."""
+    """16 hex digits of sha256 over the covered files' relative paths and normalised source
+    (`normalised_source`): a comment, docstring or layout edit keeps the fingerprint."""
     sources, files = _covered(model, root)
     digest = hashlib.sha256()
     for path in files:
         digest.update(sources.label(path).encode())
-        digest.update(path.read_bytes())
+        digest.update(b"\0")
+        digest.update(normalised_source(path).encode())
+        digest.update(b"\0")
     return digest.hexdigest()[:16]

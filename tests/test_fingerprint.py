@@ -51,10 +51,14 @@ def copy_root(tmp_path_factory) -> Path:
     return root
 
 
-def _edited(root: Path, relative: str) -> str:
+#: A statement: it changes what the module does (binds a name).
+STATEMENT = b"\n_fingerprint_probe = 1\n"
+
+
+def _edited(root: Path, relative: str, addition: bytes = STATEMENT) -> str:
     path = root / relative
     original = path.read_bytes()
-    path.write_bytes(original + b"\n# an edit\n")
+    path.write_bytes(original + addition)
     try:
         return code_version("tdl_simplified", root=root)
     finally:
@@ -87,3 +91,36 @@ def test_a_model_covers_the_shared_modules_it_imports():
     files = code_files("resnet50_lstm")
     assert {"baselines/cnn_lstm.py", "baselines/frame_cnn.py", "bench/contract.py"} <= set(files)
     assert "tdl/network.py" not in files
+
+
+@pytest.mark.parametrize(
+    "addition",
+    [b"\n# a comment\n", b"\n\n\n", b"  # trailing comment\n"],
+    ids=["comment", "blank lines", "trailing comment"],
+)
+def test_a_comment_or_layout_edit_keeps_the_fingerprint(copy_root, addition):
+    assert _edited(copy_root, "bench/train.py", addition) == code_version(
+        "tdl_simplified", root=copy_root
+    )
+
+
+def test_a_docstring_edit_keeps_the_fingerprint_and_a_statement_does_not(copy_root):
+    path = copy_root / "bench/train.py"
+    original = path.read_text()
+    base = code_version("tdl_simplified", root=copy_root)
+    docstring = original.split('"""', 2)[1]
+    try:
+        path.write_text(original.replace(docstring, docstring + " Reworded.", 1))
+        assert code_version("tdl_simplified", root=copy_root) == base
+        # Reformatting a call over several lines is layout too.
+        path.write_text(
+            original.replace(
+                "def seed_everything(seed: int) -> None:",
+                "def seed_everything(\n    seed: int,\n) -> None:",
+            )
+        )
+        assert code_version("tdl_simplified", root=copy_root) == base
+        path.write_text(original.replace("MSELoss()", "L1Loss()", 1))
+        assert code_version("tdl_simplified", root=copy_root) != base
+    finally:
+        path.write_text(original)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from bench.data import layout
+from bench.data.commands import check_summary, warning_json
 from bench.data.layout import (
     FRAME_COLUMNS,
     DatasetError,
     Problem,
-    check_summary,
     inspect_jpeg,
     load_dataset,
     parse_condition_name,
@@ -573,7 +573,7 @@ def test_many_warned_frames_are_counted_after_the_first_five(tmp_path):
         "8 frames are 24x12 pixels (width x height), not square (squashed to square in the "
         "cache): 1.jpg, 2.jpg, 3.jpg, 4.jpg, 5.jpg, ... and 3 more"
     )
-    assert warning.to_json()["n_files"] == 8 and len(warning.to_json()["files"]) == 5
+    assert warning_json(warning)["n_files"] == 8 and len(warning_json(warning)["files"]) == 5
 
 
 # --- odd input the parsers must name, not crash on -----------------------------------------

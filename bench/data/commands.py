@@ -77,8 +77,6 @@ def _scan_or_exit(path: Path, command: str, **kwargs):
 
 def run_check(args: argparse.Namespace) -> int:
     """Exit 1 with problems (unreadable files included), else 0; warnings never count."""
-    from bench.data.layout import check_summary
-
     index = _scan_or_exit(args.path, "check", decode=True)
     if index is None:
         return 2
@@ -173,3 +171,55 @@ def run_synth(args: argparse.Namespace) -> int:
         f"noise floor MSE {floor['mse']:.3g}, R2 {floor['r2']:.6f}"
     )
     return 0
+
+
+def warning_json(warning) -> dict:
+    """One `DataWarning` in the JSON summary: kind, path, message, how many files and the
+    first few of them."""
+    from bench.data.layout import _FILES_NAMED
+
+    return {
+        "kind": warning.kind,
+        "path": warning.path,
+        "message": warning.message,
+        "n_files": len(warning.files),
+        "files": list(warning.files[:_FILES_NAMED]),
+    }
+
+
+def check_summary(index) -> dict:
+    """The JSON of `bench data check --json`: conditions, frame counts, problems,
+    then `warnings` (each: kind, path, message, n_files and the first few files).
+
+    `force_min` / `force_max` are null for a condition without usable frames.
+    """
+    frames = index.frames
+    by_condition = frames.groupby("condition", sort=False)["force"].agg(["size", "min", "max"])
+    conditions = []
+    for c in index.conditions:
+        if c.name in by_condition.index:
+            row = by_condition.loc[c.name]
+            n, fmin, fmax = int(row["size"]), float(row["min"]), float(row["max"])
+        else:
+            n, fmin, fmax = 0, None, None
+        conditions.append(
+            {
+                "name": c.name,
+                "object": c.object,
+                "angle": c.angle,
+                "lux": c.lux,
+                "n_frames": n,
+                "force_min": fmin,
+                "force_max": fmax,
+            }
+        )
+    return {
+        "root": str(index.root),
+        "n_conditions": len(index.conditions),
+        "n_frames": len(frames),
+        "conditions": conditions,
+        "problems": [
+            {"path": p.path, "line": p.line, "message": p.message} for p in index.problems
+        ],
+        "warnings": [warning_json(w) for w in index.warnings],
+    }

@@ -92,15 +92,6 @@ class DataWarning:
     def __str__(self) -> str:
         return f"{self.path}: {self.message}"
 
-    def to_json(self) -> dict:
-        return {
-            "kind": self.kind,
-            "path": self.path,
-            "message": self.message,
-            "n_files": len(self.files),
-            "files": list(self.files[:_FILES_NAMED]),
-        }
-
 
 class DatasetError(ValueError):
     """A dataset that cannot be used as it is; `problems` lists every reason."""
@@ -750,41 +741,3 @@ def load_dataset(
     if blocking:
         raise DatasetError(blocking, index.root)
     return index
-
-
-def check_summary(index: DatasetIndex) -> dict:
-    """The JSON of `bench data check --json` (issue 2): conditions, frame counts, problems,
-    then `warnings` (each: kind, path, message, n_files and the first few files).
-
-    `force_min` / `force_max` are null for a condition without usable frames.
-    """
-    frames = index.frames
-    by_condition = frames.groupby("condition", sort=False)["force"].agg(["size", "min", "max"])
-    conditions = []
-    for c in index.conditions:
-        if c.name in by_condition.index:
-            row = by_condition.loc[c.name]
-            n, fmin, fmax = int(row["size"]), float(row["min"]), float(row["max"])
-        else:
-            n, fmin, fmax = 0, None, None
-        conditions.append(
-            {
-                "name": c.name,
-                "object": c.object,
-                "angle": c.angle,
-                "lux": c.lux,
-                "n_frames": n,
-                "force_min": fmin,
-                "force_max": fmax,
-            }
-        )
-    return {
-        "root": str(index.root),
-        "n_conditions": len(index.conditions),
-        "n_frames": len(frames),
-        "conditions": conditions,
-        "problems": [
-            {"path": p.path, "line": p.line, "message": p.message} for p in index.problems
-        ],
-        "warnings": [w.to_json() for w in index.warnings],
-    }
