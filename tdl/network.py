@@ -41,7 +41,9 @@ What the paper leaves open, and what this module chooses:
 from __future__ import annotations
 
 import inspect
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -253,7 +255,33 @@ class Lateral(nn.Module):
 
 
 class TDLNetwork(nn.Module):
-    """The dual-pathway network; build it with `create_tdl` (or the registered factories).
+    """The dual-pathway network (paper Fig. 1, Sec. 3.2-3.3); build it with `create_tdl` (or
+    the registered factories), whose arguments name every setting drawn here::
+
+                         clip (B, 3, window, H, W)
+                    Eq. 4 ↙                     ↘ Eq. 5
+        scene frames: every alpha           action frames: every alpha/beta
+        (window/alpha frames)               (window*beta/alpha frames)
+                  ↓                                   ↓
+        stem 1x7x7, C=64, maxpool           stem 5x7x7, C=64*gamma, maxpool
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res2 (x3) 1x1x1, 64 → 256           res2 (x3) 3x1x1, (64 → 256)*gamma
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res3 (x4) 1x1x1, 128 → 512, /2      res3 (x4) 3x1x1, (128 → 512)*gamma, /2
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res4 (x6) 3x1x1, 256 → 1024, /2     res4 (x6) 3x1x1, (256 → 1024)*gamma, /2
+                  ↓ ⭠──────── lateral ─────────────── ↓
+        res5 (x3) 3x1x1, 512 → 2048, /2     res5 (x3) 3x1x1, (512 → 2048)*gamma, /2
+                  ↓                                   ↓
+            global avg pool                     global avg pool
+                  └──────────── concat ───────────────┘
+                      dropout → Linear(→ 1) → sigmoid → (B,)
+
+    Stage rows give the temporal kernel of each block's first conv and inner → output
+    channels (scene pathway at width 1.0); "/2" is the spatial stride of the stage's first
+    block. A lateral is Conv3d(C_action → lateral_ratio*gamma*C_scene, lateral_kernel x1x1,
+    stride (lateral_stride or beta), 1, 1) + BN + ReLU, concatenated onto the scene features,
+    so the next scene stage takes C_scene * (1 + lateral_ratio*gamma) channels.
 
     ``forward(clip)`` takes ``(B, C, window, H, W)`` and returns ``(B,)`` in (0, 1).
     Either pathway may be absent (``pathways="scene"`` or ``"action"``), and then so are
@@ -330,6 +358,193 @@ class TDLNetwork(nn.Module):
 RESIDUAL_BLOCKS: dict[type[nn.Module], FinalNorm] = {Bottleneck: "norm_c"}
 
 
+@dataclass(frozen=True)
+class PathwaySettings:
+    """One pathway's settings, as pytorchvideo's ``create_slowfast`` takes one entry per
+    pathway in each of its lists: the stem, then per stage (res2..res5) the depth, spatial
+    stride, temporal kernel, inner and output channels, and the channels a lateral
+    concatenates onto the stage's input (the scene pathway's, when both pathways run)."""
+
+    name: str
+    stem_kernel: tuple[int, ...]
+    stem_channels: int
+    depths: tuple[int, ...]
+    spatial_strides: tuple[int, ...]
+    temporal_kernels: tuple[int, ...]
+    inner_channels: tuple[int, ...]
+    out_channels: tuple[int, ...]
+    lateral_channels: tuple[int, ...] = (0, 0, 0, 0)
+
+    @property
+    def stage_in_channels(self) -> tuple[int, ...]:
+        """What each stage reads: the stem's or the previous stage's output, plus a lateral's."""
+        own = (self.stem_channels, *self.out_channels[:-1])
+        return tuple(c + extra for c, extra in zip(own, self.lateral_channels))
+
+
+def pathway_settings(args: Mapping[str, Any]) -> list[PathwaySettings]:
+    """The settings of the pathways that ``args["pathways"]`` names, scene first, from
+    `create_tdl`'s checked arguments: the action pathway has the scene's channels times
+    ``gamma``; with both pathways, each lateral adds ``lateral_ratio * gamma`` times the
+    channels of the scene features it joins."""
+    base_width, width, gamma = args["base_width"], args["width"], args["gamma"]
+    stem = scale_channels(base_width, width)
+    inner = tuple(scale_channels(base_width * 2**stage, width) for stage in range(4))
+    out = tuple(4 * channels for channels in inner)
+    lateral = tuple(scale_channels(c, args["lateral_ratio"] * gamma) for c in (stem, *out[:3]))
+    shared = dict(depths=args["depths"], spatial_strides=args["spatial_strides"])
+    scene = PathwaySettings(
+        name="scene",
+        stem_kernel=args["scene_stem_kernel"],
+        stem_channels=stem,
+        temporal_kernels=args["scene_temporal_kernels"],
+        inner_channels=inner,
+        out_channels=out,
+        lateral_channels=lateral if args["pathways"] == "both" else (0, 0, 0, 0),
+        **shared,
+    )
+    action = PathwaySettings(
+        name="action",
+        stem_kernel=args["action_stem_kernel"],
+        stem_channels=scale_channels(stem, gamma),
+        temporal_kernels=args["action_temporal_kernels"],
+        inner_channels=tuple(scale_channels(c, gamma) for c in inner),
+        out_channels=tuple(scale_channels(c, gamma) for c in out),
+        **shared,
+    )
+    return [pathway for pathway in (scene, action) if args["pathways"] in ("both", pathway.name)]
+
+
+def create_stem(in_channels: int, pathway: PathwaySettings) -> Stem:
+    """A pathway's stem, reading the clip's ``in_channels``."""
+    return Stem(in_channels, pathway.stem_channels, pathway.stem_kernel)
+
+
+def create_stage(pathway: PathwaySettings, stage: int) -> ResStage:
+    """Stage ``stage`` (0 for res2 ... 3 for res5) of a pathway."""
+    return ResStage(
+        pathway.depths[stage],
+        pathway.stage_in_channels[stage],
+        pathway.inner_channels[stage],
+        pathway.out_channels[stage],
+        pathway.temporal_kernels[stage],
+        pathway.spatial_strides[stage],
+    )
+
+
+def create_lateral_fusion(
+    action: PathwaySettings, scene: PathwaySettings, stage: int, args: Mapping[str, Any]
+) -> Lateral:
+    """The lateral that carries the action features entering stage ``stage`` into the scene
+    features entering it."""
+    return Lateral(
+        action.stage_in_channels[stage],
+        scene.lateral_channels[stage],
+        args["lateral_kernel"],
+        args["lateral_stride"],
+        args["lateral_offset"],
+    )
+
+
+def head_features(pathways: Sequence[PathwaySettings]) -> int:
+    """Features the head's linear layer reads: the pooled last stage of every pathway."""
+    return sum(pathway.out_channels[-1] for pathway in pathways)
+
+
+#: The sequence arguments of `create_tdl` and their lengths, in the order they are checked.
+SEQUENCE_LENGTHS = {
+    "depths": 4,
+    "scene_temporal_kernels": 4,
+    "action_temporal_kernels": 4,
+    "spatial_strides": 4,
+    "scene_stem_kernel": 3,
+    "action_stem_kernel": 3,
+}
+
+
+def _checked_arguments(args: dict[str, Any]) -> dict[str, Any]:
+    """`create_tdl`'s arguments checked, types before ranges (``bench.contract``), and
+    normalised: sequences as tuples, ``lateral_stride`` resolved, ``lateral_offset`` added.
+    Each refusal is a ValueError that starts with the model's name."""
+    name = args["name"]
+    common = {key: args[key] for key in ("window", "image_size", "width", "dropout")}
+    check_model_arguments(name, **common)
+    check_positive_int(name, "alpha", args["alpha"])
+    check_positive_int(name, "beta", args["beta"])
+    check_positive_number(name, "gamma", args["gamma"])
+    check_choice(name, "pathways", args["pathways"], PATHWAYS)
+    check_choice(name, "anchor", args["anchor"], ANCHORS)
+    for key in ("base_width", "in_channels", "lateral_kernel"):
+        check_positive_int(name, key, args[key])
+    if args["lateral_stride"] is not None:
+        check_positive_int(name, "lateral_stride", args["lateral_stride"])
+    check_positive_number(name, "lateral_ratio", args["lateral_ratio"])
+    args = dict(args)
+    for key, length in SEQUENCE_LENGTHS.items():
+        args[key] = check_positive_ints(name, key, args[key], length=length)
+    if args["lateral_stride"] is None:
+        args["lateral_stride"] = args["beta"]
+    args["lateral_offset"] = args["lateral_stride"] - 1 if args["anchor"] == "end" else 0
+    _check_sampling(args)
+    return args
+
+
+def _check_sampling(args: Mapping[str, Any]) -> None:
+    """Refuse a sampling (Eq. 4-5) that leaves a pathway no frame or, with both pathways, a
+    lateral whose output does not have the scene pathway's frame count."""
+    name, window, alpha, beta = args["name"], args["window"], args["alpha"], args["beta"]
+    try:
+        scene_idx, action_idx = pathway_indices(window, alpha, beta, args["anchor"])
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
+    if args["pathways"] != "both":
+        return
+    kernel, stride = args["lateral_kernel"], args["lateral_stride"]
+    lateral_frames = reduced_extent(
+        len(action_idx) - args["lateral_offset"], [(kernel, stride, kernel // 2)]
+    )[-1]
+    if lateral_frames != len(scene_idx):
+        raise ValueError(
+            f"{name}: the lateral connection does not map action frames onto scene frames: "
+            f"{len(action_idx)} action frames through a {kernel}x1x1 conv with "
+            f"stride {stride} give {lateral_frames} frames, the scene pathway has "
+            f"{len(scene_idx)} (window={window}, alpha={alpha}, beta={beta})"
+        )
+
+
+def _build_network(args: Mapping[str, Any]) -> TDLNetwork:
+    """The network of `create_tdl`'s checked arguments, its weights as PyTorch leaves them.
+
+    Modules are built in one fixed order (scene stem and stages, action stem and stages,
+    laterals, head) so that a seed always gives the same weights.
+    """
+    settings = pathway_settings(args)
+    built: dict[str, tuple[Stem, list[ResStage]]] = {}
+    for pathway in settings:
+        stem = create_stem(args["in_channels"], pathway)
+        built[pathway.name] = (stem, [create_stage(pathway, stage) for stage in range(4)])
+    laterals = None
+    if args["pathways"] == "both":
+        scene, action = settings
+        laterals = [create_lateral_fusion(action, scene, stage, args) for stage in range(4)]
+    scene_stem, scene_stages = built.get("scene", (None, None))
+    action_stem, action_stages = built.get("action", (None, None))
+    return TDLNetwork(
+        window=args["window"],
+        alpha=args["alpha"],
+        beta=args["beta"],
+        in_channels=args["in_channels"],
+        scene_stem=scene_stem,
+        action_stem=action_stem,
+        scene_stages=scene_stages,
+        action_stages=action_stages,
+        laterals=laterals,
+        head_features=head_features(settings),
+        dropout=args["dropout"],
+        anchor=args["anchor"],
+    )
+
+
 def create_tdl(
     *,
     window: int = 32,
@@ -355,48 +570,24 @@ def create_tdl(
     zero_init_residual: bool = True,
     name: str = "tdl",
 ) -> TDLNetwork:
-    """Build a TDL network (paper Fig. 1, Sec. 3.2-3.3) with every design choice in sight.
-
-    ::
-
-                         clip (B, 3, window, H, W)
-                    Eq. 4 ↙                     ↘ Eq. 5
-        scene frames: every alpha           action frames: every alpha/beta
-        (window/alpha frames)               (window*beta/alpha frames)
-                  ↓                                   ↓
-        stem 1x7x7, C=64, maxpool           stem 5x7x7, C=64*gamma, maxpool
-                  ↓ ⭠──────── lateral ─────────────── ↓
-        res2 (x3) 1x1x1, 64 → 256           res2 (x3) 3x1x1, (64 → 256)*gamma
-                  ↓ ⭠──────── lateral ─────────────── ↓
-        res3 (x4) 1x1x1, 128 → 512, /2      res3 (x4) 3x1x1, (128 → 512)*gamma, /2
-                  ↓ ⭠──────── lateral ─────────────── ↓
-        res4 (x6) 3x1x1, 256 → 1024, /2     res4 (x6) 3x1x1, (256 → 1024)*gamma, /2
-                  ↓ ⭠──────── lateral ─────────────── ↓
-        res5 (x3) 3x1x1, 512 → 2048, /2     res5 (x3) 3x1x1, (512 → 2048)*gamma, /2
-                  ↓                                   ↓
-            global avg pool                     global avg pool
-                  └──────────── concat ───────────────┘
-                      dropout → Linear(→ 1) → sigmoid → (B,)
-
-    Stage rows give the temporal kernel of each block's first conv and inner → output
-    channels (scene pathway at width 1.0); "/2" is the spatial stride of the stage's first
-    block. A lateral is Conv3d(C_action → lateral_ratio*gamma*C_scene, lateral_kernel x1x1,
-    stride (lateral_stride or beta), 1, 1) + BN + ReLU, concatenated onto the scene features,
-    so the next scene stage takes C_scene * (1 + lateral_ratio*gamma) channels.
+    """Build a TDL network (paper Fig. 1, Sec. 3.2-3.3, drawn in `TDLNetwork`'s docstring).
 
     Args:
         window: frames per clip (the paper's delta t).
-        image_size: clip height and width. The network ends in a global average pool, so it
-            runs at any size; the argument is part of the registry contract and is checked.
+        image_size: clip height and width; checked (the registry contract), though the
+            network ends in a global average pool and runs at any size.
         alpha, beta, gamma: the paper's hyperparameters (see module docstring).
         width: multiplier on every channel count (1.0 is the paper's network).
-        base_width: scene stem width before ``width``; 64 for ``tdl_full``, 32 for
-            ``tdl_simplified``. Inner widths of res2..res5 are 1, 2, 4, 8 times it.
-        depths: bottlenecks per stage (ResNet-50: 3, 4, 6, 3).
+        base_width: scene stem width before ``width`` (64 ``tdl_full``, 32 ``tdl_simplified``);
+            inner widths of res2..res5 are 1, 2, 4, 8 times it.
+        depths, spatial_strides: bottlenecks per stage (ResNet-50: 3, 4, 6, 3), and the
+            spatial stride of each stage's first block; both pathways share them.
         pathways: "both" (the paper), or "scene" / "action" alone without laterals
             (Table 5 ablations (1) and (2)).
         anchor: "start" samples Eq. 4-5 from the window's first frame (the paper); "end"
             shifts each pathway so its last sampled frame is the labelled last frame.
+        in_channels, *_stem_kernel, *_temporal_kernels: the clip's channels, each pathway's
+            stem kernel, and the temporal kernel of each stage's first conv.
         lateral_kernel, lateral_stride, lateral_ratio: the lateral convolution; the stride
             defaults to ``beta`` and must map action frames onto scene frames.
         dropout: dropout rate before the linear layer, in [0, 1).
@@ -407,120 +598,9 @@ def create_tdl(
     Every argument is checked before anything is built; a bad one raises ValueError naming
     the model and the argument (``bench.contract``).
     """
-    check_model_arguments(name, window=window, image_size=image_size, width=width, dropout=dropout)
-    check_positive_int(name, "alpha", alpha)
-    check_positive_int(name, "beta", beta)
-    check_positive_number(name, "gamma", gamma)
-    check_choice(name, "pathways", pathways, PATHWAYS)
-    check_choice(name, "anchor", anchor, ANCHORS)
-    check_positive_int(name, "base_width", base_width)
-    check_positive_int(name, "in_channels", in_channels)
-    check_positive_int(name, "lateral_kernel", lateral_kernel)
-    if lateral_stride is not None:
-        check_positive_int(name, "lateral_stride", lateral_stride)
-    check_positive_number(name, "lateral_ratio", lateral_ratio)
-    depths = check_positive_ints(name, "depths", depths, length=4)
-    scene_temporal_kernels = check_positive_ints(
-        name, "scene_temporal_kernels", scene_temporal_kernels, length=4
-    )
-    action_temporal_kernels = check_positive_ints(
-        name, "action_temporal_kernels", action_temporal_kernels, length=4
-    )
-    spatial_strides = check_positive_ints(name, "spatial_strides", spatial_strides, length=4)
-    scene_stem_kernel = check_positive_ints(name, "scene_stem_kernel", scene_stem_kernel, length=3)
-    action_stem_kernel = check_positive_ints(
-        name, "action_stem_kernel", action_stem_kernel, length=3
-    )
-    try:
-        scene_idx, action_idx = pathway_indices(window, alpha, beta, anchor)
-    except ValueError as err:
-        raise ValueError(f"{name}: {err}") from None
-    use_scene = pathways in ("both", "scene")
-    use_action = pathways in ("both", "action")
-    use_laterals = pathways == "both"
-    lateral_stride = beta if lateral_stride is None else lateral_stride
-    lateral_offset = lateral_stride - 1 if anchor == "end" else 0
-    if use_laterals:
-        lateral_reduction = (lateral_kernel, lateral_stride, lateral_kernel // 2)
-        lateral_frames = reduced_extent(len(action_idx) - lateral_offset, [lateral_reduction])[-1]
-        if lateral_frames != len(scene_idx):
-            raise ValueError(
-                f"{name}: the lateral connection does not map action frames onto scene frames: "
-                f"{len(action_idx)} action frames through a {lateral_kernel}x1x1 conv with "
-                f"stride {lateral_stride} give {lateral_frames} frames, the scene pathway has "
-                f"{len(scene_idx)} (window={window}, alpha={alpha}, beta={beta})"
-            )
-
-    scene_stem_channels = scale_channels(base_width, width)
-    scene_inner = [scale_channels(base_width * 2**stage, width) for stage in range(4)]
-    scene_out = [4 * inner for inner in scene_inner]
-    action_stem_channels = scale_channels(scene_stem_channels, gamma)
-    action_inner = [scale_channels(inner, gamma) for inner in scene_inner]
-    action_out = [scale_channels(out, gamma) for out in scene_out]
-    # Channels a lateral adds to the scene pathway after the stem and after res2..res4.
-    lateral_channels = [
-        scale_channels(c, lateral_ratio * gamma) for c in [scene_stem_channels, *scene_out[:3]]
-    ]
-    action_in = [action_stem_channels, *action_out[:3]]
-
-    scene_stem = scene_stages = None
-    if use_scene:
-        scene_stem = Stem(in_channels, scene_stem_channels, scene_stem_kernel)
-        scene_in = [scene_stem_channels, *scene_out[:3]]
-        if use_laterals:
-            scene_in = [c + extra for c, extra in zip(scene_in, lateral_channels)]
-        scene_stages = [
-            ResStage(
-                depths[stage],
-                scene_in[stage],
-                scene_inner[stage],
-                scene_out[stage],
-                scene_temporal_kernels[stage],
-                spatial_strides[stage],
-            )
-            for stage in range(4)
-        ]
-    action_stem = action_stages = None
-    if use_action:
-        action_stem = Stem(in_channels, action_stem_channels, action_stem_kernel)
-        action_stages = [
-            ResStage(
-                depths[stage],
-                action_in[stage],
-                action_inner[stage],
-                action_out[stage],
-                action_temporal_kernels[stage],
-                spatial_strides[stage],
-            )
-            for stage in range(4)
-        ]
-    laterals = None
-    if use_laterals:
-        laterals = [
-            Lateral(
-                action_in[stage],
-                lateral_channels[stage],
-                lateral_kernel,
-                lateral_stride,
-                lateral_offset,
-            )  # fmt: skip
-            for stage in range(4)
-        ]
-    head_features = (scene_out[3] if use_scene else 0) + (action_out[3] if use_action else 0)
-    model = TDLNetwork(
-        window=window,
-        alpha=alpha,
-        beta=beta,
-        in_channels=in_channels,
-        scene_stem=scene_stem,
-        action_stem=action_stem,
-        scene_stages=scene_stages,
-        action_stages=action_stages,
-        laterals=laterals,
-        head_features=head_features,
-        dropout=dropout,
-        anchor=anchor,
-    )
+    # Taken first, so it holds exactly this function's parameters.
+    arguments = _checked_arguments(locals())
+    model = _build_network(arguments)
     initialise_weights(model, residual_blocks=RESIDUAL_BLOCKS if zero_init_residual else None)
     return model
 

@@ -146,6 +146,33 @@ def test_small_widths_keep_at_least_one_action_channel():
     assert model(torch.randn(2, 3, 16, 32, 32)).shape == (2,)
 
 
+def test_stage_inputs_carry_the_lateral_channels_of_slowfast_r50():
+    # Width 1.0: a lateral adds 2 * 1/8 of the scene channels it joins, so the scene stages
+    # read 64 + 16, 256 + 64, 512 + 128 and 1024 + 256 channels (SlowFast-R50's 80, 320,
+    # 640, 1280); the action stages read its own 8, 32, 64 and 128.
+    full = tdl_full()
+    assert [stage[0].conv_a.in_channels for stage in full.scene_stages] == [80, 320, 640, 1280]
+    assert [stage[0].conv_a.in_channels for stage in full.action_stages] == [8, 32, 64, 128]
+    assert [lateral.conv.out_channels for lateral in full.laterals] == [16, 64, 128, 256]
+    assert full.proj.in_features == 2048 + 256
+    # Without laterals the scene stages read only their own pathway.
+    scene = create_tdl(pathways="scene")
+    assert [stage[0].conv_a.in_channels for stage in scene.scene_stages] == [64, 256, 512, 1024]
+    assert scene.proj.in_features == 2048
+
+
+def test_the_same_seed_builds_the_same_weights():
+    torch.manual_seed(0)
+    first = create_tdl(window=32, **TINY).state_dict()
+    torch.manual_seed(0)
+    second = create_tdl(window=32, **TINY).state_dict()
+    torch.manual_seed(1)
+    other = create_tdl(window=32, **TINY).state_dict()
+    assert list(first) == list(second)
+    assert all(torch.equal(first[key], second[key]) for key in first)
+    assert not torch.equal(first["scene_stem.conv.weight"], other["scene_stem.conv.weight"])
+
+
 def test_registered_factories_build_tdl_networks():
     assert isinstance(tdl_full(window=16, **TINY), TDLNetwork)
 
