@@ -7,6 +7,11 @@ rank draws the same (seed, epoch) order of global batches and takes its slice of
 the union of an epoch is exactly the single-process epoch and the global batch is the
 profile's batch (docs/architecture.md, "Scaling out"). Rank 0 alone validates, tests,
 checkpoints and talks to MLflow; the others train and follow its decisions.
+
+One exception to "the single-process epoch": a last batch with fewer samples than ranks
+would leave some rank nothing to train on, so it joins the batch before it
+(`merge_short_tail`). Every sample is still seen once per epoch; with one process, or a last
+batch of at least `world` samples, the order is exactly the single-process one.
 """
 
 from __future__ import annotations
@@ -75,11 +80,13 @@ class Distributed:
     def shard(self, global_batches: list[list[int]]) -> list[tuple[list[int], int, int]]:
         """This rank's slice of each global batch: (indices, offset in the batch, its size).
 
-        A batch of n samples is cut into `world` contiguous parts as even as possible
-        (`numpy.array_split`), rank r taking part r.
+        A last batch smaller than `world` first joins the one before it
+        (`merge_short_tail`); then a batch of n samples is cut into `world` contiguous parts
+        as even as possible (`numpy.array_split`), rank r taking part r, so every part holds
+        at least one sample.
         """
         shards = []
-        for batch in global_batches:
+        for batch in merge_short_tail(global_batches, self.world):
             bounds = np.cumsum([0, *[len(p) for p in np.array_split(batch, self.world)]])
             start, stop = int(bounds[self.rank]), int(bounds[self.rank + 1])
             shards.append((list(batch[start:stop]), start, len(batch)))
@@ -91,3 +98,34 @@ class Distributed:
 
             if dist.is_initialized():
                 dist.destroy_process_group()
+
+
+def merge_short_tail(global_batches: list[list[int]], world: int) -> list[list[int]]:
+    """`global_batches` with a last batch of fewer than `world` samples merged into the one
+    before it.
+
+    Such a tail would give some rank an empty slice, and an empty slice has no loss to
+    back-propagate while DDP waits for every rank's gradients. Merging (rather than dropping)
+    keeps every sample in the epoch, and a tail of at least `world` samples (always the case
+    in one process) is left alone, so the single-process order does not change.
+    """
+    if world < 1:
+        raise ValueError(f"world: expected a positive integer, got {world!r}")
+    batches = [list(batch) for batch in global_batches]
+    if batches and len(batches[-1]) < world:
+        if len(batches) == 1:
+            raise ValueError(f"world: {len(batches[0])} training samples cannot be shared "
+                             f"by {world} processes (at least one each)")  # fmt: skip
+        batches[-2:] = [batches[-2] + batches[-1]]
+    return batches
+
+
+def loss_weight(shard_size: int, batch_size: int, world: int) -> float:
+    """The factor on a rank's mean loss over its `shard_size` samples of a global batch of
+    `batch_size`: `shard_size * world / batch_size`.
+
+    DDP averages gradients over the `world` ranks; with this weight the average is the
+    gradient of the global batch's mean loss, whatever the split (sum over ranks of
+    n_r / N times the shard mean = the mean over all N samples).
+    """
+    return shard_size * world / batch_size

@@ -346,11 +346,16 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
         print(f"run {run_id} KILLED; continue it with --resume {run_id}", file=sys.stderr)
         raise
     except BaseException as err:
-        mlflow.set_tag("bench.error", f"{type(err).__name__}: {err}"[:4000])
+        from bench.train import TrainingDiverged
+
+        # A diverged run is an outcome of its settings, not a bug: its message says it all.
+        diverged = isinstance(err, TrainingDiverged)
+        reason = str(err) if diverged else f"{type(err).__name__}: {err}"
+        mlflow.set_tag("bench.error", reason[:4000])
         mlflow.end_run("FAILED")
         kept = checkpoint_path(run_id)
         note = f"; the last checkpoint is kept at {kept}" if kept.exists() else ""
-        print(f"run {run_id} FAILED{note}", file=sys.stderr)
+        print(f"run {run_id} FAILED{': ' + reason if diverged else ''}{note}", file=sys.stderr)
         raise
     client = mlflow.MlflowClient()
     if resume is not None and "bench.error" in client.get_run(run_id).data.tags:
@@ -663,6 +668,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         return _torchrun(args.nproc, getattr(args, "argv", sys.argv[1:]))
+    from bench.train import TrainingDiverged
+
     try:
         sets = parse_sets(args.set)
         if args.allow_gaps:
@@ -684,6 +691,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except (ValueError, DatasetError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except TrainingDiverged:  # the run is FAILED and `_tracked_run` printed why
+        return 1
     return 0 if outcome.status == "FINISHED" else 1
 
 

@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from bench.config import MAX_WINDOW, RunConfig
 from bench.data.augment import HybridAugment, affine_warp
 from bench.data.normalize import ForceScaler, ImageStats, standardize
-from bench.distributed import Distributed
+from bench.distributed import Distributed, loss_weight
 from bench.evaluate import final_metrics, regression_metrics, trace_lag
 from bench.runtime import Runtime
 
@@ -333,6 +333,20 @@ def _prepare(batch: dict, runtime: Runtime, stats: ImageStats, augment=None, gen
     return runtime.inputs(clips), batch["target"].to(runtime.device).float()
 
 
+class TrainingDiverged(FloatingPointError):
+    """The training loss stopped being a finite number: the run cannot recover from it.
+
+    `epoch` and `batch` count from 1 (as the progress bars do); `loss` is the value seen."""
+
+    def __init__(self, epoch: int, batch: int, loss: float) -> None:
+        super().__init__(f"training diverged at epoch {epoch}, batch {batch}: loss {loss} "
+                         "(try a lower lr)")  # fmt: skip
+        self.epoch, self.batch, self.loss = epoch, batch, loss
+
+    def __reduce__(self):  # pickled by submitit jobs: rebuilt from the fields, not the text
+        return type(self), (self.epoch, self.batch, self.loss)
+
+
 def train_one_epoch(
     model: nn.Module,
     loader,
@@ -344,27 +358,33 @@ def train_one_epoch(
     *,
     schedule: Schedule | None = None,
     dist: Distributed | None = None,
+    epoch: int = 0,
     progress: bool = True,
     desc: str = "train",
 ) -> tuple[float, int, float]:
-    """One pass over `loader`; returns (mean MSE, samples, seconds), over all ranks."""
+    """One pass over `loader`; returns (mean MSE, samples, seconds), over all ranks.
+
+    A loss that is not finite raises `TrainingDiverged`, naming `epoch` (0-based here,
+    1-based in the message) and the batch."""
     model.train()
     loss_fn = nn.MSELoss()
     total, count = 0.0, 0
     start = time.perf_counter()
     world = dist.world if dist is not None else 1
-    for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
+    bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
+    for number, batch in enumerate(bar, start=1):
         clips, targets = _prepare(batch, runtime, stats, augment, generator)
         with runtime.autocast():
             pred = model(clips)
         loss = loss_fn(pred.float(), targets)
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"training loss became {loss.item()} (try a lower lr)")
+            bar.close()  # the error line is not left behind a half-drawn bar
+            raise TrainingDiverged(epoch + 1, number, loss.item())
         optimizer.zero_grad(set_to_none=True)
         if "shard" in batch:
             # DDP averages gradients over ranks; weighting each shard by its share of the
             # global batch makes that average the gradient of the global batch's mean loss.
-            (loss * (len(targets) * world / batch["shard"][1])).backward()
+            (loss * loss_weight(len(targets), batch["shard"][1], world)).backward()
         else:
             loss.backward()
         optimizer.step()
@@ -446,7 +466,7 @@ def fit(
         lr = optimizer.param_groups[0]["lr"]
         train_loss, samples, seconds = train_one_epoch(
             trainer or model, batches.training(epoch), optimizer, runtime, stats, augment,
-            generator, schedule=schedule, dist=dist, progress=progress,
+            generator, schedule=schedule, dist=dist, epoch=epoch, progress=progress,
             desc=f"epoch {epoch + 1}/{epochs}",
         )  # fmt: skip
         if schedule is not None and not schedule.per_batch:

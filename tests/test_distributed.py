@@ -8,11 +8,11 @@ import subprocess
 import sys
 
 import pytest
+import torch
+import torch.nn as nn
 from mlflow.tracking import MlflowClient
 
-from bench.distributed import Distributed
-
-pytestmark = pytest.mark.slow
+from bench.distributed import Distributed, loss_weight, merge_short_tail
 
 
 def test_shards_cover_each_global_batch_once_in_order():
@@ -21,6 +21,80 @@ def test_shards_cover_each_global_batch_once_in_order():
     # array_split: 5 -> 3 + 2, 2 -> 1 + 1; offsets and global sizes ride along.
     assert shards[0] == [([5, 3, 8], 0, 5), ([2], 0, 2)]
     assert shards[1] == [([1, 9], 3, 5), ([7], 1, 2)]
+
+
+def _batches(n: int, size: int) -> list[list[int]]:
+    return [list(range(start, min(start + size, n))) for start in range(0, n, size)]
+
+
+def test_a_tail_of_one_sample_joins_the_batch_before_it():
+    # 9 samples in batches of 4: [0-3], [4-7], [8]; two ranks cannot share the last one.
+    batches = _batches(9, 4)
+    assert merge_short_tail(batches, 2) == [[0, 1, 2, 3], [4, 5, 6, 7, 8]]
+    shards = [Distributed(rank=r, world=2).shard(batches) for r in (0, 1)]
+    assert shards[0] == [([0, 1], 0, 4), ([4, 5, 6], 0, 5)]
+    assert shards[1] == [([2, 3], 2, 4), ([7, 8], 3, 5)]
+    # Each global batch is covered once, in order, and the epoch keeps all 9 samples.
+    for step in range(2):
+        assert shards[0][step][0] + shards[1][step][0] == merge_short_tail(batches, 2)[step]
+    assert sorted(i for rank in shards for idx, _, _ in rank for i in idx) == list(range(9))
+
+
+def test_every_rank_gets_a_sample_of_every_batch():
+    # 9 in batches of 4 on 3 ranks: the tail of 1 merges, 4 -> 2 + 1 + 1, 5 -> 2 + 2 + 1.
+    sizes = [[len(idx) for idx, _, _ in Distributed(rank=r, world=3).shard(_batches(9, 4))]
+             for r in range(3)]  # fmt: skip
+    assert sizes == [[2, 2], [1, 2], [1, 1]]
+    # 11 in batches of 4 on 3 ranks: a tail of 3 is enough and stays its own batch.
+    assert merge_short_tail(_batches(11, 4), 3) == _batches(11, 4)
+
+
+def test_the_single_process_order_is_never_merged():
+    # One process: any tail has at least one sample, so the order is the loader's own.
+    assert merge_short_tail(_batches(9, 4), 1) == _batches(9, 4)
+    assert Distributed().shard(_batches(9, 4)) == [([0, 1, 2, 3], 0, 4), ([4, 5, 6, 7], 0, 4),
+                                                  ([8], 0, 1)]  # fmt: skip
+    # A tail of exactly `world` samples is kept: each rank takes one.
+    assert merge_short_tail(_batches(10, 4), 2) == _batches(10, 4)
+
+
+def test_fewer_samples_than_ranks_is_refused():
+    with pytest.raises(ValueError, match="world: 1 training samples cannot be shared by 2"):
+        merge_short_tail([[0]], 2)
+    with pytest.raises(ValueError, match="world"):
+        merge_short_tail([[0, 1]], 0)
+
+
+def test_loss_weight_by_hand():
+    assert loss_weight(3, 4, 2) == 1.5 and loss_weight(1, 4, 2) == 0.5
+    assert loss_weight(2, 4, 2) == 1.0  # an even split: DDP's plain average is already right
+    assert loss_weight(2, 5, 3) == pytest.approx(1.2)
+
+
+def _gradient(model: nn.Module, loss: torch.Tensor) -> torch.Tensor:
+    model.zero_grad()
+    loss.backward()
+    return torch.cat([p.grad.flatten() for p in model.parameters()]).clone()
+
+
+def test_weighted_shard_gradients_average_to_the_full_batch_gradient():
+    """Shards of 3 and 1 of a batch of 4: DDP's average over ranks of the weighted shard
+    gradients is the gradient of the mean loss over all 4 samples."""
+    torch.manual_seed(0)
+    model = nn.Linear(3, 1).double()
+    x = torch.randn(4, 3, dtype=torch.float64)
+    y = torch.randn(4, dtype=torch.float64)
+
+    def mse(rows: slice) -> torch.Tensor:
+        return nn.functional.mse_loss(model(x[rows]).squeeze(1), y[rows])
+
+    full = _gradient(model, mse(slice(0, 4)))
+    shards = [slice(0, 3), slice(3, 4)]
+    weighted = [_gradient(model, mse(s) * loss_weight(s.stop - s.start, 4, 2)) for s in shards]
+    assert torch.allclose((weighted[0] + weighted[1]) / 2, full, atol=1e-6, rtol=0)
+    # Unweighted, the lone sample would count three times too much: the test can fail.
+    plain = [_gradient(model, mse(s)) for s in shards]
+    assert not torch.allclose((plain[0] + plain[1]) / 2, full, atol=1e-3, rtol=0)
 
 
 @pytest.fixture
@@ -37,6 +111,7 @@ def _bench(*argv: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=900)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_two_process_run_is_one_mlflow_run_close_to_a_single_process_run(store):
     common = ["run", "--model", "tdl_simplified", "--profile", "smoke", "--set", "augment=true"]
     single = _bench(*common)
@@ -63,6 +138,7 @@ def test_two_process_run_is_one_mlflow_run_close_to_a_single_process_run(store):
     assert "--nproc 2" in two.data.tags["bench.resume_command"]
 
 
+@pytest.mark.slow
 def test_without_batchnorm_or_dropout_two_processes_match_one(store):
     """VGG19 has no BatchNorm; with dropout 0 nothing differs by rank, so the two-process run
     follows the single-process one up to the order of floating-point sums."""
