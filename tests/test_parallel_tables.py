@@ -60,8 +60,8 @@ def _runs(experiment: str = "visforce-smoke") -> list:
     return [] if found is None else client.search_runs([found.experiment_id])
 
 
-def _table(out: Path, number: str) -> pd.DataFrame:
-    return pd.read_csv(out / "smoke" / f"table{number}.csv", dtype={"key": str}).set_index("key")
+def _table(out: Path, number: str, profile: str = "smoke") -> pd.DataFrame:
+    return pd.read_csv(out / profile / f"table{number}.csv", dtype={"key": str}).set_index("key")
 
 
 # --------------------------------------------------------------------------- threads, options
@@ -83,6 +83,41 @@ def test_local_jobs_share_the_cores_and_the_rendering_asks_for_the_same_threads(
     assert "8 jobs x 4 threads > 16 cores" in par.describe_threads(par.ParallelOptions(jobs=8), 4)
     with pytest.raises(ValueError, match="--threads: expected an integer >= 1"):
         par.table_threads(local, 0)
+
+
+def test_a_profile_with_fixed_threads_keeps_them_and_fills_the_cores_with_jobs(monkeypatch):
+    monkeypatch.setattr(par.os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    local = par.ParallelOptions(jobs=4)
+    # smoke and quick fix one thread per run: whatever the job count, the hash stays.
+    assert par.table_threads(local, None, "smoke") == par.table_threads(local, None, "quick") == 1
+    assert par.table_threads(local, None, "paper") == 4  # no fixed count: cores // jobs
+    assert par.table_threads(local, 2, "quick") == 2  # --threads still wins
+    assert "the quick profile's" in par.describe_threads(local, None, "quick")
+    assert "the smoke profile's" in par.describe_threads(None, None, "smoke")
+    # Without --jobs: one job per usable core where a run has one thread, else one job.
+    assert par.default_jobs("smoke") == par.default_jobs("quick") == 16
+    assert par.default_jobs("paper") == 1
+    monkeypatch.setattr(par.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert par.default_jobs("quick") == 1
+
+
+class _CostlyConfig:
+    def __init__(self, model, epochs=2, stride=1, fraction=1.0):
+        self.model, self.epochs, self.target_stride, self.train_fraction = (
+            model, epochs, stride, fraction)  # fmt: skip
+
+    def model_kwargs(self):
+        return {"window": 32, "image_size": 32, "width": 0.125}
+
+
+def test_jobs_are_estimated_by_flops_x_clips_x_epochs():
+    from bench.timing import model_summary
+
+    size = {"window": 32, "image_size": 32, "width": 0.125}
+    vgg, resnet = (model_summary(m, **size)["gflops"] for m in ("vgg19_lstm", "resnet50"))
+    assert par.estimated_cost(_CostlyConfig("vgg19_lstm")) == pytest.approx(vgg * 2)
+    assert par.estimated_cost(_CostlyConfig("resnet50", 4, 2, 0.5)) == pytest.approx(resnet)
+    assert vgg > resnet  # the per-frame CNN + LSTM is far heavier than a one-frame CNN
 
 
 @pytest.mark.parametrize(
@@ -178,6 +213,10 @@ class FakeExecutor:
         self.submitted += list(items)
         return [FakeJob(start + k, job, self.error) for k, job in enumerate(items)]
 
+    def submit(self, function, item):
+        (job,) = self.map_array(function, [item])
+        return job
+
 
 @pytest.fixture
 def fake_executor(store, monkeypatch):
@@ -202,7 +241,8 @@ def test_slurm_executor_gets_partition_gpus_time_limit_and_cpus(
 ):
     trained: list = []
     monkeypatch.setattr(harness, "run", lambda config, **_: trained.append(config))
-    code = main(["table", "5", "--profile", "smoke", "--out", "out", "--jobs", "3",
+    # The paper profile leaves threads to the executor (smoke and quick fix one per run).
+    code = main(["table", "5", "--profile", "paper", "--out", "out", "--jobs", "3",
                  "--executor", "slurm", "--partition", "gpu-a100", "--gpus-per-job", "1",
                  "--time-limit", "90", "--cpus-per-job", "4"])  # fmt: skip
     assert code == 1  # every job failed: the rows render as failed, as a serial failure does
@@ -227,7 +267,7 @@ def test_slurm_executor_gets_partition_gpus_time_limit_and_cpus(
     assert {job.arguments["sets"]["threads"] for job in executor.submitted} == {4}
     assert {job.expected["threads"] for job in executor.submitted} == {4}
     assert trained == []  # a failed job is not trained again in this process
-    table = _table(store / "out", "5")
+    table = _table(store / "out", "5", "paper")
     assert (table["status"] == "failed").all()
     assert table["error"].str.contains("RuntimeError: CUDA out of memory").all()
     assert table["error"].str.contains(r"job 10\d\d failed").all()
@@ -258,7 +298,8 @@ def test_local_jobs_default_to_cores_over_jobs_threads_for_jobs_and_rendering(
         raise RuntimeError("no such run in this test")
 
     monkeypatch.setattr(harness, "run", render_run)
-    assert main(["table", "3", "--profile", "smoke", "--out", "out", "--jobs", "2"]) == 1
+    # The paper profile does not fix its threads: K local jobs divide the cores.
+    assert main(["table", "3", "--profile", "paper", "--out", "out", "--jobs", "2"]) == 1
     (executor,) = fake_executor.made
     assert executor.cluster is None  # LocalExecutor(folder=...)
     assert executor.parameters["timeout_min"] == par.DEFAULT_TIME_LIMIT_MIN
@@ -267,6 +308,28 @@ def test_local_jobs_default_to_cores_over_jobs_threads_for_jobs_and_rendering(
     assert job.arguments["sets"] == {"threads": 4}
     assert [config.threads for config in asked] == [4]  # the same configuration, rendered
     assert "runs use threads=4 (8 cores // --jobs 2)" in capsys.readouterr().out
+
+
+def test_without_jobs_a_one_thread_profile_submits_one_job_per_core(
+    fake_executor, store, monkeypatch, capsys
+):
+    monkeypatch.setattr(par.os, "sched_getaffinity", lambda pid: set(range(8)), raising=False)
+    fake_executor.error = None
+    monkeypatch.setattr(harness, "run", lambda config, **_: (_ for _ in ()).throw(
+        RuntimeError("no such run in this test")))  # fmt: skip
+    assert main(["table", "5", "--profile", "smoke", "--out", "out"]) == 1
+    (executor,) = fake_executor.made
+    assert {job.arguments["sets"]["threads"] for job in executor.submitted} == {1}
+    assert "export OMP_NUM_THREADS=1" in executor.parameters["setup"]
+    costs = [job.cost for job in executor.submitted]
+    assert costs == sorted(costs, reverse=True)  # longest first
+    printed = capsys.readouterr().out
+    assert "runs use threads=1 (the smoke profile's)" in printed
+    assert "8 at a time" in printed
+    # --jobs 1: the serial regeneration in this process, no executor.
+    fake_executor.made.clear()
+    assert main(["table", "5", "--profile", "smoke", "--out", "out", "--jobs", "1"]) == 1
+    assert fake_executor.made == []
 
 
 # --------------------------------------------------------------------------- real local jobs
@@ -377,7 +440,7 @@ def test_a_failed_local_job_renders_as_failed_and_exits_1(
     monkeypatch.setitem(TABLES, "par", table)
     monkeypatch.setattr(harness, "run", lambda *a, **k: pytest.fail("trained in the parent"))
     argv = ["--model-file", str(crashing_model), "table", "par", "--profile", "smoke",
-            "--jobs", "1", "--threads", "1", "--out", "out"]  # fmt: skip
+            "--jobs", "2", "--threads", "1", "--out", "out"]  # fmt: skip
     assert main(argv) == 1
     printed = capsys.readouterr().out
     assert "FAILED (job" in printed and "without a FINISHED run" in printed

@@ -1,4 +1,8 @@
-"""`bench table N --jobs K`: train a table's missing runs as submitit jobs, then render as usual.
+"""`bench table N [--jobs K]`: train a table's missing runs as parallel jobs, then render as usual.
+
+By default a profile that fixes one thread per run (smoke, quick) trains its missing runs as
+one local process per usable core (`default_jobs`), side by side; `--jobs 1` trains them one
+after another in this process.
 
 The serial regeneration asks the harness for every row in turn, in this process. With
 `--jobs K` the configurations of the table's rows x seeds that have no FINISHED run yet
@@ -10,10 +14,17 @@ ended, the ordinary serial regeneration finds their FINISHED runs and trains not
 (docs/architecture.md, "Runs, cache, tables" and "Scaling out"). A job that failed is
 recorded in the run book, so its rows render as failed, as a failed serial training does.
 
-Threads: `threads` is part of every run's configuration hash (`bench.config.RunConfig`). K
-local jobs share this machine's cores, so each gets `max(1, cores // K)` threads (unless
-`--threads` says otherwise), as its `threads` setting and as OMP_NUM_THREADS, and the
-rendering afterwards asks for runs with that same thread count (`table_threads`).
+Threads: `threads` is part of every run's configuration hash (`bench.config.RunConfig`). A
+profile that fixes it (one thread: smoke, quick) keeps it whatever the job count, so its
+numbers are the same on every machine. Otherwise K local jobs share this machine's cores,
+so each gets `max(1, cores // K)` threads (unless `--threads` says otherwise), as its
+`threads` setting and as OMP_NUM_THREADS, and the rendering afterwards asks for runs with
+that same thread count (`table_threads`).
+
+Jobs are submitted longest first (by the FLOPs of one epoch's training, a cheap estimate of
+`bench perf train`'s measured cost) and a new one starts as soon as one ends, so the
+machine's cores stay busy to the end. Inference time is not measured inside a job: once
+every job has ended, `bench.speed.time_runs` times each architecture alone.
 """
 
 from __future__ import annotations
@@ -79,34 +90,61 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def table_threads(options: ParallelOptions | None, threads: int | None) -> int | None:
+def default_jobs(profile: str) -> int:
+    """Parallel local jobs of `bench table` without `--jobs`: one per usable core for a
+    profile that fixes its runs' threads (cores // threads), else 1 (one run at a time,
+    with the threads of the machine)."""
+    from bench.config import PROFILES
+
+    fixed = PROFILES[profile].threads
+    return max(1, available_cores() // fixed) if fixed else 1
+
+
+def table_threads(
+    options: ParallelOptions | None, threads: int | None, profile: str | None = None
+) -> int | None:
     """The `threads` setting of a table's runs; None: the harness's default (serial only).
 
-    `threads` given wins. Otherwise K local jobs get `max(1, cores // K)` each, so together
-    they do not oversubscribe the cores, and a Slurm job gets `--cpus-per-job` (else 1).
-    Because `threads` is hashed, the rendering must ask for this same count.
+    `threads` given wins, then the profile's own fixed count. Otherwise K local jobs get
+    `max(1, cores // K)` each, so together they do not oversubscribe the cores, and a Slurm
+    job gets `--cpus-per-job` (else 1). Because `threads` is hashed, the rendering must ask
+    for this same count.
     """
+    from bench.config import PROFILES
+
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"--threads: expected an integer >= 1, got {threads!r}")
         return threads
     if options is None:
         return None
+    if profile is not None and PROFILES[profile].threads:
+        return PROFILES[profile].threads
     if options.executor == "local":
         return max(1, available_cores() // options.jobs)
     return options.cpus_per_job or 1
 
 
-def describe_threads(options: ParallelOptions | None, threads: int | None) -> str:
+def describe_threads(
+    options: ParallelOptions | None, threads: int | None, profile: str | None = None
+) -> str:
     """One line for the console: the thread count of the table's runs, and why."""
-    from bench.config import default_threads
+    from bench.config import PROFILES, default_threads
 
-    chosen = table_threads(options, threads)
+    chosen = table_threads(options, threads, profile)
+    fixed = PROFILES[profile].threads if profile is not None else None
     if chosen is None:
-        return (f"runs use threads={default_threads()} (the default: OMP_NUM_THREADS, else "
-                "the cores of this process); threads is part of each run's configuration")  # fmt: skip
+        count, why = (
+            (fixed, f"the {profile} profile's")
+            if fixed
+            else (default_threads(), "the default: OMP_NUM_THREADS, else the cores of this process")
+        )
+        return (f"runs use threads={count} ({why}); threads is part of each run's "
+                "configuration")  # fmt: skip
     why = "--threads"
-    if threads is None and options is not None and options.executor == "local":
+    if threads is None and fixed:
+        why = f"the {profile} profile's"
+    elif threads is None and options is not None and options.executor == "local":
         why = f"{available_cores()} cores // --jobs {options.jobs}"
     elif threads is None:
         why = "--cpus-per-job" if options.cpus_per_job else "the Slurm default"
@@ -132,6 +170,7 @@ class Job:
     expected: dict[str, Any]
     experiment: str | None
     env: dict[str, str] = field(default_factory=dict)
+    cost: float = 0.0  # an estimate of its training time (longest first), arbitrary units
 
 
 def train_job(job: Job) -> dict[str, Any]:
@@ -145,7 +184,8 @@ def train_job(job: Job) -> dict[str, Any]:
         changed = sorted(k for k, v in config.to_dict().items() if job.expected.get(k) != v)
         raise RuntimeError(f"{job.label}: the job resolved another configuration than the "
                            f"submitter (differs in {', '.join(changed)}); check its environment")  # fmt: skip
-    outcome = harness.run(config, experiment=job.experiment, progress=False)
+    # The inference time is measured later, alone (`bench.speed`), not beside other jobs.
+    outcome = harness.run(config, experiment=job.experiment, progress=False, time_inference=False)
     return {"label": job.label, "run_id": outcome.run_id, "status": outcome.status,
             "reused": bool(outcome.reused)}  # fmt: skip
 
@@ -174,12 +214,25 @@ def _absolute_uri(uri: str) -> str:
     return uri
 
 
+def estimated_cost(config) -> float:
+    """A cheap stand-in for a run's training time, to submit the longest first: GFLOPs of a
+    clip (meta device, nothing computed) x training clips x the epoch budget."""
+    from bench.timing import model_summary
+
+    try:
+        gflops = model_summary(config.model, **config.model_kwargs())["gflops"]
+    except Exception:  # an estimate only: a model that cannot be counted goes last
+        return 0.0
+    return gflops * config.train_fraction * config.epochs / config.target_stride
+
+
 def missing_jobs(
-    book: RunBook, tables: list[Table], seeds: int, env: dict[str, str]
+    book: RunBook, tables: list[Table], seeds: int, env: dict[str, str], every: list | None = None
 ) -> tuple[list[Job], list[tuple[Row, int]]]:
     """The jobs for the tables' rows x seeds without a FINISHED run (one per configuration:
-    rows that share a run share a job), and each job's (row, seed). A configuration that
-    cannot be resolved or looked up is left to the serial pass, which reports it."""
+    rows that share a run share a job), longest first, and each job's (row, seed). A
+    configuration that cannot be resolved or looked up is left to the serial pass, which
+    reports it. `every` (when given) receives every resolved configuration."""
     from bench import harness
 
     jobs: list[Job] = []
@@ -196,6 +249,8 @@ def missing_jobs(
                     arguments["data"] = str(Path(arguments["data"]).expanduser().resolve())
                 try:
                     config = harness.resolve_config(**arguments)
+                    if every is not None:
+                        every.append(config)
                     if harness.find_run(config, experiment=book.experiment) is not None:
                         continue
                 except Exception as err:  # refused or unreadable: the rendering says why
@@ -204,9 +259,11 @@ def missing_jobs(
                     continue
                 label = f"Table {table.number} row {row.key} seed {seed}"
                 jobs.append(Job(f"{label} ({row.describe(book.profile)})", arguments,
-                                config.to_dict(), book.experiment, dict(env)))  # fmt: skip
+                                config.to_dict(), book.experiment, dict(env),
+                                estimated_cost(config)))  # fmt: skip
                 where.append((row, seed))
-    return jobs, where
+    order = sorted(range(len(jobs)), key=lambda k: -jobs[k].cost)  # stable: ties keep order
+    return [jobs[k] for k in order], [where[k] for k in order]
 
 
 def make_executor(options: ParallelOptions, folder: Path, env: dict[str, str], threads: int):
@@ -257,31 +314,129 @@ def run_jobs(executor, options: ParallelOptions, jobs: list[Job]) -> list[str | 
     returns, per job, None if it ended with a FINISHED run, else why not.
 
     Slurm runs the whole array with `slurm_array_parallelism` K. submitit's LocalExecutor
-    starts every job it is given at once, so local jobs are submitted K at a time, each
-    group with `map_array`, the next once the group has ended.
+    starts every job it is given at once, so local jobs are submitted one at a time, the
+    next as soon as a running one ends, in the given order (longest first), and each
+    running job's progress (its epochs, from the tracking store) is printed as it moves.
     """
     import submitit
 
-    size = options.jobs if options.executor == "local" else max(1, len(jobs))
-    outcomes: list[str | None] = []
-    for start in range(0, len(jobs), size):
-        group = jobs[start : start + size]
+    if options.executor != "local":
         try:
-            submitted = executor.map_array(train_job, group)
+            submitted = executor.map_array(train_job, jobs)
         except submitit.core.utils.FailedSubmissionError as err:  # sbatch refused them
             raise SubmissionError(f"--executor {options.executor}: {err}") from err
-        label = {id(s): j.label for s, j in zip(submitted, group)}
-        try:
-            for done in submitit.helpers.as_completed(
-                submitted, poll_frequency=_POLL_S[options.executor]
-            ):
-                _say(done, label[id(done)])
-        except KeyboardInterrupt:
-            for job in submitted:
-                job.cancel(check=False)
-            raise
-        outcomes += [_outcome(job) for job in submitted]
+        _wait(submitted, {id(s): j.label for s, j in zip(submitted, jobs)}, options)
+        return [_outcome(job) for job in submitted]
+    outcomes: list[str | None] = [None] * len(jobs)
+    pending = list(range(len(jobs)))
+    running: dict[int, Any] = {}  # index -> submitted job
+    watch = Progress(jobs)
+    try:
+        while pending or running:
+            while pending and len(running) < options.jobs:
+                index = pending.pop(0)
+                running[index] = executor.submit(train_job, jobs[index])
+                print(f"job {running[index].job_id} started ({len(jobs) - len(pending)} of "
+                      f"{len(jobs)}): {jobs[index].label}; log "
+                      f"{running[index].paths.stderr}", flush=True)  # fmt: skip
+            for index, job in list(running.items()):
+                if job.done():
+                    outcomes[index] = _outcome(job)
+                    _say(job, jobs[index].label)
+                    del running[index]
+            watch.report({index: job.job_id for index, job in running.items()})
+            if running:
+                time.sleep(_POLL_S["local"])
+    except KeyboardInterrupt:
+        for job in running.values():
+            job.cancel(check=False)
+        raise
     return outcomes
+
+
+def _wait(submitted: list, label: dict, options: ParallelOptions) -> None:
+    import submitit
+
+    try:
+        for done in submitit.helpers.as_completed(
+            submitted, poll_frequency=_POLL_S[options.executor]
+        ):
+            _say(done, label[id(done)])
+    except KeyboardInterrupt:
+        for job in submitted:
+            job.cancel(check=False)
+        raise
+
+
+class Progress:
+    """One line per running job whenever it finishes an epoch: epochs so far of the budget,
+    the last validation R2 and seconds per epoch, read from the tracking store (the job
+    logs every epoch there), at most every `every` seconds."""
+
+    def __init__(self, jobs: list[Job], every: float = 10.0) -> None:
+        self.jobs = jobs
+        self.every = every
+        self.last = 0.0
+        self.epochs: dict[int, int] = {}
+        self.hashes: dict[int, str | None] = {}
+
+    def _hash(self, index: int) -> str | None:
+        if index not in self.hashes:
+            try:
+                from bench.config import RunConfig, config_hash
+                from bench.fingerprint import code_version
+                from bench.train import prepare_data
+
+                expected = dict(self.jobs[index].expected)
+                config = RunConfig(**expected)
+                data = prepare_data(config, progress=False)
+                self.hashes[index] = config_hash(config, data_hash=data.content_hash,
+                                                 code=code_version(config.model))  # fmt: skip
+            except Exception:  # progress is a courtesy: a job is never failed by it
+                self.hashes[index] = None
+        return self.hashes[index]
+
+    def report(self, running: dict[int, str]) -> None:
+        now = time.monotonic()
+        if not running or now - self.last < self.every:
+            return
+        self.last = now
+        try:
+            import mlflow
+
+            client = mlflow.MlflowClient()
+            for index, job_id in running.items():
+                chash = self._hash(index)
+                if chash is not None:
+                    self._report_one(client, index, job_id, chash)
+        except Exception:  # the store may be busy (SQLite): try again at the next poll
+            return
+
+    def _report_one(self, client, index: int, job_id: str, chash: str) -> None:
+        job = self.jobs[index]
+        experiment = client.get_experiment_by_name(
+            job.experiment or f"visforce-{job.expected['profile']}"
+        )
+        if experiment is None:
+            return
+        runs = client.search_runs(
+            [experiment.experiment_id],
+            filter_string=f"tags.`bench.config_hash` = '{chash}' and attributes.status = 'RUNNING'",
+            max_results=1,
+        )
+        if not runs:
+            return
+        run = runs[0]
+        history = client.get_metric_history(run.info.run_id, "val_loss")
+        if len(history) == self.epochs.get(index, 0):
+            return
+        self.epochs[index] = len(history)
+        seconds = client.get_metric_history(run.info.run_id, "epoch_seconds")
+        per_epoch = sum(m.value for m in seconds) / max(len(seconds), 1)
+        budget = self.jobs[index].expected["epochs"]
+        r2 = run.data.metrics.get("val_r2", float("nan"))
+        print(f"job {job_id} epoch {len(history)}/{budget} val_r2 {r2:.3f} "
+              f"({per_epoch:.0f} s/epoch): {self.jobs[index].label}", flush=True)  # fmt: skip
 
 
 def _outcome(job) -> str | None:
@@ -311,9 +466,11 @@ def train_missing(
 
     open_store()  # a new SQLite store is initialised here, not by racing jobs
     env = job_environment(threads)
-    jobs, where = missing_jobs(book, tables, seeds, env)
+    every: list = []
+    jobs, where = missing_jobs(book, tables, seeds, env, every)
     if not jobs:
         print("every configuration has a FINISHED run: no job to submit", flush=True)
+        time_alone(every, book.experiment)
         return []
     experiment_id(book.experiment or f"visforce-{book.profile.name}")
     folder = cache_root() / "submitit" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
@@ -327,4 +484,20 @@ def train_missing(
             failures.append(reason)
     print(f"{len(jobs) - len(failures)} of {len(jobs)} job(s) ended with a FINISHED run",
           flush=True)  # fmt: skip
+    time_alone(every, book.experiment)
     return failures
+
+
+def time_alone(configs: list, experiment: str | None) -> None:
+    """Inference times of the table's FINISHED runs that have none, each architecture
+    measured once, alone, now that no job of the table runs (`bench.speed`)."""
+    from bench.speed import time_runs
+
+    try:
+        taken = time_runs(configs, experiment=experiment,
+                          say=lambda line: print(line, flush=True))  # fmt: skip
+    except Exception as err:  # a table without timings still renders; say why
+        print(f"warning: inference timing failed ({type(err).__name__}: {err})", flush=True)
+        return
+    if taken:
+        print(f"timed {taken} architecture(s) alone", flush=True)

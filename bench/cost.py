@@ -1,0 +1,473 @@
+"""`bench perf train`: what a table costs to train here, measured and predicted.
+
+For every distinct configuration of the chosen tables (rows x the profile's settings), one
+process measures, alone and one model at a time, under the run's own `Runtime` (threads,
+precision, memory format):
+
+- the bare training step: forward, MSE, backward and an Adam step on clips already
+  standardised, in the run's layout (`train_step_seconds`);
+- the recipe's step: `bench.train.train_one_epoch` over uint8 batches as the loader hands
+  them out, so standardisation and augmentation are included exactly as a run pays them
+  (`recipe_step_seconds`); bare / recipe is the share of a run's training time spent in
+  the step itself (`step_share`, 1.0 when loading and augmentation cost nothing on the
+  step's critical path);
+- one evaluation batch (`bench.train.predict`, no gradient, no augmentation).
+
+A run's wall time is then predicted from its split (steps per epoch, validation and test
+batches), the expected epochs (the budget, or `--expected-epochs`) and a fixed per-run
+overhead; a table's wall time from its runs x seeds spread over `--jobs` parallel
+one-per-core processes (longest first, as `bench table` submits them), each slowed by the
+side-by-side factor. Timings depend on the host: every figure names the CPU, the threads,
+the date and the load average around the measurement (docs/architecture.md, "Profiles").
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: A run's cost outside its epochs: start-up, data preparation, the frame cache check, MLflow
+#: logging and the logged model (seconds; measured on smoke and quick runs here).
+RUN_OVERHEAD_S = 20.0
+#: One one-thread process beside another on a 2-core machine runs this much slower than alone
+#: (measured here: 5-20% for the models of Table 1; the middle of that range).
+SIDE_BY_SIDE_FACTOR = 1.12
+
+
+def cpu_model() -> str:
+    """The processor's model name (/proc/cpuinfo), else what `platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load_average() -> float:
+    """The 1-minute load average (0.0 where the system has none)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return 0.0
+
+
+@dataclass(frozen=True)
+class StepCost:
+    """Measured seconds of one configuration's training and evaluation batches."""
+
+    label: str
+    model: str
+    train_step_seconds: float
+    recipe_step_seconds: float
+    eval_batch_seconds: float
+    batch_size: int
+
+    @property
+    def step_share(self) -> float:
+        return self.train_step_seconds / max(self.recipe_step_seconds, 1e-12)
+
+    @property
+    def step_samples_per_s(self) -> float:
+        return self.batch_size / max(self.train_step_seconds, 1e-12)
+
+    @property
+    def recipe_samples_per_s(self) -> float:
+        return self.batch_size / max(self.recipe_step_seconds, 1e-12)
+
+
+@dataclass(frozen=True)
+class RunCost:
+    """The predicted wall time of one run (one configuration at one seed)."""
+
+    label: str
+    step: StepCost
+    train_batches: int
+    eval_batches: int  # validation batches per epoch
+    test_batches: int  # test fold and the Figure 4 trace
+    epochs: int
+
+    @property
+    def epoch_seconds(self) -> float:
+        return (self.train_batches * self.step.recipe_step_seconds
+                + self.eval_batches * self.step.eval_batch_seconds)  # fmt: skip
+
+    @property
+    def seconds(self) -> float:
+        return (self.epochs * self.epoch_seconds
+                + self.test_batches * self.step.eval_batch_seconds + RUN_OVERHEAD_S)  # fmt: skip
+
+
+def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE_FACTOR) -> float:
+    """Wall time of `durations` run by `jobs` parallel workers, longest first, each taking
+    the next job as soon as it is free (the order `bench table` submits in). With more than
+    one worker every job runs `factor` times slower than alone."""
+    if jobs < 1:
+        raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    slow = factor if jobs > 1 and len(durations) > 1 else 1.0
+    free = [0.0] * jobs
+    for duration in sorted(durations, reverse=True):
+        heapq.heappush(free, heapq.heappop(free) + duration * slow)
+    return max(free) if durations else 0.0
+
+
+# --------------------------------------------------------------------------- measuring
+
+
+def _median_seconds(step, repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        step()
+    timings = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        timings.append(time.perf_counter() - start)
+    return statistics.median(timings)
+
+
+def _uint8_batches(config, count: int, generator) -> list[dict]:
+    """`count` batches shaped as the loader hands them out: uint8 clips (B, 3, T, H, W) in
+    the loader's (B, T, H, W, 3) memory, targets in [0, 1]."""
+    import torch
+
+    shape = (config.batch_size, config.window, config.image_size, config.image_size, 3)
+    batches = []
+    for _ in range(count):
+        clips = torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+        batches.append({"clip": clips.permute(0, 4, 1, 2, 3),
+                        "target": torch.rand(config.batch_size, generator=generator),
+                        "row": torch.arange(config.batch_size)})  # fmt: skip
+    return batches
+
+
+def measure_step(
+    config, *, label: str | None = None, repeats: int = 3, warmup: int = 1
+) -> StepCost:
+    """Seconds per training step (bare and through the recipe) and per evaluation batch of
+    `config` (a resolved `RunConfig`), on random data of its shape, under its runtime."""
+    import torch
+    import torch.nn as nn
+
+    from bench.data.augment import HybridAugment
+    from bench.data.normalize import ImageStats, standardize
+    from bench.runtime import Runtime
+    from bench.train import build_model, build_optimizer, predict, train_one_epoch
+
+    runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads)
+    model = build_model(config, runtime)
+    optimizer = build_optimizer(config, model)
+    generator = torch.Generator().manual_seed(0)
+    stats = ImageStats(mean=(0.45, 0.45, 0.45), std=(0.25, 0.25, 0.25))
+    batches = _uint8_batches(config, max(repeats, 2), generator)
+    ready = [(runtime.inputs(standardize(b["clip"], stats)), b["target"]) for b in batches]
+    loss_fn = nn.MSELoss()
+    model.train()
+
+    def bare() -> None:
+        for clips, targets in ready:
+            with runtime.autocast():
+                pred = model(clips)
+            loss = loss_fn(pred.float(), targets)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+    augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
+
+    def recipe() -> None:
+        train_one_epoch(model, batches, optimizer, runtime, stats, augment,
+                        torch.Generator().manual_seed(1), progress=False)  # fmt: skip
+
+    def evaluate() -> None:
+        predict(model, batches, runtime, stats, progress=False)
+
+    per = len(batches)
+    train_s = _median_seconds(bare, repeats, warmup) / per
+    recipe_s = _median_seconds(recipe, repeats, warmup) / per
+    eval_s = _median_seconds(evaluate, repeats, warmup) / per
+    return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,
+                    config.batch_size)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- predicting
+
+
+@dataclass
+class TablePlan:
+    """The distinct configurations of some tables, with their measured and predicted costs."""
+
+    profile: str
+    tables: list[str]
+    seeds: int
+    jobs: int
+    runs: dict[str, RunCost] = field(default_factory=dict)  # config label -> one seed's cost
+    members: dict[str, list[str]] = field(default_factory=dict)  # table -> config labels
+    configs: dict[str, object] = field(default_factory=dict)  # config label -> RunConfig
+
+    def table_seconds(self, table: str) -> tuple[float, float]:
+        """(one-core seconds, wall seconds with `jobs` workers) of `table`'s runs x seeds."""
+        durations = [self.runs[key].seconds for key in self.members[table]] * self.seeds
+        return sum(durations), makespan(durations, self.jobs)
+
+    def all_seconds(self) -> tuple[float, float]:
+        durations = [run.seconds for run in self.runs.values()] * self.seeds
+        return sum(durations), makespan(durations, self.jobs)
+
+
+def _split_sizes(config) -> tuple[int, int, int]:
+    from bench.train import prepare_data
+
+    data = prepare_data(config, progress=False)
+    return len(data.split.train), len(data.split.val), len(data.split.test)
+
+
+def plan_tables(
+    tables: Sequence[str],
+    *,
+    profile: str,
+    seeds: int,
+    jobs: int,
+    sets: dict | None = None,
+    data: str | None = None,
+    models: Sequence[str] | None = None,
+    expected_epochs: int | None = None,
+    repeats: int = 3,
+    say=print,
+) -> TablePlan:
+    """Measure every distinct configuration of `tables` (one seed; seeds cost the same) and
+    predict each run's wall time."""
+    from bench.harness import resolve_config
+    from bench.tables.declarations import TABLES
+    from bench.tables.runbook import RunBook
+
+    book = RunBook(profile=profile, data=data, split="random", experiment=None, progress=False)
+    plan = TablePlan(profile, list(tables), seeds, jobs)
+    steps: dict[tuple, StepCost] = {}
+    sizes: dict[tuple, tuple[int, int, int]] = {}
+    for number in tables:
+        plan.members[number] = []
+        for row in TABLES[number].rows:
+            if models and row.model not in models:
+                continue
+            arguments = book.arguments(row, 0)
+            arguments["sets"] = {**(sets or {}), **arguments["sets"]}
+            config = resolve_config(**arguments)
+            plan.configs.setdefault(_label(config), config)
+            label = _label(config)
+            if label not in plan.runs:
+                shape = (config.model, tuple(sorted(config.model_args.items())), config.window,
+                         config.augment)  # fmt: skip
+                if shape not in steps:
+                    say(f"measuring {label} ...")
+                    steps[shape] = measure_step(config, label=label, repeats=repeats)
+                where = (config.split, config.target_stride, config.train_fraction, config.seed)
+                if where not in sizes:
+                    sizes[where] = _split_sizes(config)
+                n_train, n_val, n_test = sizes[where]
+                batch = config.batch_size
+                epochs = min(expected_epochs or config.epochs, config.epochs)
+                plan.runs[label] = RunCost(label, steps[shape], math.ceil(n_train / batch),
+                                           math.ceil(n_val / batch),
+                                           math.ceil(n_test / batch) + math.ceil(100 / batch),
+                                           epochs)  # fmt: skip
+            if label not in plan.members[number]:
+                plan.members[number].append(label)
+    return plan
+
+
+def _label(config) -> str:
+    """A configuration in a few words: the model, its arguments, what differs in the data."""
+    label = config.model + "".join(f" {k}={v}" for k, v in sorted(config.model_args.items()))
+    label += f" window {config.window}" if config.window != 32 else ""
+    label += "" if config.train_fraction == 1 else f" train {config.train_fraction:g}"
+    return label + ("" if config.augment else " no augmentation")
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f}"
+
+
+def render(plan: TablePlan, *, settings: dict, load: tuple[float, float], observed: dict) -> str:
+    """`cost.md`: the host, the measured steps, each run's prediction, each table's."""
+    import torch
+
+    from bench.config import PROFILES
+
+    profile = PROFILES[plan.profile]
+    lines = [
+        f"# Training cost, {plan.profile} profile",
+        "",
+        f"Measured by `bench perf train --profile {plan.profile}` on {time.strftime('%Y-%m-%d')}: "
+        f"host CPU {cpu_model()} ({os.cpu_count()} cores), torch {torch.__version__}, "
+        f"threads per run {settings['threads']}, precision {settings['amp']}, "
+        f"channels_last {settings['channels_last']}; load average {load[0]:.2f} before, "
+        f"{load[1]:.2f} after the measurement"
+        + (
+            " (**above one per core: the figures are unreliable**)"
+            if max(load) > (os.cpu_count() or 1)
+            else ""
+        )  # fmt: skip
+        + ".",
+        "",
+        f"Settings: image {settings['image_size']} px, width {settings['width']}, window "
+        f"{settings['window']}, batch {settings['batch_size']}, target stride "
+        f"{settings['target_stride']}, epoch budget {settings['epochs']}, patience "
+        f"{settings['patience']} (min_delta {settings['min_delta']:g}), "
+        f"{plan.seeds} seed(s), {plan.jobs} parallel job(s).",
+        "",
+        "Per run: epochs x (training batches x recipe step + validation batches x evaluation "
+        f"batch) + test and trace batches + {RUN_OVERHEAD_S:.0f} s start-up and logging. Per "
+        f"table: the runs x seeds on {plan.jobs} one-thread process(es), longest first, each "
+        f"{SIDE_BY_SIDE_FACTOR:.2f}x slower beside another (measured 1.05-1.20x). Epochs: "
+        + (
+            "the budget (an upper bound: the stopping rule usually ends runs earlier)."
+            if settings.get("expected_epochs") is None
+            else f"{settings['expected_epochs']} expected per run."
+        ),  # fmt: skip
+        "",
+        "## Measured steps (seconds, median of repeats after a warm-up, alone)",
+        "",
+        "| configuration | train step (bare) | train step (recipe) | step share | eval batch "
+        "| train batches / epoch | epochs | predicted run (min) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for run in sorted(plan.runs.values(), key=lambda r: -r.seconds):
+        s = run.step
+        lines.append(f"| {run.label} | {s.train_step_seconds:.3f} | {s.recipe_step_seconds:.3f} "
+                     f"| {s.step_share:.2f} | {s.eval_batch_seconds:.3f} | {run.train_batches} "
+                     f"| {run.epochs} | {_minutes(run.seconds)} |")  # fmt: skip
+    lines += ["", "## Predicted wall time per table", "",
+              "| table | runs (configurations x seeds) | one-core minutes | wall minutes |",
+              "|---|---|---|---|"]  # fmt: skip
+    for number in plan.tables:
+        core, wall = plan.table_seconds(number)
+        count = len(plan.members[number]) * plan.seeds
+        lines.append(f"| {number} | {count} | {_minutes(core)} | **{_minutes(wall)}** |")
+    if len(plan.tables) > 1:
+        core, wall = plan.all_seconds()
+        lines.append(f"| all (shared runs once) | {len(plan.runs) * plan.seeds} | "
+                     f"{_minutes(core)} | **{_minutes(wall)}** |")  # fmt: skip
+    if observed:
+        lines += ["", "## Training samples/s: real runs against the bare step", "",
+                  "| model | run (samples/s) | bare step (samples/s) | ratio | run id |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for label, (rate, run_id) in observed.items():
+            bare = plan.runs[label].step.step_samples_per_s
+            lines.append(f"| {label} | {rate:.1f} | {bare:.1f} | {rate / bare:.2f} | {run_id} |")
+    lines.append("")
+    del profile
+    return "\n".join(lines)
+
+
+def observed_rates(plan: TablePlan, configs: dict) -> dict[str, tuple[float, str]]:
+    """For each configuration with a FINISHED run in the store: its `train_samples_per_s`."""
+    from bench.harness import find_run
+
+    found = {}
+    for label, config in configs.items():
+        try:
+            run = find_run(config)
+        except Exception:  # no store, or no such run: nothing observed
+            continue
+        if run is not None and "train_samples_per_s" in run.data.metrics:
+            found[label] = (run.data.metrics["train_samples_per_s"], run.info.run_id)
+    return found
+
+
+# --------------------------------------------------------------------------- command
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from bench.config import PROFILES, parse_sets
+    from bench.tables.declarations import TABLES
+
+    try:
+        sets = parse_sets(args.set)
+        tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+        unknown = [t for t in tables if t not in TABLES]
+        if unknown:
+            raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
+        models = [m.strip() for m in args.models.split(",")] if args.models else None
+        seeds = args.seeds or PROFILES[args.profile].seeds
+        jobs = args.jobs or available_cores()
+        before = load_average()
+        plan = plan_tables(tables, profile=args.profile, seeds=seeds, jobs=jobs, sets=sets,
+                           data=args.data, models=models, expected_epochs=args.expected_epochs,
+                           repeats=args.repeats, say=lambda m: print(m, file=sys.stderr, flush=True))  # fmt: skip
+        after = load_average()
+    except ValueError as err:
+        print(f"bench perf train: error: {err}", file=sys.stderr)
+        return 2
+    settings = _settings(args.profile, sets, data=args.data)
+    settings["expected_epochs"] = args.expected_epochs
+    text = render(plan, settings=settings, load=(before, after),
+                  observed=observed_rates(plan, plan.configs))  # fmt: skip
+    print(text)
+    if args.write:
+        out = Path(args.out) / args.profile / (args.write_name or "cost.md")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _settings(profile: str, sets: dict, *, data: str | None) -> dict:
+    """The profile's settings with `sets` applied, as a run of it resolves them."""
+    from bench.harness import resolve_config
+
+    config = resolve_config("resnet50", profile=profile, data=data, sets=dict(sets))
+    return config.to_dict()
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def register(perf_subparsers: argparse._SubParsersAction) -> None:
+    """`bench perf train [--profile P] [--tables 1,2] [--models a,b] [--set k=v] ...`."""
+    parser = perf_subparsers.add_parser(
+        "train",
+        help="seconds per training step of each table model, and each table's predicted time",
+        description="Measure, alone and one configuration at a time, each table "
+        "configuration's training step (bare, and through the recipe with loading and "
+        "augmentation) and evaluation batch at the profile's settings, then predict each "
+        "run's and each table's wall time on --jobs parallel one-thread processes. Writes "
+        "<out>/<profile>/cost.md with --write.",
+    )
+    parser.add_argument("--profile", default="quick")
+    parser.add_argument("--tables", default="1", help="comma-separated tables (default 1)")
+    parser.add_argument("--models", default=None, help="only these models (comma-separated)")
+    parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="a setting for every run, as bench run --set (e.g. image_size=32)",
+    )  # fmt: skip
+    parser.add_argument("--seeds", type=int, default=None, help="default: the profile's")
+    parser.add_argument(
+        "--jobs", type=int, default=None, help="parallel runs (default: the usable cores)"
+    )
+    parser.add_argument(
+        "--expected-epochs", type=int, default=None, metavar="E",
+        help="epochs per run (default: the budget, an upper bound)",
+    )  # fmt: skip
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
+    parser.add_argument("--write", action="store_true", help="write <out>/<profile>/cost.md")
+    parser.add_argument("--write-name", default=None, help="file name instead of cost.md")
+    parser.add_argument("--out", default="results")
+    parser.set_defaults(func=run_command)
