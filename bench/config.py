@@ -1,9 +1,15 @@
 """Profiles and the resolved configuration of one run.
 
-A profile fixes the scale of a run (docs/architecture.md, "Profiles"); a `RunConfig` is everything that
-decides a run's result, resolved from the profile, the command line and `--set key=value`
-pairs. Its hash (`config_hash`) is what the run cache keys on: it covers every field that
+A profile fixes the scale of a run (docs/architecture.md, "Profiles"); a `RunConfig` is
+everything that decides a run's result, resolved from the profile, the command line and
+`--set key=value` pairs. Its hash (`config_hash`) is what the run cache keys on: it covers every field that
 changes the result and leaves out the ones that do not (device, data-loader workers).
+
+Every setting is declared once, in `SETTINGS`: its type and accepted values, its `RunConfig`
+default, its value in each profile that sets one, whether it is hashed and what it means.
+`RunConfig`, `Profile`, `PROFILES`, `CONSTRAINTS`, `NOT_HASHED`, `SETTABLE` and
+`profile_values` are derived from that table. The profiles' descriptions in words are
+presentation and live in `bench.profiles_text`.
 """
 
 from __future__ import annotations
@@ -12,7 +18,9 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field, fields
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
@@ -20,158 +28,21 @@ from typing import Any
 #: 16 and window 32 runs see the same train/val/test targets (docs/architecture.md, "Splits").
 MAX_WINDOW = 32
 
-
-@dataclass(frozen=True)
-class Profile:
-    """The scale of a run: data, resolution, width, schedule."""
-
-    name: str
-    synth: str  # synthetic dataset profile used when no --data is given
-    image_size: int
-    width: float
-    window: int
-    epochs: int
-    batch_size: int
-    lr: float
-    target_stride: int  # lambda of paper Eq. 3: every lambda-th valid target frame
-    timing_repeats: int
-    description: str
-    amp: str = "off"  # autocast precision of training, evaluation and timing
-    channels_last: bool = False
-    # The stopping rule: stop when validation loss has not improved by more than `min_delta`
-    # for `patience` epochs (0: train the whole budget); `epochs` is the budget.
-    patience: int = 0
-    min_delta: float = 0.0
-    schedule: str = "none"  # learning rate over the budget: none | cosine | onecycle
-    seeds: int = 1  # training seeds a table reports (mean +- std over seeds 0..seeds-1)
-    threads: int | None = None  # CPU threads of a run; None: `default_threads()`
-
-
-PROFILES: dict[str, Profile] = {
-    "smoke": Profile(
-        name="smoke",
-        synth="smoke",
-        image_size=32,
-        width=0.125,
-        window=32,
-        epochs=2,
-        batch_size=8,
-        lr=1e-3,
-        target_stride=2,
-        timing_repeats=3,
-        description="seconds per model; for tests and CI",
-        # One thread: as fast as two at this size, and unaffected by a busy neighbour
-        # (benchmarks/contention.py: 0.95x of its time alone, against 3.3x for two threads).
-        threads=1,
-    ),
-    "quick": Profile(
-        name="quick",
-        synth="quick",
-        image_size=48,
-        width=0.25,
-        window=32,
-        epochs=20,  # the budget; the stopping rule usually ends training first
-        batch_size=32,
-        lr=1e-3,
-        target_stride=8,
-        timing_repeats=10,
-        description="Table 1 at reduced scale on a CPU: three seeds, each to the stopping "
-        "rule or a 20-epoch budget",
-        # bf16 autocast with channels_last: 2-3x faster training on a CPU with AMX (the heavy
-        # per-frame baselines most); recorded with every run like any other setting.
-        amp="bf16",
-        channels_last=True,
-        patience=3,
-        min_delta=1e-4,
-        seeds=3,
-    ),
-    "paper": Profile(
-        name="paper",
-        synth="paper",
-        image_size=112,
-        width=1.0,
-        window=32,
-        epochs=200,
-        batch_size=32,
-        lr=1e-3,
-        target_stride=1,
-        timing_repeats=30,
-        description="the paper's Sec. 4.1 settings (112x112, full width, Adam 1e-3, batch 32, 200 epochs)",
-    ),
-}
-
 AMP_MODES = ("off", "bf16", "fp16")
 SCHEDULES = ("none", "cosine", "onecycle")
 SPLIT_PROTOCOLS = ("random", "grouped", "condition:KEY=VALUE")
+#: The profiles, smallest first (docs/architecture.md, "Profiles").
+PROFILE_NAMES = ("smoke", "quick", "paper")
 
 
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything that decides one run. Built by `resolve_config`, never by hand."""
-
-    model: str
-    profile: str
-    data: str  # a dataset folder, or "synthetic:<profile>:seed<N>"
-    window: int
-    split: str
-    seed: int
-    epochs: int
-    batch_size: int
-    lr: float
-    image_size: int
-    width: float
-    target_stride: int
-    weight_decay: float = 0.0
-    dropout: float | None = None  # None: the model's own default
-    train_fraction: float = 1.0  # Table 1 (f): a seeded subset of the training targets
-    augment: bool = True  # the paper's hybrid augmentation (Sec. 3.1), training only
-    rotation_deg: float = 0.15
-    shift: float = 0.125
-    amp: str = "off"  # autocast precision: off | bf16 | fp16
-    channels_last: bool = False  # channels_last(_3d) memory format
-    patience: int = 0  # epochs without improvement that stop training; 0: never
-    min_delta: float = 0.0  # the improvement of validation MSE that counts
-    schedule: str = "none"  # learning rate: none | cosine (per epoch) | onecycle (per batch)
-    allow_gaps: bool = False
-    data_seed: int = 0  # seed of the synthetic dataset (when no --data)
-    timing_repeats: int = 10
-    # CPU threads of torch's intra-op pool. Reductions are split across threads, so the
-    # same run on 1 and on 2 threads differs in the last digits and then beyond: the count
-    # is part of the result, hashed and recorded (docs/architecture.md, "The run cache").
-    threads: int = 1
-    # Processes of one DDP run (torchrun's WORLD_SIZE): BatchNorm statistics are per rank, so
-    # the result depends on it; hashed like the thread count.
-    world_size: int = 1
-    sync_bn: bool = False  # SyncBatchNorm across ranks (GPUs only)
-    model_args: dict[str, Any] = field(default_factory=dict)
-    # Not part of the result: excluded from the hash.
-    device: str = "auto"
-    num_workers: int = 0
-
-    def model_kwargs(self) -> dict[str, Any]:
-        """Arguments of `create_model` for this run."""
-        kwargs: dict[str, Any] = {
-            "window": self.window,
-            "image_size": self.image_size,
-            "width": self.width,
-        }
-        if self.dropout is not None:
-            kwargs["dropout"] = self.dropout
-        kwargs.update(self.model_args)
-        return kwargs
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
 
 
-#: Fields that do not change a run's result (where it runs, how many loader processes).
-NOT_HASHED = frozenset({"device", "num_workers"})
-#: Keys `--set` may change directly (the rest of `--set` goes to the model).
-SETTABLE = tuple(
-    f.name
-    for f in fields(RunConfig)
-    if f.name not in {"model", "profile", "data", "split", "model_args", "world_size"}
-)
+#: The default of a `RunConfig` field that has none: resolved for every run. (Not
+#: `dataclasses.MISSING`: as the default of `Setting.default` it would make it required.)
+REQUIRED: Any = _Required()
 
 
 @dataclass(frozen=True)
@@ -230,36 +101,241 @@ def _num(value: float) -> str:
     return str(int(value)) if float(value).is_integer() else str(value)
 
 
+@dataclass(frozen=True)
+class Setting:
+    """One configuration key, declared once.
+
+    `run`: a `RunConfig` field (in table order); False: an attribute of the profiles only.
+    `profiles`: None for a setting no profile decides; else its value in each profile that
+    sets one (an attribute of every `Profile`): a profile that sets none takes `default`, or,
+    with `fallback`, the value `fallback()` gives when the run is resolved.
+    `hashed`: part of the run cache key. `settable`: `--set` may change it. `in_name`: a run's
+    name shows it when it differs from the profile."""
+
+    name: str
+    type: str  # the field's annotation
+    constraint: Constraint | None  # None: checked by `validate` itself, or not a value
+    help: str
+    default: Any = REQUIRED
+    profiles: Mapping[str, Any] | None = None
+    hashed: bool = True
+    settable: bool = True
+    in_name: bool = True
+    fallback: Callable[[], Any] | None = None
+    factory: Callable[[], Any] | None = None  # a mutable default, made afresh per config
+    run: bool = True
+
+    def profile_value(self, profile: str) -> Any:
+        """This setting's attribute on `profile` (None: `fallback` decides per run)."""
+        if self.profiles and profile in self.profiles:
+            return self.profiles[profile]
+        return None if self.fallback is not None else self.default
+
+
+def default_threads() -> int:
+    """`OMP_NUM_THREADS` when set, else the cores this process may run on."""
+    text = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if text.isdigit() and int(text) > 0:
+        return int(text)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _world_size() -> int:
+    """torchrun's WORLD_SIZE: the processes of this run (1 without torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def _every(value: Any) -> dict[str, Any]:
+    return dict.fromkeys(PROFILE_NAMES, value)
+
+
+_POSITIVE = Constraint("number", 0, low_open=True)
+_FRACTION = Constraint("number", 0, 1, high_open=True)
+
+#: Every setting, in `RunConfig`'s field order (those without a default first).
+SETTINGS: dict[str, Setting] = {s.name: s for s in (
+    Setting("model", "str", None, "the registered model to train", settable=False),
+    Setting("profile", "str", None, "the profile of the run's scale", settable=False),
+    Setting("data", "str", None, 'a dataset folder, or "synthetic:<profile>:seed<N>"',
+            settable=False, in_name=False),
+    Setting("synth", "str", None, "the synthetic dataset profile used when no --data is given",
+            profiles={name: name for name in PROFILE_NAMES}, run=False),
+    Setting("window", "int", Constraint("int", 1, MAX_WINDOW), "frames per clip",
+            profiles=_every(32), in_name=False),  # the run name's head shows it
+    Setting("split", "str", None, "random | grouped | condition:KEY=VALUE", settable=False),
+    Setting("seed", "int", Constraint("int", 0), "the training seed", in_name=False),
+    Setting("seeds", "int", Constraint("int", 1), "training seeds a table reports (mean +- std "
+            "over seeds 0..seeds-1)", default=1, profiles={"quick": 3}, run=False),
+    # The budget; quick's stopping rule usually ends training first.
+    Setting("epochs", "int", Constraint("int", 1), "the epoch budget",
+            profiles={"smoke": 2, "quick": 20, "paper": 200}),
+    Setting("batch_size", "int", Constraint("int", 1), "clips per global batch",
+            profiles={"smoke": 8, "quick": 32, "paper": 32}),
+    Setting("lr", "float", _POSITIVE, "Adam's learning rate", profiles=_every(1e-3)),
+    Setting("image_size", "int", Constraint("int", 16), "frame height and width, in pixels",
+            profiles={"smoke": 32, "quick": 48, "paper": 112}),
+    Setting("width", "float", _POSITIVE, "multiplier on every channel and hidden size",
+            profiles={"smoke": 0.125, "quick": 0.25, "paper": 1.0}),
+    Setting("target_stride", "int", Constraint("int", 1), "lambda of paper Eq. 3: every "
+            "lambda-th valid target frame", profiles={"smoke": 2, "quick": 8, "paper": 1}),
+    Setting("weight_decay", "float", Constraint("number", 0), "Adam's weight decay",
+            default=0.0),
+    Setting("dropout", "float | None", Constraint("number", 0, 1, high_open=True, optional=True),
+            "dropout of the model (none: the model's own default)", default=None),
+    Setting("train_fraction", "float", Constraint("number", 0, 1, low_open=True),
+            "Table 1 (f): a seeded subset of the training targets", default=1.0),
+    Setting("augment", "bool", Constraint("bool"), "the paper's hybrid augmentation "
+            "(Sec. 3.1), training only", default=True),
+    Setting("rotation_deg", "float", Constraint("number", 0), "augmentation rotation range",
+            default=0.15),
+    Setting("shift", "float", _FRACTION, "augmentation shift range", default=0.125),
+    # bf16 autocast with channels_last: 2-3x faster training on a CPU with AMX (the heavy
+    # per-frame baselines most); recorded with every run like any other setting.
+    Setting("amp", "str", Constraint("choice", choices=AMP_MODES), "autocast precision of "
+            "training, evaluation and timing: off | bf16 | fp16", default="off",
+            profiles={"quick": "bf16"}),
+    Setting("channels_last", "bool", Constraint("bool"), "channels_last(_3d) memory format",
+            default=False, profiles={"quick": True}),
+    # The stopping rule: stop when validation loss has not improved by more than `min_delta`
+    # for `patience` epochs (0: train the whole budget); `epochs` is the budget.
+    Setting("patience", "int", Constraint("int", 0), "epochs without improvement that stop "
+            "training (0: never)", default=0, profiles={"quick": 3}),
+    Setting("min_delta", "float", Constraint("number", 0), "the improvement of validation MSE "
+            "that counts", default=0.0, profiles={"quick": 1e-4}),
+    Setting("schedule", "str", Constraint("choice", choices=SCHEDULES), "learning rate: none | "
+            "cosine (per epoch) | onecycle (per batch)", default="none", profiles={}),
+    Setting("allow_gaps", "bool", Constraint("bool"), "accept a dataset with missing frames",
+            default=False),
+    Setting("data_seed", "int", Constraint("int", 0), "seed of the synthetic dataset (when no "
+            "--data)", default=0),
+    Setting("timing_repeats", "int", Constraint("int", 1), "timed repeats per batch size",
+            default=10, profiles={"smoke": 3, "quick": 10, "paper": 30}),
+    # Torch's intra-op pool. Reductions are split across threads, so the same run on 1 and
+    # on 2 threads differs in the last digits and then beyond: the count is part of the
+    # result, hashed and recorded (docs/architecture.md, "The run cache"). One thread is as
+    # fast as two at smoke's size and unaffected by a busy neighbour (benchmarks/
+    # contention.py: 0.95x of its time alone, against 3.3x for two threads).
+    Setting("threads", "int", Constraint("int", 1), "CPU threads of a run (a profile without "
+            "one: OMP_NUM_THREADS, else the cores this process may use)", default=1,
+            profiles={"smoke": 1, "quick": 1}, fallback=default_threads, in_name=False),
+    # BatchNorm statistics are per rank, so the result depends on it; hashed like threads.
+    Setting("world_size", "int", Constraint("int", 1), "processes of one DDP run (torchrun's "
+            "WORLD_SIZE)", default=1, settable=False, fallback=_world_size),
+    Setting("sync_bn", "bool", Constraint("bool"), "SyncBatchNorm across ranks (GPUs only)",
+            default=False),
+    Setting("model_args", "dict[str, Any]", None, "the model's own arguments (--set keys that "
+            "are not settings)", factory=dict, settable=False),
+    # Not part of the result: excluded from the hash.
+    Setting("device", "str", Constraint("text"), "auto | cpu | cuda", default="auto",
+            hashed=False, in_name=False),
+    Setting("num_workers", "int", Constraint("int", 0), "data-loader processes", default=0,
+            hashed=False, in_name=False),
+)}  # fmt: skip
+
+
+def check_settings(settings: Mapping[str, Setting]) -> None:
+    """Refuse a settings table that cannot build a `RunConfig` or a profile: a value for an
+    unknown profile, a field without a default that some profile leaves unset, or a profile
+    value its own constraint refuses. Raises ValueError naming the setting."""
+    for s in settings.values():
+        if s.profiles is None:
+            continue
+        unknown = sorted(set(s.profiles) - set(PROFILE_NAMES))
+        if unknown:
+            raise ValueError(f"setting {s.name}: unknown profiles {', '.join(unknown)}")
+        missing = [p for p in PROFILE_NAMES if p not in s.profiles]
+        if s.default is REQUIRED and s.factory is None and s.fallback is None and missing:
+            raise ValueError(f"setting {s.name}: no default and no value for {', '.join(missing)}")
+        for profile, value in s.profiles.items():
+            if s.constraint is not None:
+                s.constraint.check(f"setting {s.name} of profile {profile}", value)
+
+
+check_settings(SETTINGS)
+_RUN = tuple(s for s in SETTINGS.values() if s.run)
+
+
+def _field(setting: Setting) -> tuple:
+    if setting.factory is not None:
+        return setting.name, setting.type, field(default_factory=setting.factory)
+    if setting.default is REQUIRED:
+        return setting.name, setting.type
+    return setting.name, setting.type, field(default=setting.default)
+
+
+def _model_kwargs(self) -> dict[str, Any]:
+    """Arguments of `create_model` for this run."""
+    kwargs: dict[str, Any] = {
+        "window": self.window,
+        "image_size": self.image_size,
+        "width": self.width,
+    }
+    if self.dropout is not None:
+        kwargs["dropout"] = self.dropout
+    kwargs.update(self.model_args)
+    return kwargs
+
+
+def _to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+
+#: Everything that decides one run, one field per run setting of `SETTINGS`, in its order.
+#: Built by `resolve_config`, never by hand.
+RunConfig = dataclasses.make_dataclass(
+    "RunConfig",
+    [_field(s) for s in _RUN],
+    namespace={"model_kwargs": _model_kwargs, "to_dict": _to_dict,
+               "__doc__": "Everything that decides one run. Built by `resolve_config`, never "
+               "by hand; its fields are the run settings of `bench.config.SETTINGS`."},
+    frozen=True,
+)  # fmt: skip
+RunConfig.__module__ = __name__  # pickled configs (job arguments) find it here
+
+#: A profile: the value of each setting a profile decides (`Setting.profiles`).
+Profile = dataclasses.make_dataclass(
+    "Profile",
+    [("name", "str")]
+    + [(s.name, s.type if s.fallback is None else f"{s.type} | None")
+       for s in SETTINGS.values() if s.profiles is not None],
+    namespace={"__doc__": "The scale of a run: data, resolution, width, schedule."},
+    frozen=True,
+)  # fmt: skip
+Profile.__module__ = __name__
+
+PROFILES: dict[str, Profile] = {
+    name: Profile(name=name, **{s.name: s.profile_value(name) for s in SETTINGS.values()
+                                if s.profiles is not None})
+    for name in PROFILE_NAMES
+}  # fmt: skip
+
+#: Fields that do not change a run's result (where it runs, how many loader processes).
+NOT_HASHED = frozenset(s.name for s in _RUN if not s.hashed)
+#: Keys `--set` may change directly (the rest of `--set` goes to the model).
+SETTABLE = tuple(s.name for s in _RUN if s.settable)
+#: Keys a run's name shows when they differ from the profile.
+IN_RUN_NAME = tuple(s.name for s in _RUN if s.settable and s.in_name)
 #: Every configuration key and what it accepts; `validate` checks a RunConfig against them.
 CONSTRAINTS: dict[str, Constraint] = {
-    "window": Constraint("int", 1, MAX_WINDOW),
-    "seed": Constraint("int", 0),
-    "epochs": Constraint("int", 1),
-    "batch_size": Constraint("int", 1),
-    "lr": Constraint("number", 0, low_open=True),
-    "image_size": Constraint("int", 16),
-    "width": Constraint("number", 0, low_open=True),
-    "target_stride": Constraint("int", 1),
-    "weight_decay": Constraint("number", 0),
-    "dropout": Constraint("number", 0, 1, high_open=True, optional=True),
-    "train_fraction": Constraint("number", 0, 1, low_open=True),
-    "augment": Constraint("bool"),
-    "rotation_deg": Constraint("number", 0),
-    "shift": Constraint("number", 0, 1, high_open=True),
-    "amp": Constraint("choice", choices=AMP_MODES),
-    "channels_last": Constraint("bool"),
-    "patience": Constraint("int", 0),
-    "min_delta": Constraint("number", 0),
-    "schedule": Constraint("choice", choices=SCHEDULES),
-    "allow_gaps": Constraint("bool"),
-    "data_seed": Constraint("int", 0),
-    "timing_repeats": Constraint("int", 1),
-    "threads": Constraint("int", 1),
-    "world_size": Constraint("int", 1),
-    "sync_bn": Constraint("bool"),
-    "device": Constraint("text"),
-    "num_workers": Constraint("int", 0),
+    s.name: s.constraint for s in _RUN if s.constraint is not None
 }
+
+
+def profile_values(profile: str) -> dict[str, Any]:
+    """The `RunConfig` values profile `profile` decides before the command line does: each
+    profile setting (the profile's value, else the setting's default), with `fallback`
+    settings (threads, world_size) taken from this process where the profile sets none."""
+    prof = PROFILES[profile]
+    values: dict[str, Any] = {}
+    for s in _RUN:
+        if s.profiles is None and s.fallback is None:
+            continue
+        value = getattr(prof, s.name) if s.profiles is not None else None
+        values[s.name] = s.fallback() if value is None and s.fallback is not None else value
+    return values
 
 
 def validate(config: RunConfig) -> None:
@@ -277,19 +353,6 @@ def validate(config: RunConfig) -> None:
         isinstance(split, str) and split.startswith("condition:") and "=" in split
     ):
         raise ValueError(f"split must be random, grouped or condition:KEY=VALUE, got {split!r}")
-
-
-def default_threads() -> int:
-    """`OMP_NUM_THREADS` when set, else the cores this process may run on."""
-    import os
-
-    text = os.environ.get("OMP_NUM_THREADS", "").strip()
-    if text.isdigit() and int(text) > 0:
-        return int(text)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def parse_value(text: str) -> Any:

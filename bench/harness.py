@@ -26,13 +26,14 @@ from pathlib import Path
 import pandas as pd
 
 from bench.config import (
+    IN_RUN_NAME,
     PROFILES,
     SETTABLE,
     RunConfig,
     config_hash,
-    default_threads,
     flatten,
     parse_sets,
+    profile_values,
     validate,
 )
 from bench.fingerprint import code_version
@@ -53,24 +54,8 @@ class RunOutcome:
 
 
 def _profile_values(profile: str) -> dict:
-    prof = PROFILES[profile]
-    return {
-        "window": prof.window,
-        "epochs": prof.epochs,
-        "batch_size": prof.batch_size,
-        "lr": prof.lr,
-        "image_size": prof.image_size,
-        "width": prof.width,
-        "target_stride": prof.target_stride,
-        "timing_repeats": prof.timing_repeats,
-        "amp": prof.amp,
-        "channels_last": prof.channels_last,
-        "patience": prof.patience,
-        "min_delta": prof.min_delta,
-        "schedule": prof.schedule,
-        "threads": prof.threads or default_threads(),
-        "world_size": int(os.environ.get("WORLD_SIZE", "1")),
-    }
+    """The values `profile` gives a RunConfig before the command line (`bench.config`)."""
+    return profile_values(profile)
 
 
 def _split_sets(model: str, sets: dict, values: dict) -> dict:
@@ -373,14 +358,14 @@ def _differences(config: RunConfig) -> dict:
     """What sets this run apart from its profile: the model arguments, then every setting
     that differs from the profile's value (or RunConfig's default), and a split other than
     `random`. Window and seed are left out (the run name shows them), and so are the
-    settings that never change a name's meaning (threads, device, workers, data)."""
+    settings that never change a name's meaning (threads, device, workers, data): the keys
+    of `bench.config.IN_RUN_NAME`."""
     base = RunConfig(model=config.model, profile=config.profile, data=config.data,
                      split="random", seed=config.seed, **_profile_values(config.profile))  # fmt: skip
-    skipped = {"window", "seed", "threads", "device", "num_workers", "data"}
     changed = dict(config.model_args)
-    for key in SETTABLE:
+    for key in IN_RUN_NAME:
         value = getattr(config, key)
-        if key not in skipped and not _same_value(value, getattr(base, key)):
+        if not _same_value(value, getattr(base, key)):
             changed[key] = value
     if config.split != base.split:
         changed["split"] = config.split
@@ -442,13 +427,16 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
     from mlflow.data.dataset_source_registry import get_dataset_source_from_json
     from mlflow.data.meta_dataset import MetaDataset
 
+    from bench.profiles_text import PROFILE_DESCRIPTIONS
+
     source = get_dataset_source_from_json(json.dumps({"uri": str(data.path)}), "local")
     dataset = MetaDataset(source, name=data.name, digest=data.content_hash[:16])
     _log_dataset_input(dataset, config.split, data.content_hash)
     profile = PROFILES[config.profile]
+    description = PROFILE_DESCRIPTIONS[profile.name]
     changed = ", ".join(f"`{k}={v}`" for k, v in _differences(config).items()) or "nothing"
     mlflow.set_tag("mlflow.note.content", "\n".join([
-        f"**{config.model}** on the **{profile.name}** profile ({profile.description}).",
+        f"**{config.model}** on the **{profile.name}** profile ({description}).",
         "",
         f"- dataset: `{data.name}` (`{data.path}`), content hash `{data.content_hash}`",
         f"- split: `{config.split}` (manifest sha256 `{data.split_hash}`)",
@@ -462,7 +450,7 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
         # Plain text: the experiments list shows it unrendered.
         client.set_experiment_tag(exp_id, "mlflow.note.content", (
             f"visforce-bench runs, created for the {profile.name} profile "
-            f"({profile.description}). One run per configuration (model and its arguments, "
+            f"({description}). One run per configuration (model and its arguments, "
             "window, split, seed, settings), each with its test metrics, timings, "
             "loss_curve.png (Figure 3), trace.png (Figure 4) and best weights. Tables are "
             f"built from its FINISHED runs: bench table N --profile {profile.name}."

@@ -18,15 +18,19 @@ import json
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from bench.registry import get_entry, list_models
-from bench.runtime import AMP_MODES, Runtime
+from bench.runtime import Runtime
 from bench.timing import count_gflops, count_parameters, measure, model_summary
 
 # The paper's input size (Sec. 4.1): a 32-frame window of 112x112 frames, full widths.
 PAPER_SIZE = {"window": 32, "image_size": 112, "width": 1.0}
+#: The `--set` keys of `bench perf models` and `bench time` that set the runtime, not a model:
+#: precision and memory format, spelt and checked as `bench run --set` spells and checks them.
+RUNTIME_KEYS = ("amp", "channels_last")
 
 
 def quick_size() -> dict[str, float]:
@@ -47,15 +51,15 @@ def benchmark_models(
     repeats: int = 10,
     warmup: int = 2,
     channels_last: bool = False,
-    bf16: bool = False,
+    amp: str = "off",
     device: str = "cpu",
 ) -> list[dict]:
     """One row per model: params, GFLOPs per clip and ``infer_ms_per_sample_b{N}``.
 
     Measured by `bench.timing.measure` on a model built with seed 0, under a `Runtime` with
-    the given memory format and precision (bf16 autocast when `bf16`).
+    the given memory format and autocast precision (`amp`: off | bf16 | fp16).
     """
-    runtime = Runtime.create(device, "bf16" if bf16 else "off", channels_last)
+    runtime = Runtime.create(device, amp, channels_last)
     rows = []
     for name in names:
         kwargs = {"window": window, "image_size": image_size, "width": width}
@@ -70,7 +74,7 @@ def benchmark_models(
             width=width,
             threads=torch.get_num_threads(),
             channels_last=channels_last,
-            bf16=bf16,
+            amp=amp,
             repeats=repeats,
             device=runtime.device_name(),
             torch=torch.__version__,
@@ -134,6 +138,28 @@ def _name_list(text: str) -> list[str]:
     return [part.strip() for part in text.split(",") if part.strip()]
 
 
+def runtime_sets(pairs: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`--set KEY=VALUE` pairs as (amp and channels_last, checked as `bench run` checks them,
+    each `RunConfig`'s default when not given; the other pairs, parsed). Raises ValueError
+    naming the key."""
+    from bench.config import CONSTRAINTS, SETTINGS, parse_sets
+
+    rest = parse_sets(list(pairs))
+    runtime = {key: SETTINGS[key].default for key in RUNTIME_KEYS}
+    for key in RUNTIME_KEYS:
+        if key in rest:
+            runtime[key] = rest.pop(key)
+            CONSTRAINTS[key].check(key, runtime[key])
+    return runtime, rest
+
+
+def _add_runtime_sets(parser: argparse.ArgumentParser, what: str = "") -> None:
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help=f"amp=off|bf16|fp16 (autocast), channels_last=true|false{what}, as in bench run",
+    )  # fmt: skip
+
+
 def _add_size_options(parser: argparse.ArgumentParser, defaults: Mapping[str, float]) -> None:
     parser.add_argument("--window", type=_positive_int, default=defaults["window"])
     parser.add_argument("--image-size", type=_positive_int, default=defaults["image_size"])
@@ -174,6 +200,14 @@ def _run_perf_models(args: argparse.Namespace) -> int:
         except KeyError as err:
             print(f"bench perf models: --models: {err.args[0]}", file=sys.stderr)
             return 2
+    try:
+        precision, rest = runtime_sets(args.set)
+        if rest:  # models differ in their arguments: one set would not fit them all
+            accepted = ", ".join(RUNTIME_KEYS)
+            raise ValueError(f"unknown key {next(iter(rest))!r}; accepted: {accepted}")
+    except ValueError as err:
+        print(f"bench perf models: --set: {err}", file=sys.stderr)
+        return 2
     threads_before = torch.get_num_threads()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -186,8 +220,8 @@ def _run_perf_models(args: argparse.Namespace) -> int:
             batch_sizes=args.batch_sizes,
             repeats=args.repeats,
             warmup=args.warmup,
-            channels_last=args.channels_last,
-            bf16=args.bf16,
+            channels_last=precision["channels_last"],
+            amp=precision["amp"],
             device=args.device,
         )
     except ValueError as err:
@@ -197,7 +231,8 @@ def _run_perf_models(args: argparse.Namespace) -> int:
         torch.set_num_threads(threads_before)
     print(
         f"# window={args.window} image_size={args.image_size} width={args.width} "
-        f"threads={rows[0]['threads']} channels_last={args.channels_last} bf16={args.bf16} "
+        f"threads={rows[0]['threads']} channels_last={precision['channels_last']} "
+        f"amp={precision['amp']} "
         f"repeats={args.repeats}; ms per sample (median), GFLOPs per clip (multiply-add = 2)"
     )
     columns = [
@@ -251,10 +286,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     models_parser.add_argument(
         "--threads", type=_positive_int, default=None, help="torch threads (default: torch's)"
     )
-    models_parser.add_argument(
-        "--channels-last", action="store_true", help="channels_last_3d model and clips"
-    )
-    models_parser.add_argument("--bf16", action="store_true", help="CPU autocast to bfloat16")
+    _add_runtime_sets(models_parser)
     models_parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
     models_parser.add_argument("--csv", default=None, help="also write the rows to this CSV")
     models_parser.set_defaults(func=_run_perf_models)
@@ -267,11 +299,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     time_parser.add_argument("--batch-sizes", type=_int_list, default=[1, 32])
     time_parser.add_argument("--repeats", type=_positive_int, default=10)
     time_parser.add_argument("--warmup", type=_non_negative_int, default=3)
-    time_parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="model argument"
-    )
-    time_parser.add_argument("--amp", default="off", choices=AMP_MODES)
-    time_parser.add_argument("--channels-last", action="store_true")
+    _add_runtime_sets(time_parser, " or a model argument")
     time_parser.add_argument("--device", default="auto")
     time_parser.add_argument("--experiment", default="visforce-timing")
     time_parser.set_defaults(func=_run_time)
@@ -281,13 +309,12 @@ def _run_time(args: argparse.Namespace) -> int:
     """`bench time`: `measure` one model and log the figures as a run of their own."""
     import mlflow
 
-    from bench.config import parse_sets
     from bench.tracking import experiment_id, git_commit
 
     kwargs = {"window": args.window, "image_size": args.image_size, "width": args.width}
     try:
-        model_args = parse_sets(args.set)
-        runtime = Runtime.create(args.device, args.amp, args.channels_last)
+        precision, model_args = runtime_sets(args.set)
+        runtime = Runtime.create(args.device, precision["amp"], precision["channels_last"])
         get_entry(args.model)
         with torch.device("meta"):
             get_entry(args.model).factory(**kwargs, **model_args)  # refuse bad arguments early
@@ -301,7 +328,7 @@ def _run_time(args: argparse.Namespace) -> int:
     # later `--resume` of a run in another experiment would be refused.
     exp_id = experiment_id(args.experiment)
     with mlflow.start_run(experiment_id=exp_id, run_name=f"time-{args.model}") as active:
-        params = {"model": args.model, "amp": args.amp, "channels_last": args.channels_last,
+        params = {"model": args.model, **precision,
                   "repeats": args.repeats, "window": args.window, "image_size": args.image_size,
                   "width": args.width}  # fmt: skip
         params.update({f"model_args.{k}": v for k, v in model_args.items()})

@@ -13,10 +13,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/dev
 python -c "import torch; print(torch.__version__, torch.version.cuda)" > "$out/torch.txt"
 
 for precision in fp32 bf16; do
-    flag=""
-    [ "$precision" = bf16 ] && flag="--bf16"
+    amp=off
+    [ "$precision" = bf16 ] && amp=bf16
     bench perf models --device cuda --window 32 --image-size 112 --width 1.0 \
-        --batch-sizes 1,32 --repeats 30 --warmup 5 --channels-last $flag \
+        --batch-sizes 1,32 --repeats 30 --warmup 5 --set channels_last=true --set amp=$amp \
         --csv "$out/inference_${precision}.csv" | tee "$out/inference_${precision}.txt"
 done
 

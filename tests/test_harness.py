@@ -217,5 +217,14 @@ def test_bench_time_logs_a_timing_run(tracking, capsys):
     assert run.data.metrics["infer_ms_per_sample_b1"] > 0
     assert run.data.metrics["infer_ms_per_sample_b2"] > 0
     assert run.data.metrics["params"] == 136093  # tdl_simplified at width 0.125
+    assert (run.data.params["amp"], run.data.params["channels_last"]) == ("off", "False")
     assert main([*argv, "--set", "alpha=64"]) == 2  # impossible setting: refused, nothing logged
     assert "64" in capsys.readouterr().err and len(_runs("t")) == 1
+    assert main([*argv, "--set", "amp=half"]) == 2  # checked as `bench run --set amp` is
+    assert "amp must be one of off, bf16, fp16, got 'half'" in capsys.readouterr().err
+    precision = ["--set", "amp=bf16", "--set", "channels_last=true", "--set", "alpha=8"]
+    precision += ["--batch-sizes", "1", "--repeats", "1", "--experiment", "t"]
+    assert main([*argv, *precision]) == 0
+    bf16 = next(r for r in _runs("t") if r.info.run_id != run.info.run_id)
+    assert (bf16.data.params["amp"], bf16.data.params["channels_last"]) == ("bf16", "True")
+    assert bf16.data.params["model_args.alpha"] == "8"  # the rest of --set: model arguments

@@ -15,6 +15,7 @@ from mlflow.tracking import MlflowClient
 
 from bench import harness
 from bench.cli import main
+from bench.profiles_text import PROFILE_DESCRIPTIONS
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_ablation_run_is_named_described_and_has_its_dataset(tracking):
     assert name.startswith("tdl_full-smoke-w32-s0-"), name
     assert "pathways=scene" in name and "augment=False" in name, name
     note = tags["mlflow.note.content"]
-    assert "smoke" in note and harness.PROFILES["smoke"].description in note
+    assert "smoke" in note and PROFILE_DESCRIPTIONS["smoke"] in note
     assert tags["bench.data_hash"] in note and tags["bench.resume_command"] in note
     assert "pathways=scene" in note and "augment=False" in note
     (dataset_input,) = run.inputs.dataset_inputs

@@ -164,6 +164,28 @@ def test_bench_perf_models_writes_rows(tdl_only, tmp_path, capsys):
     )
 
 
+def test_bench_perf_models_takes_precision_as_bench_run_does(tdl_only, tmp_path, capsys):
+    path = tmp_path / "perf.csv"
+    argv = ["perf", "models", "--models", "tdl_simplified", *TINY_SIZE, "--batch-sizes", "1"]
+    argv += ["--repeats", "1", "--warmup", "0", "--threads", "1", "--csv", str(path)]
+    assert main([*argv, "--set", "amp=bf16", "--set", "channels_last=true"]) == 0
+    assert "channels_last=True amp=bf16" in capsys.readouterr().out
+    (row,) = list(csv.DictReader(path.open()))
+    assert (row["amp"], row["channels_last"]) == ("bf16", "True") and "bf16" not in row
+    assert main([*argv, "--set", "amp=fp32"]) == 2
+    assert "amp must be one of off, bf16, fp16, got 'fp32'" in capsys.readouterr().err
+    assert main([*argv, "--set", "alpha=8"]) == 2  # a model argument fits one model only
+    assert "unknown key 'alpha'; accepted: amp, channels_last" in capsys.readouterr().err
+    for old in ("--bf16", "--channels-last"):  # one spelling: the old flags are gone
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["perf", "models", old])
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["time", "--model", "tdl_simplified", old])
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["time", "--model", "tdl_simplified", "--amp", "bf16"])
+    capsys.readouterr()
+
+
 def test_bench_perf_models_refuses_unknown_names(tdl_only, capsys):
     assert main(["perf", "models", "--models", "tdl_full,tdl_huge", *TINY_SIZE]) == 2
     assert "unknown model 'tdl_huge'" in capsys.readouterr().err

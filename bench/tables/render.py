@@ -16,6 +16,7 @@ from typing import Any
 import pandas as pd
 
 from bench.config import Profile
+from bench.profiles_text import PROFILE_DESCRIPTIONS
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
 from bench.tables.runbook import RowResult, RunBook, _harness, order_agreement
 
@@ -124,7 +125,8 @@ def _scale_warning(profile: Profile) -> list[str]:
         return []
     return [
         f"> **NOT the paper's scale.** Our columns come from the reduced `{profile.name}` "
-        f"profile ({profile.description}: {profile.image_size}x{profile.image_size} images, "
+        f"profile ({PROFILE_DESCRIPTIONS[profile.name]}: {profile.image_size}x"
+        f"{profile.image_size} images, "
         f"width {profile.width}, {profile.epochs} epochs, batch {profile.batch_size}). The "
         "paper's columns are the paper's own numbers, at its scale (112x112, full width, "
         "200 epochs, 400,000 real images, an RTX 2080 Ti) and on its data. Compare trends, "
