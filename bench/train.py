@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from bench.config import MAX_WINDOW, RunConfig
 from bench.data.augment import HybridAugment, affine_warp
+from bench.data.loader import prefetched
 from bench.data.normalize import ForceScaler, ImageStats, standardize
 from bench.distributed import Distributed, loss_weight
 from bench.evaluate import final_metrics, regression_metrics, trace_lag
@@ -372,8 +373,13 @@ def train_one_epoch(
     start = time.perf_counter()
     world = dist.world if dist is not None else 1
     bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
-    for number, batch in enumerate(bar, start=1):
-        clips, targets = _prepare(batch, runtime, stats, augment, generator)
+
+    def prepare(batch: dict) -> tuple:
+        return batch, *_prepare(batch, runtime, stats, augment, generator)
+
+    # Loading and augmentation of the next batches run beside this step (one thread, in
+    # order, so the augmentation draws are those of a plain loop).
+    for number, (batch, clips, targets) in enumerate(prefetched(bar, prepare), start=1):
         with runtime.autocast():
             pred = model(clips)
         loss = loss_fn(pred.float(), targets)
@@ -410,8 +416,8 @@ def predict(
     """(target rows, y_true, y_pred) over `loader`, model in eval mode."""
     model.eval()
     rows, y_true, y_pred = [], [], []
-    for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-        clips, targets = _prepare(batch, runtime, stats)
+    bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
+    for batch, clips, targets in prefetched(bar, lambda b: (b, *_prepare(b, runtime, stats))):
         with runtime.autocast():
             pred = model(clips)
         rows.append(batch["row"].numpy())

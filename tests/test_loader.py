@@ -120,3 +120,50 @@ def test_bad_inputs_are_refused():
         ClipDataset(cache, frames, np.array([31]), 32, y[:5])
     with pytest.raises(ValueError, match="uint8"):
         ClipDataset(cache.astype(np.float32), frames, np.array([31]), 32, y)
+
+
+# --------------------------------------------------------------------------- prefetching
+
+
+def test_prefetched_keeps_order_and_the_draws_of_a_plain_loop():
+    from bench.data.loader import prefetched
+
+    def draws(generator):
+        return lambda batch: (batch, torch.rand(3, generator=generator))
+
+    plain_prepare = draws(torch.Generator().manual_seed(5))
+    plain = [plain_prepare(b) for b in range(7)]
+    ahead = list(prefetched(range(7), draws(torch.Generator().manual_seed(5)), depth=3))
+    assert [b for b, _ in ahead] == list(range(7))
+    assert all(torch.equal(x, y) for (_, x), (_, y) in zip(plain, ahead))
+
+
+def test_prefetched_raises_in_the_consumer_at_the_failing_batch():
+    from bench.data.loader import prefetched
+
+    def prepare(batch):
+        if batch == 3:
+            raise ValueError("batch 3 is corrupt")
+        return batch * 10
+
+    seen = []
+    with pytest.raises(ValueError, match="batch 3 is corrupt"):
+        for item in prefetched(range(6), prepare):
+            seen.append(item)
+    assert seen == [0, 10, 20]
+
+
+def test_prefetched_stops_its_thread_when_the_consumer_stops_early():
+    import threading
+
+    from bench.data.loader import prefetched
+
+    prepared = []
+    for item in prefetched(range(1000), lambda b: prepared.append(b) or b, depth=2):
+        if item == 2:
+            break
+    assert not [t for t in threading.enumerate() if t.name == "prefetch"]
+    # Three consumed, at most `depth` queued and one more made, waiting for room.
+    assert len(prepared) <= 3 + 2 + 1
+    with pytest.raises(ValueError, match="depth"):
+        next(prefetched(range(3), lambda b: b, depth=0))

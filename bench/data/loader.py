@@ -14,8 +14,10 @@ call ``.contiguous()`` for the default layout.
 from __future__ import annotations
 
 import mmap
+import queue
 import random
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import pandas as pd
@@ -175,3 +177,53 @@ def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+
+
+def prefetched(batches: Iterable, prepare: Callable, depth: int = 2) -> Iterator:
+    """`prepare(batch)` for every batch of `batches`, in order, each made in a background
+    thread while the consumer works on the previous ones (at most `depth` ahead).
+
+    Loading, standardisation and augmentation then run beside the training step instead of
+    before it, off its critical path. `prepare` is called in one thread, in the batches'
+    order, so a random generator it draws from gives exactly the draws of a plain loop. An
+    exception in `prepare` or in `batches` is raised in the consumer, at the batch it
+    concerns; a consumer that stops early (break, exception) stops the thread.
+    """
+    if depth < 1:
+        raise ValueError(f"depth: expected an integer >= 1, got {depth!r}")
+    ready: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                ready.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for batch in batches:
+                if not put((True, prepare(batch))):
+                    return
+        except BaseException as err:  # handed to the consumer, raised there
+            put((False, err))
+            return
+        put((True, done))
+
+    thread = threading.Thread(target=work, name="prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            ok, item = ready.get()
+            if not ok:
+                raise item
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join()
