@@ -397,6 +397,10 @@ def run_command(args: argparse.Namespace) -> int:
     try:
         sets = parse_sets(args.set)
         tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+        if tables == ["all"]:
+            from bench.tables.declarations import PAPER_TABLES
+
+            tables = list(PAPER_TABLES)
         unknown = [t for t in tables if t not in TABLES]
         if unknown:
             raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
@@ -451,7 +455,10 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "<out>/<profile>/cost.md with --write.",
     )
     parser.add_argument("--profile", default="quick")
-    parser.add_argument("--tables", default="1", help="comma-separated tables (default 1)")
+    parser.add_argument(
+        "--tables", default="1,2",
+        help="comma-separated tables, or all (default 1,2: every model of the paper)",
+    )  # fmt: skip
     parser.add_argument("--models", default=None, help="only these models (comma-separated)")
     parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
     parser.add_argument(

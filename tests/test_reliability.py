@@ -173,11 +173,12 @@ def test_thread_count_is_part_of_the_configuration(store, monkeypatch):
     one = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 1})
     two = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 2})
     assert config_hash(one, data_hash="d", code="c") != config_hash(two, data_hash="d", code="c")
-    # smoke fixes one thread (as fast, and immune to a busy neighbour); other profiles take
-    # OMP_NUM_THREADS, else the cores this process may use.
+    # smoke and quick fix one thread (the same numbers on any machine, immune to a busy
+    # neighbour); the paper profile takes OMP_NUM_THREADS, else the cores this process may use.
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
     assert harness.resolve_config("tdl_simplified", profile="smoke").threads == 1
-    assert harness.resolve_config("tdl_simplified", profile="quick").threads == 2
+    assert harness.resolve_config("tdl_simplified", profile="quick").threads == 1
+    assert harness.resolve_config("tdl_simplified", profile="paper").threads == 2
 
 
 def _free_port() -> int:

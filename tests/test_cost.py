@@ -1,0 +1,63 @@
+"""The cost model of `bench perf train`: measured steps, predicted runs and tables."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench import cost
+from bench.cli import main
+
+
+def _step(train=0.1, recipe=0.125, evaluate=0.05, batch=32) -> cost.StepCost:
+    return cost.StepCost("m", "m", train, recipe, evaluate, batch)
+
+
+def test_makespan_longest_first_on_free_workers():
+    # 5, 4, 3, 3 on two workers, longest first: [5, 3] and [4, 3] -> 8 (one worker: 15).
+    assert cost.makespan([3, 5, 3, 4], 2, factor=1.0) == 8
+    assert cost.makespan([3, 5, 3, 4], 1, factor=1.5) == 15  # alone: no side-by-side factor
+    assert cost.makespan([3, 5, 3, 4], 2, factor=1.5) == 12
+    assert cost.makespan([10], 4, factor=1.5) == 10  # a single job runs alone
+    assert cost.makespan([], 2) == 0.0
+    with pytest.raises(ValueError, match="jobs"):
+        cost.makespan([1], 0)
+
+
+def test_a_runs_time_is_epochs_of_training_and_validation_plus_test_and_overhead():
+    run = cost.RunCost("m", _step(), train_batches=10, eval_batches=2, test_batches=3, epochs=4)
+    # 4 x (10 x 0.125 + 2 x 0.05) + 3 x 0.05 + overhead
+    assert run.epoch_seconds == pytest.approx(1.35)
+    assert run.seconds == pytest.approx(4 * 1.35 + 0.15 + cost.RUN_OVERHEAD_S)
+    step = _step(train=0.1, recipe=0.125)
+    assert step.step_share == pytest.approx(0.8)
+    assert (step.step_samples_per_s, step.recipe_samples_per_s) == pytest.approx((320, 256))
+
+
+def test_a_table_plan_counts_seeds_and_shared_runs_once():
+    a = cost.RunCost("a", _step(), 10, 0, 0, 1)  # 1.25 s + overhead
+    b = cost.RunCost("b", _step(), 20, 0, 0, 1)  # 2.5 s + overhead
+    plan = cost.TablePlan("smoke", ["x", "y"], seeds=2, jobs=1, runs={"a": a, "b": b},
+                          members={"x": ["a", "b"], "y": ["a"]})  # fmt: skip
+    over = cost.RUN_OVERHEAD_S
+    assert plan.table_seconds("x") == pytest.approx((2 * (3.75 + 2 * over),) * 2)
+    assert plan.table_seconds("y")[0] == pytest.approx(2 * (1.25 + over))
+    assert plan.all_seconds()[0] == plan.table_seconds("x")[0]  # y's run is x's run
+
+
+@pytest.mark.slow
+def test_bench_perf_train_prints_every_model_of_a_table(tmp_path, capsys):
+    code = main(["perf", "train", "--profile", "smoke", "--tables", "2", "--repeats", "1",
+                 "--write", "--out", str(tmp_path)])  # fmt: skip
+    assert code == 0
+    text = (tmp_path / "smoke" / "cost.md").read_text()
+    assert text.strip() in capsys.readouterr().out  # printed as written
+    for model in ("c3d_densenet3d", "t3d_efficientnet_b0", "t3d_resnet50", "tdl_simplified"):
+        line = next(row for row in text.splitlines() if row.startswith(f"| {model} |"))
+        bare, recipe, share = (float(c) for c in line.split("|")[2:5])
+        assert bare > 0 and recipe > 0 and share == pytest.approx(bare / recipe, abs=0.01)
+    assert "| 2 |" in text and "host CPU" in text and "threads per run 1" in text
+
+
+def test_bench_perf_train_refuses_an_unknown_table(capsys):
+    assert main(["perf", "train", "--profile", "smoke", "--tables", "9"]) == 2
+    assert "--tables: unknown table(s) ['9']" in capsys.readouterr().err

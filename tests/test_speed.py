@@ -1,0 +1,47 @@
+"""Inference speed measured alone, once per architecture and host (`bench.speed`)."""
+
+from __future__ import annotations
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness, speed
+
+
+def test_a_timing_above_one_per_core_is_marked():
+    tags = {"bench.timing_cores": "2", "bench.timing_load_before": "0.40"}
+    assert not speed.is_loaded({**tags, "bench.timing_load_after": "2.00"})
+    assert speed.is_loaded({**tags, "bench.timing_load_after": "2.01"})
+    assert not speed.is_loaded({})  # no timing tags: nothing to mark
+
+
+def test_the_timing_key_ignores_training_settings_and_keeps_the_architecture():
+    base = harness.resolve_config("vgg19", profile="smoke", seed=0)
+    same = [harness.resolve_config("vgg19", profile="smoke", seed=2),
+            harness.resolve_config("vgg19", profile="smoke", sets={"lr": 0.01, "epochs": 3})]  # fmt: skip
+    other = [harness.resolve_config("vgg19", profile="smoke", sets={"image_size": 48}),
+             harness.resolve_config("vgg19", profile="smoke", sets={"threads": 2}),
+             harness.resolve_config("resnet50", profile="smoke")]  # fmt: skip
+    assert {speed.timing_key(c) for c in same} == {speed.timing_key(base)}
+    assert speed.timing_key(base) not in {speed.timing_key(c) for c in other}
+
+
+@pytest.mark.slow
+def test_runs_trained_without_timing_are_timed_once_for_all_seeds():
+    configs = [harness.resolve_config("vgg19", profile="smoke", seed=s,
+                                      sets={"epochs": 1}) for s in (0, 1)]  # fmt: skip
+    ids = [harness.run(c, progress=False, time_inference=False).run_id for c in configs]
+    client = MlflowClient()
+    for run_id in ids:
+        run = client.get_run(run_id)
+        assert "infer_ms_per_sample_b1" not in run.data.metrics
+        assert run.data.metrics["params"] > 0  # the size is logged without timing
+    said: list[str] = []
+    assert speed.time_runs(configs, say=said.append) == 1  # one architecture, two seeds
+    assert said == ["timing vgg19 alone (2 run(s) share it)"]
+    timed = [client.get_run(run_id).data for run_id in ids]
+    for name in speed.TIMING_METRICS:
+        assert timed[0].metrics[name] == timed[1].metrics[name] > 0
+    assert timed[0].tags["bench.timing_key"] == speed.timing_key(configs[0])
+    assert float(timed[0].tags["bench.timing_load_after"]) >= 0
+    assert speed.time_runs(configs, say=said.append) == 0  # nothing left to time
