@@ -4,6 +4,8 @@
   GFLOPs per clip, at the paper's size (T=32, 112x112, width 1.0) unless told otherwise.
 - ``bench perf models``: the same figures plus milliseconds per sample at several batch
   sizes, at the quick profile's size by default.
+- ``bench perf train``: seconds per training step and evaluation batch of a table's models
+  at a profile's settings, and the table's predicted wall time (`bench.cost`).
 - ``bench time --model NAME``: one model's figures, logged as an MLflow run of its own.
 
 All three measure through `bench.timing.measure`, the path `bench run` uses after training,
@@ -290,6 +292,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     models_parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
     models_parser.add_argument("--csv", default=None, help="also write the rows to this CSV")
     models_parser.set_defaults(func=_run_perf_models)
+
+    from bench.cost import register as register_train_cost
+
+    register_train_cost(perf_subparsers)
 
     time_parser = subparsers.add_parser(
         "time", help="time a model's inference alone, logged as a run"
