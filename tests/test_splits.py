@@ -8,7 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.data.splits import load_manifest, load_or_make_split, make_split, save_manifest
+from bench.data.splits import (
+    condition_split_problem,
+    load_manifest,
+    load_or_make_split,
+    make_split,
+    save_manifest,
+)
 from bench.data.windows import target_rows, window_frame_rows
 
 CONDITIONS = [  # (condition folder, object, angle, lux)
@@ -91,10 +97,48 @@ def test_grouped_split_shares_no_frame_between_training_and_held_out_windows():
 
 def test_grouped_split_needs_enough_blocks():
     frames = frames_table(200)
-    with pytest.raises(ValueError, match="only 8 blocks of targets for 10 folds"):
-        make_split(frames, target_rows(frames, 32), "grouped")
+    targets = target_rows(frames, 32)
+    # A given block_length is used as given: 128 cuts each condition into 0-127 and 128-199,
+    # 2 blocks with targets each, 8 in all.
+    with pytest.raises(ValueError, match="only 8 blocks of targets for 10 folds; use a shorter"):
+        make_split(frames, targets, "grouped", block_length=128)
     with pytest.raises(ValueError, match="block_length"):
-        make_split(frames, target_rows(frames, 32), "grouped", block_length=32)
+        make_split(frames, targets, "grouped", block_length=32)
+
+
+def test_grouped_default_block_length_shrinks_on_small_data():
+    frames = frames_table(200)  # targets at positions 31..199 of each condition
+    targets = target_rows(frames, 32)
+    split = make_split(frames, targets, "grouped", seed=0)
+    # A third block per condition needs a target at 2L + 31 <= 199, so L <= 84: blocks 0-83,
+    # 84-167, 168-251 keep positions 31-83 (53), 115-167 (53) and 199 (1). 4 x 3 = 12 blocks
+    # of 4 x 107 = 428 targets; every L from 85 to 128 gives 2 blocks per condition, 8 in all.
+    assert split.block_length == 84
+    assert_disjoint_roles(split)
+    kept = np.concatenate([split.train, split.val, split.test])
+    assert kept.size == 428
+    expected = {*range(31, 84), *range(115, 168), 199}
+    assert set(np.unique(kept % 200)) == expected
+    with pytest.raises(ValueError, match="only 8 blocks of targets for 10 folds"):
+        make_split(frames, targets, "grouped", seed=0, block_length=85)
+    train_frames = window_frame_rows(split.train, 32)
+    held_out_frames = window_frame_rows(np.concatenate([split.val, split.test]), 32)
+    assert np.intersect1d(train_frames, held_out_frames).size == 0
+    # The manifest header records the length it used.
+    again = make_split(frames, targets, "grouped", seed=0)
+    assert again.block_length == 84 and np.array_equal(again.test, split.test)
+
+
+def test_grouped_default_block_length_error_names_the_numbers():
+    # 64 frames per condition: targets at positions 31..63. A second block needs a target at
+    # L + 31 <= 63, so L <= 32 = window: every L from 33 to 128 gives 1 block per condition.
+    frames = frames_table(64)
+    with pytest.raises(
+        ValueError,
+        match=r"only 4 blocks of targets for 10 folds at the default block_length=128 "
+        r"\(4 x window\), and no shorter block_length down to 33 \(window \+ 1\)",
+    ):
+        make_split(frames, target_rows(frames, 32), "grouped")
 
 
 def test_condition_split_holds_out_exactly_the_matching_conditions():
@@ -119,13 +163,46 @@ def test_condition_split_holds_out_exactly_the_matching_conditions():
     assert set(frames.loc[spelled.test, "condition"]) == {"papercup_10_70"}
 
 
+def test_condition_split_problem_names_what_the_data_lacks():
+    frames = frames_table(100)  # 69 targets per condition
+    targets = target_rows(frames, 32)
+    assert condition_split_problem(frames, targets, "condition:object=sponge") is None
+    assert condition_split_problem(frames, targets, "condition:lux=999", data="d") == (
+        "no condition with lux=999 in d (lux values present: 350, 550, 750)"
+    )
+    # Only the two 550-lux conditions: holding 550 out holds out all 138 targets.
+    bright = frames[frames["lux"] == 550].reset_index(drop=True)
+    assert condition_split_problem(bright, target_rows(bright, 32), "condition:lux=550") == (
+        "holding out lux=550 leaves nothing to train on: every condition of the dataset has it"
+    )
+    # 40 frames at stride 4: targets at positions 31, 35 and 39 of each condition, 12 in all.
+    # Holding out the 550-lux pair leaves 2 x 3 = 6 targets for 9 folds.
+    short = frames_table(40)
+    sparse = target_rows(short, 32, stride=4)
+    assert sparse.size == 12
+    message = "holding out lux=550 leaves 6 targets of the dataset to train and validate on"
+    assert condition_split_problem(short, sparse, "condition:lux=550").startswith(message)
+    with pytest.raises(ValueError, match=message + "; 9 folds need at least 9"):
+        make_split(short, sparse, "condition:lux=550")
+    # tube_0_100 cut to 20 frames: none has 31 frames behind it, so lux 750 has no target.
+    cut = frames[(frames["condition"] != "tube_0_100") | (frames["frame"] <= 20)]
+    cut = cut.reset_index(drop=True)
+    assert condition_split_problem(cut, target_rows(cut, 32), "condition:lux=750") == (
+        "the conditions with lux=750 in the dataset hold no target frame to test on"
+    )
+
+
 @pytest.mark.parametrize(
     ("protocol", "message"),
     [
         ("kfold", "unknown protocol 'kfold'; expected one of random, grouped"),
         ("condition", "unknown protocol 'condition'"),
         ("condition:colour=red", "KEY one of object, angle, lux"),
-        ("condition:object=banana", "matches no frame; object values present: papercup, sponge"),
+        (
+            "condition:object=banana",
+            "no condition with object=banana in the dataset \\(object values present: papercup, "
+            "sponge, tube\\)",
+        ),
         ("condition:angle=steep", "angle must be an integer, got 'steep'; present values: 0, 10"),
         ("condition:lux=999", "lux values present: 350, 550, 750"),
     ],

@@ -8,7 +8,8 @@ training folds, one is the validation fold and one the test fold (8 : 1 : 1 for 
 - ``grouped`` (leakage-free): each segment is cut into contiguous blocks of `block_length`
   frames; a block goes to one fold whole, and targets whose window would reach into the previous
   block are dropped (a gap of one window), so no validation or test window shares a frame with
-  a training window.
+  a training window. The default block length is 4 x window, shortened only where the data is
+  too small for it (`default_block_length`).
 - ``condition:KEY=VALUE`` (generalisation; KEY one of object, angle, lux): every target of the
   matching conditions is the test set; the other targets are split at random into
   `n_folds - 1` folds, one for validation and the rest for training.
@@ -90,7 +91,8 @@ def make_split(
 
     `window` is the LARGEST window in use (32), not a run's Δt; only ``grouped`` uses it (no
     frame of a training window is in a validation or test window of that length, so neither
-    in any shorter window). `block_length` (``grouped`` only) defaults to 4 * window frames.
+    in any shorter window). `block_length` (``grouped`` only) defaults to 4 * window frames, or
+    on data too small for that to a shorter length (`default_block_length`).
     ``random`` and ``condition`` splits do not depend on the window at all.
     """
     targets = _check_target_array(targets, len(frames))
@@ -103,7 +105,7 @@ def make_split(
         return Split(protocol, seed, train, val, test, n_folds=n_folds)
     if protocol == "grouped":
         if block_length is None:
-            block_length = 4 * window
+            block_length = default_block_length(frames, targets, n_folds, window, seed=seed)
         if not isinstance(block_length, int) or block_length <= window:
             raise ValueError(
                 f"block_length: expected an integer larger than window={window}, got "
@@ -121,13 +123,11 @@ def make_split(
             block_length=block_length,
         )
     if protocol.startswith("condition:"):
-        held_out = _matching_condition_rows(frames, protocol)
-        is_test = held_out[targets]
+        problem = condition_split_problem(frames, targets, protocol, n_folds=n_folds)
+        if problem is not None:
+            raise ValueError(f"protocol: {protocol!r}: {problem}")
+        is_test = _condition_mask(frames, protocol)[2][targets]
         rest = targets[~is_test]
-        if rest.size == 0:
-            raise ValueError(
-                f"protocol={protocol!r} holds out every target; nothing is left to train on"
-            )
         folds = _shuffled_folds(rest, n_folds - 1, seed)
         val = np.sort(folds[-1])
         train = np.sort(np.concatenate(folds[:-1]))
@@ -285,6 +285,33 @@ def _shuffled_folds(targets: np.ndarray, n_folds: int, seed: int) -> list[np.nda
     return np.array_split(shuffled, n_folds)
 
 
+def default_block_length(
+    frames: pd.DataFrame, targets: np.ndarray, n_folds: int, window: int, *, seed: int = 0
+) -> int:
+    """The ``grouped`` block length when none is given: 4 * window, if the data allows it.
+
+    Where 4 * window gives no usable split (fewer blocks with targets than folds, or an empty
+    validation or test fold: a small dataset such as the smoke profile's 80-frame conditions),
+    the largest shorter length above `window` that does. Every block drops its first
+    window - 1 frames as the gap, so the longest blocks that work keep the most targets. The
+    data alone decides it (and the seed, which orders the blocks), so the length is the same
+    on every call, and data on which 4 * window works keeps exactly its split. Raises
+    ValueError naming the numbers when no length above `window` works.
+    """
+    preferred = 4 * window
+    first_problem = None
+    for length in range(preferred, window, -1):
+        problem = _grouped_assignment(frames, targets, n_folds, seed, window, length)[1]
+        if problem is None:
+            return length
+        first_problem = first_problem or problem
+    raise ValueError(
+        f"{first_problem} at the default block_length={preferred} (4 x window), and no shorter "
+        f"block_length down to {window + 1} (window + 1) does better; use more data or fewer "
+        "folds"
+    )
+
+
 def _grouped_roles(
     frames: pd.DataFrame,
     targets: np.ndarray,
@@ -293,6 +320,21 @@ def _grouped_roles(
     window: int,
     block_length: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    roles, problem = _grouped_assignment(frames, targets, n_folds, seed, window, block_length)
+    if problem is not None:
+        raise ValueError(f"{problem}; use a shorter block_length or more data")
+    return roles
+
+
+def _grouped_assignment(
+    frames: pd.DataFrame,
+    targets: np.ndarray,
+    n_folds: int,
+    seed: int,
+    window: int,
+    block_length: int,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, str | None]:
+    """(train, val, test) of a grouped split, or (None, why not) when these blocks give none."""
     position = position_in_segment(frames)[targets]
     # A target is kept only when its whole window lies in its own block: the first window-1
     # frames of every block are the gap that separates it from the block before.
@@ -301,18 +343,13 @@ def _grouped_roles(
     block_in_segment = position[in_block] // block_length
     segment = segment_ids(frames)[kept]
     if kept.size == 0:
-        raise ValueError(
-            f"block_length: no target's window fits in a block of {block_length} frames"
-        )
+        return None, f"block_length: no target's window fits in a block of {block_length} frames"
     block_key = segment * (int(block_in_segment.max()) + 1) + block_in_segment
     blocks, block_of_target, block_sizes = np.unique(
         block_key, return_inverse=True, return_counts=True
     )
     if blocks.size < n_folds:
-        raise ValueError(
-            f"block_length: only {blocks.size} blocks of targets for {n_folds} folds; use a "
-            "shorter block_length or more data"
-        )
+        return None, f"block_length: only {blocks.size} blocks of targets for {n_folds} folds"
     order = np.random.default_rng(seed).permutation(blocks.size)
     # Cut the shuffled blocks into folds of (nearly) equal target counts: a block goes to the
     # fold in which its middle target falls.
@@ -325,18 +362,53 @@ def _grouped_roles(
     val = kept[fold == n_folds - 2]
     test = kept[fold == n_folds - 1]
     if val.size == 0 or test.size == 0:
-        raise ValueError(
-            "block_length: the grouped split left the validation or test fold empty; use a "
-            "shorter block_length or more data"
+        return None, (
+            f"block_length: the grouped split into blocks of {block_length} frames left the "
+            "validation or test fold empty"
         )
-    return train, val, test
+    return (train, val, test), None
 
 
-def _matching_condition_rows(frames: pd.DataFrame, protocol: str) -> np.ndarray:
-    """Boolean mask of the rows whose condition matches ``condition:KEY=VALUE``."""
+def condition_split_problem(
+    frames: pd.DataFrame,
+    targets: np.ndarray,
+    protocol: str,
+    *,
+    n_folds: int = 10,
+    data: str = "the dataset",
+) -> str | None:
+    """Why ``condition:KEY=VALUE`` gives no usable split of `targets`, or None when it does.
+
+    Read from the frames table alone, so a table can tell before training: no frame matches
+    (the data has no such condition), the matching conditions hold no target to test on, or
+    the other conditions hold fewer targets than their `n_folds - 1` training and validation
+    folds need (none at all where every condition matches). `data` names the dataset in the
+    reason. Raises ValueError for a protocol not of the form condition:KEY=VALUE.
+    """
+    key, value, mask = _condition_mask(frames, protocol)
+    spec = f"{key}={value}"
+    if not mask.any():
+        present = ", ".join(map(str, sorted(frames[key].unique())))
+        return f"no condition with {spec} in {data} ({key} values present: {present})"
+    held_out = mask[_check_target_array(targets, len(frames))]
+    if not held_out.any():
+        return f"the conditions with {spec} in {data} hold no target frame to test on"
+    rest = int(np.count_nonzero(~held_out))
+    if rest == 0:
+        return f"holding out {spec} leaves nothing to train on: every condition of {data} has it"
+    if rest < n_folds - 1:
+        return (
+            f"holding out {spec} leaves {rest} targets of {data} to train and validate on; "
+            f"{n_folds - 1} folds need at least {n_folds - 1}"
+        )
+    return None
+
+
+def _condition_mask(frames: pd.DataFrame, protocol: str) -> tuple[str, str, np.ndarray]:
+    """KEY, VALUE and the boolean mask of the rows whose condition matches them."""
     spec = protocol[len("condition:") :]
     key, sep, value = spec.partition("=")
-    if not sep or key not in CONDITION_KEYS or not value:
+    if not protocol.startswith("condition:") or not sep or key not in CONDITION_KEYS or not value:
         raise ValueError(
             f"protocol: {protocol!r} is not of the form condition:KEY=VALUE with KEY one of "
             f"{', '.join(CONDITION_KEYS)} (e.g. condition:object=sponge)"
@@ -344,22 +416,15 @@ def _matching_condition_rows(frames: pd.DataFrame, protocol: str) -> np.ndarray:
     column = frames[key]
     if key == "object":
         wanted = value.replace(" ", "").lower()
-        mask = column.astype(str).str.replace(" ", "").str.lower().to_numpy() == wanted
-    else:
-        try:
-            wanted_number = int(value)
-        except ValueError:
-            raise ValueError(
-                f"protocol: {protocol!r}: {key} must be an integer, got {value!r}; present "
-                f"values: {', '.join(map(str, sorted(column.unique())))}"
-            ) from None
-        mask = column.to_numpy() == wanted_number
-    if not mask.any():
+        return key, value, column.astype(str).str.replace(" ", "").str.lower().to_numpy() == wanted
+    try:
+        wanted_number = int(value)
+    except ValueError:
         raise ValueError(
-            f"protocol: {protocol!r} matches no frame; {key} values present: "
-            f"{', '.join(map(str, sorted(column.unique())))}"
-        )
-    return mask
+            f"protocol: {protocol!r}: {key} must be an integer, got {value!r}; present "
+            f"values: {', '.join(map(str, sorted(column.unique())))}"
+        ) from None
+    return key, value, column.to_numpy() == wanted_number
 
 
 def _check_target_array(targets: np.ndarray, n_frames: int) -> np.ndarray:

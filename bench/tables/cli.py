@@ -136,8 +136,11 @@ def _command(args: argparse.Namespace) -> int:
     def show(md_path: Path, results: list[RowResult]) -> None:
         print(md_path.read_text(encoding="utf-8"))
         print(f"wrote {md_path} and {md_path.with_suffix('.csv')}")
+        # A skipped row (the data cannot hold it) is reported in the table, not a failure.
         failed.extend(
-            f"{md_path.stem} ({r.row.key}): {r.reason}" for r in results if r.status != "finished"
+            f"{md_path.stem} ({r.row.key}): {r.reason}"
+            for r in results
+            if r.status not in ("finished", "skipped")
         )
 
     try:

@@ -388,6 +388,9 @@ TABLES["holdout"] = Table(
         "held-out condition is seen in training.",
         "Compare R2 with the random-split Table 1 row of the same model (leakage and "
         "generalisation) and with the noise floor of the data.",
+        "A row is skipped, with its reason, where the dataset has no condition of the held-out "
+        "value or holding it out leaves nothing to train or validate on (the smoke data has "
+        "one light, 550 lux); nothing is trained for it.",
     ),
     in_paper=False,
 )

@@ -240,6 +240,8 @@ def missing_jobs(
     seen: set[tuple] = set()
     for table in tables:
         for row in table.rows:
+            if book.skip_reason(row) is not None:  # the data cannot hold it: the table says why
+                continue
             for seed in range(seeds):
                 if book.key(row, seed) in seen:
                     continue

@@ -275,6 +275,11 @@ def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for result in results:
+        if result.skipped is not None:  # no run was asked for: no seed, hash or run id
+            dashes = ["—"] * (lines[2].count("|") - 4)  # the columns between these cells
+            configuration = f"`{result.row.describe(book.profile)}`"
+            state = f"skipped: {result.skipped}"
+            lines.append(_markdown_row([result.row.key, configuration, *dashes, state]))
         for attempt in result.attempts:
             if attempt.run is not None:
                 state = "FINISHED, reused" if attempt.reused else "FINISHED, trained now"

@@ -42,6 +42,7 @@ class RowResult:
     problems: list[str] = field(default_factory=list)
     per_seed: dict[int, dict[str, float]] = field(default_factory=dict)  # seed -> values
     r2_random: float | None = None  # mean R2 of the same row on the random split (leakage)
+    skipped: str | None = None  # why the data cannot hold this row at all; nothing trained
 
     def training(self) -> str:
         """How training ended, per FINISHED seed: `epochs 9, 12, 14 of 20; rule 3/3`."""
@@ -61,6 +62,8 @@ class RowResult:
 
     @property
     def status(self) -> str:
+        if self.skipped is not None:
+            return "skipped"
         done = len(self.finished)
         if done == 0 or self.problems:
             return "failed"
@@ -70,6 +73,8 @@ class RowResult:
 
     @property
     def reason(self) -> str:
+        if self.skipped is not None:
+            return self.skipped
         errors = [f"seed {a.seed}: {a.error}" for a in self.attempts if a.error]
         return "; ".join(errors + self.problems)
 
@@ -107,6 +112,7 @@ class RunBook:
         self.threads = threads
         self._attempts: dict[tuple, Attempt] = {}
         self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
+        self._targets: dict[tuple, tuple[pd.DataFrame, Any]] = {}  # dataset -> frames, targets
         self._mlflow = None
 
     def attempt(self, row: Row, seed: int) -> Attempt:
@@ -172,6 +178,44 @@ class RunBook:
             return attempt
         attempt.run = run
         return attempt
+
+    def skip_reason(self, row: Row) -> str | None:
+        """Why the book's data cannot hold `row` at all, or None: a held-out condition
+        (``condition:KEY=VALUE``) that no frame has, or whose holding out leaves nothing to
+        train or validate on. Read from the dataset's frames table before anything is trained.
+        A configuration or dataset that does not even load is no skip: its run fails and says
+        why."""
+        from bench.data.splits import condition_split_problem
+
+        split = row.split or self.split
+        if not split.startswith("condition:"):
+            return None
+        try:
+            config = self._config(row, row.run_sets(self.profile), 0, split)
+            frames, targets = self._frames_and_targets(config)
+            return condition_split_problem(frames, targets, split, data=config.data)
+        except Exception:  # reported by the row's run, with the harness's own message
+            return None
+
+    def _frames_and_targets(self, config) -> tuple[pd.DataFrame, Any]:
+        """The frames table and target rows of `config`'s dataset, as `prepare_data` picks
+        them (read once per dataset, allow_gaps and target stride)."""
+        key = (config.data, config.allow_gaps, config.target_stride)
+        if key not in self._targets:
+            from bench.config import MAX_WINDOW
+            from bench.data.layout import load_dataset
+            from bench.data.synth import ensure_synthetic
+            from bench.data.windows import target_rows
+
+            if config.data.startswith("synthetic:"):
+                _, synth, seed = config.data.split(":")
+                path = ensure_synthetic(synth, seed=int(seed[4:]), progress=self.progress)
+            else:
+                path = config.data
+            frames = load_dataset(path, allow_gaps=config.allow_gaps).frames
+            targets = target_rows(frames, max_window=MAX_WINDOW, stride=config.target_stride)
+            self._targets[key] = frames, targets
+        return self._targets[key]
 
     @property
     def client(self):
@@ -245,9 +289,14 @@ def check_medium(book: RunBook, row: Row, run, values: dict[str, float]) -> list
 
 
 def collect(book: RunBook, table: Table, seeds: int) -> list[RowResult]:
-    """Ask the harness for every row at seeds 0..seeds-1 and read the FINISHED runs."""
+    """Ask the harness for every row at seeds 0..seeds-1 and read the FINISHED runs; a row
+    the data cannot hold (`RunBook.skip_reason`) is skipped, with its reason."""
     results = []
     for row in table.rows:
+        skipped = book.skip_reason(row)
+        if skipped is not None:  # found before training: no run is asked for
+            results.append(RowResult(row=row, attempts=[], skipped=skipped))
+            continue
         result = RowResult(row=row, attempts=[book.attempt(row, seed) for seed in range(seeds)])
         for attempt in result.finished:
             values, problems = _run_values(book, table, row, attempt.run)
