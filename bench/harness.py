@@ -628,6 +628,28 @@ def register(subparsers) -> None:
     r.add_argument("--stale", action="store_true", help="find runs whose process is gone")
     r.add_argument("--experiment", default=None, help="one experiment (default: all)")
     r.set_defaults(func=_cmd_runs)
+    actions = r.add_subparsers(dest="runs_action", metavar="{export,import}")
+    e = actions.add_parser(
+        "export",
+        help="write the runs the committed tables name to files",
+        description="Write every run the table CSVs of <results>/<profile>/ name (run_ids) "
+        "to <out>: per run run.json (params, tags, status, times), metrics.csv (every "
+        "metric history) and its small artifacts (config.json, predictions.csv, trace.csv, "
+        "the split manifest; no weights, models or figures), and index.csv.",
+    )
+    e.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    e.add_argument("--results", default="results", help="tables folder (default results)")
+    e.add_argument("--out", default=None, help="default <results>/<profile>/runs")
+    e.set_defaults(func=_cmd_runs)
+    i = actions.add_parser(
+        "import",
+        help="load a `bench runs export` folder into the tracking store",
+        description="Load the runs of a `bench runs export` folder into the tracking store "
+        "(MLFLOW_TRACKING_URI) with their params, tags, metric histories and artifacts, the "
+        "original id as tag bench.source_run_id; runs already there are skipped.",
+    )
+    i.add_argument("folder", metavar="DIR", help="an export folder, e.g. results/quick/runs")
+    i.set_defaults(func=_cmd_runs)
 
 
 def _torchrun(nproc: int, given: list[str]) -> int:
@@ -814,7 +836,11 @@ def resume_command(config: RunConfig, run_id: str) -> str:
 
 def _cmd_runs(args: argparse.Namespace) -> int:
     """`bench runs --stale`: RUNNING runs whose process is gone, marked KILLED, with the
-    command that continues each."""
+    command that continues each. `bench runs export|import`: `bench.runs_io`."""
+    if getattr(args, "runs_action", None) is not None:
+        from bench.runs_io import command
+
+        return command(args)
     from mlflow.tracking import MlflowClient
 
     from bench.tracking import is_alive, open_store, running_runs, sweep_stale

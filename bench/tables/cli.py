@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import pandas as pd
+
 from bench.config import PROFILES
+from bench.runs_io import export_threads, imported_store
 from bench.tables.custom import load_rows_table
-from bench.tables.declarations import PAPER_TABLES, TABLES
+from bench.tables.declarations import PAPER_TABLES, TABLES, Table
 from bench.tables.figures import write_budget_figure, write_figures
 from bench.tables.parallel import (
     DEFAULT_TIME_LIMIT_MIN,
@@ -52,6 +56,7 @@ def regenerate(
     on_table: Callable[[Path, list[RowResult]], None] | None = None,
     threads: int | None = None,
     parallel: ParallelOptions | None = None,
+    train: bool = True,
 ) -> Path:
     """Train the missing rows of Table `table` ("1".."5" or "all") and write its files.
 
@@ -66,7 +71,8 @@ def regenerate(
     the harness's default, `default_threads()`). `parallel`: first train the configurations
     without a FINISHED run as submitit jobs (`bench.tables.parallel`), then render as above,
     which then reuses their runs; without `threads`, K local jobs use `cores // K` each, and
-    so does the rendering (`table_threads`).
+    so does the rendering (`table_threads`). `train=False`: train nothing, only look runs up
+    (`bench.harness.find_run`); a row without a FINISHED run renders as missing.
     """
     numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
     unknown = [n for n in numbers if n not in TABLES]
@@ -77,9 +83,11 @@ def regenerate(
     seeds = PROFILES[profile].seeds if seeds is None else seeds
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
+    if parallel is not None and not train:
+        raise ValueError("--jobs: nothing is trained when rendering from stored runs only")
     threads = table_threads(parallel, threads)
     book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
-                   progress=progress, threads=threads)  # fmt: skip
+                   progress=progress, threads=threads, train=train)  # fmt: skip
     if parallel is not None:
         train_missing(book, [TABLES[n] for n in numbers], seeds, parallel, threads)
     folder = Path(out_dir) / profile
@@ -93,6 +101,132 @@ def regenerate(
         write_figures(book, folder, suffix)
         write_budget_figure(book, folder, suffix)
     return folder if table == "all" else last
+
+
+def check(
+    table: str,
+    *,
+    profile: str = "quick",
+    data: str | None = None,
+    seeds: int | None = None,
+    split: str = "random",
+    out_dir: Path = Path("results"),
+    threads: int | None = None,
+    say: Callable[[str], None] = print,
+) -> bool:
+    """Whether the committed `out_dir/<profile>/tableN{suffix}.csv` of Table `table` (or of
+    every paper table, "all") is current: every seed's configuration hash recomputed under
+    the current code and data (`run_hash`, nothing trained) and compared with the file's.
+    `say` gets one line per file and per row (`current`, or `stale` and why). A row's
+    `threads` column gives the count it is resolved with (else `threads`, else the default).
+    """
+    numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
+    if any(n not in TABLES for n in numbers):
+        raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
+    if profile not in PROFILES:
+        raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+    seeds = PROFILES[profile].seeds if seeds is None else seeds
+    suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
+    books: dict[int | None, RunBook] = {}
+
+    def book(count: int | None) -> RunBook:
+        if count not in books:
+            books[count] = RunBook(profile=profile, data=data, split=split, experiment=None,
+                                   progress=False, threads=count)  # fmt: skip
+        return books[count]
+
+    current = True
+    for number in numbers:
+        stem = TABLES[number].file_stem or f"table{number}"
+        path = Path(out_dir) / profile / f"{stem}{suffix}.csv"
+        try:
+            frame = _committed_table(path)
+        except ValueError as err:
+            say(f"{err}")
+            current = False
+            continue
+        say(f"{path}:")
+        declared = {row.key for row in TABLES[number].rows}
+        for record in frame.to_dict("records"):
+            ok, text = _check_row(TABLES[number], record, book, threads)
+            say(f"  {record['key']}: {text}")
+            current = current and ok
+        for key in sorted(declared - set(frame["key"])):
+            say(f"  {key}: stale (declared, but not in the committed table)")
+            current = False
+    return current
+
+
+def _committed_table(path: Path) -> pd.DataFrame:
+    """A committed table CSV as strings ("" where empty); ValueError naming the file."""
+    if not path.is_file():
+        raise ValueError(f"{path}: missing (no committed table to check)")
+    try:
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as err:
+        raise ValueError(f"{path}: unreadable ({type(err).__name__}: {err})") from None
+    for column in ("key", "config_hashes"):
+        if column not in frame.columns:
+            raise ValueError(f"{path}: unreadable: no {column} column (a table rendered before "
+                             "tables recorded their configuration hashes; render it again)")  # fmt: skip
+    return frame
+
+
+def _per_seed(text: str, seeds: int) -> list[str]:
+    """A per-seed column (";"-joined) as `seeds` values; one value stands for every seed."""
+    values = (text or "").split(";")
+    if len(values) == seeds:
+        return values
+    return values * seeds if len(values) == 1 else [""] * seeds
+
+
+def _check_row(
+    table: Table, record: dict, book: Callable[[int | None], RunBook], threads: int | None
+) -> tuple[bool, str]:
+    """(current, `current` or `stale (...)`) of one committed row."""
+    try:
+        row = table.row(record["key"])
+    except KeyError:
+        return False, f"stale (Table {table.number} declares no such row now)"
+    if record.get("status") == "skipped":  # no run by design: current while the data agrees
+        why = book(threads).skip_reason(row)
+        return (True, f"current (skipped: {why})") if why else (
+            False, "stale (committed as skipped, but the data holds the row now)")  # fmt: skip
+    committed = record["config_hashes"].split(";")
+    seeds = len(committed)
+    codes = _per_seed(record.get("code_versions", ""), seeds)
+    datas = _per_seed(record.get("data_hashes", ""), seeds)
+    counts = _per_seed(record.get("threads", ""), seeds)
+    problems = []
+    for seed, chash in enumerate(committed):
+        if not chash:
+            problems.append(f"seed {seed}: no run in the committed table")
+            continue
+        count = int(counts[seed]) if counts[seed].isdigit() else threads
+        try:
+            now, data_hash, code = book(count).current_hash(row, seed)
+        except Exception as err:  # a row that no longer resolves is stale, not a crash
+            problems.append(f"seed {seed}: its configuration does not resolve now "
+                            f"({type(err).__name__}: {err})")  # fmt: skip
+            continue
+        if now != chash:
+            why = _what_changed(codes[seed], code, datas[seed], data_hash)
+            problems.append(f"seed {seed}: {why}")
+    return (False, f"stale ({'; '.join(problems)})") if problems else (True, "current")
+
+
+def _what_changed(old_code: str, code: str, old_data: str, data: str) -> str:
+    """Why a configuration hash moved, as far as the committed row tells."""
+    changed = []
+    if old_code and old_code != code:
+        changed.append(f"code fingerprint changed ({old_code} -> {code})")
+    if old_data and old_data != data:
+        changed.append(f"data hash changed ({old_data[:12]} -> {data[:12]})")
+    if changed:
+        return ", ".join(changed)
+    if old_code and old_data:
+        return "configuration changed (same code fingerprint and data)"
+    return "configuration hash changed (the table records no code version or data hash)"
 
 
 def _parallel_options(args: argparse.Namespace) -> ParallelOptions | None:
@@ -127,7 +261,11 @@ def _command(args: argparse.Namespace) -> int:
             args.which = custom.number
         elif args.which is None:
             raise ValueError("expected a table (1..5, all, holdout) or --rows FILE.toml")
-        parallel = _parallel_options(args)
+        if args.check:
+            return _check_command(args)
+        if args.from_dir is not None and args.threads is None:
+            args.threads = export_threads(Path(args.from_dir))  # the exported runs' count
+        parallel = None if args.from_dir is not None else _parallel_options(args)
         print(describe_threads(parallel, args.threads), flush=True)
     except ValueError as err:
         print(f"bench table: error: {err}", file=sys.stderr)
@@ -143,13 +281,19 @@ def _command(args: argparse.Namespace) -> int:
             if r.status not in ("finished", "skipped")
         )
 
+    store = contextlib.ExitStack()  # --from DIR: a temporary store holding the export
     try:
+        if args.from_dir is not None:
+            store.enter_context(imported_store(Path(args.from_dir)))
         target = regenerate(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
                             split=args.split, experiment=args.experiment, out_dir=Path(args.out),
-                            on_table=show, threads=args.threads, parallel=parallel)  # fmt: skip
-    except SubmissionError as err:
+                            on_table=show, threads=args.threads, parallel=parallel,
+                            train=args.from_dir is None)  # fmt: skip
+    except (SubmissionError, ValueError) as err:
         print(f"bench table: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        store.close()
     if args.which in ("1", "all"):
         folder = target if args.which == "all" else target.parent
         default = PROFILES[args.profile].seeds
@@ -162,6 +306,16 @@ def _command(args: argparse.Namespace) -> int:
         print(f"{len(failed)} row(s) without a FINISHED run:\n  " + "\n  ".join(failed))
         return 1
     return 0
+
+
+def _check_command(args: argparse.Namespace) -> int:
+    """`bench table N --check`: 0 when every committed row is current, else 1."""
+    if args.from_dir is not None:
+        raise ValueError("--check: checks the committed tables against this code; not with --from")
+    current = check(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
+                    split=args.split, out_dir=Path(args.out), threads=args.threads)  # fmt: skip
+    print("every row is current" if current else "stale or unreadable tables: render them again")
+    return 0 if current else 1
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -196,6 +350,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"
     )
     parser.add_argument("--out", default="results", help="output folder (default results)")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="train and write nothing: recompute each committed row's configuration hash "
+        "(<out>/<profile>/tableN.csv, the file this table and split would write) under the "
+        "current code and data, and print current or stale (and what changed) per row; exit "
+        "1 if a row is stale or a file is missing or unreadable",
+    )
+    parser.add_argument(
+        "--from",
+        dest="from_dir",
+        default=None,
+        metavar="DIR",
+        help="render from a `bench runs export` folder (e.g. results/<profile>/runs), "
+        "imported into a temporary store, training nothing: a row without a run is missing. "
+        "Default --threads: the exported runs' count",
+    )
     parser.add_argument(
         "--threads",
         type=_at_least(1),

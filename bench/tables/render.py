@@ -66,7 +66,7 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile
         "status": result.status,
         "seeds": len(result.finished),
         "training": result.training(),
-        "run_ids": ";".join(a.run_id or "" for a in result.attempts),
+        **_identity(result),
     }
     for column in table.columns:
         ours = result.values.get(column.name, _NAN)
@@ -82,6 +82,24 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile
         record["r2_random"] = result.r2_random
         record["inflation"] = result.r2_random - result.values.get("r2", _NAN)
     record["error"] = result.reason
+    return record
+
+
+#: Per seed, in seed order, joined with ";": which run a row read and what that run was
+#: (its configuration hash, code fingerprint and data hash), so that a committed table names
+#: its runs and `bench table --check` can tell whether the code or the data has moved on.
+IDENTITY_COLUMNS = {"run_ids": "", "config_hashes": "bench.config_hash",
+                    "code_versions": "bench.code_version", "data_hashes": "bench.data_hash"}  # fmt: skip
+
+
+def _identity(result: RowResult) -> dict[str, Any]:
+    """The row's IDENTITY_COLUMNS and `threads` (one count, or one per seed if they differ)."""
+    record = {
+        name: ";".join((a.tag(tag) if tag else a.shown_id) or "" for a in result.attempts)
+        for name, tag in IDENTITY_COLUMNS.items()
+    }
+    counts = ["" if a.threads is None else str(a.threads) for a in result.attempts]
+    record["threads"] = counts[0] if len(set(counts)) == 1 else ";".join(counts)
     return record
 
 
@@ -267,12 +285,13 @@ def _order_lines(results: list[RowResult], seeds: int) -> list[str]:
 
 
 def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
-    """Every row's MLflow run id per seed, reused or trained now, or why it has none."""
+    """Every row's configuration hash and MLflow run id per seed, reused or trained now, or
+    why it has none."""
     lines = [
         "## Runs",
         "",
-        "| Row | Configuration | Seed | MLflow run id | Status |",
-        "|---|---|---|---|---|",
+        "| Row | Configuration | Seed | Configuration hash | MLflow run id | Status |",
+        "|---|---|---|---|---|---|",
     ]
     for result in results:
         if result.skipped is not None:  # no run was asked for: no seed, hash or run id
@@ -284,11 +303,14 @@ def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
             if attempt.run is not None:
                 state = "FINISHED, reused" if attempt.reused else "FINISHED, trained now"
             else:
-                state = f"failed: {attempt.error}"
+                state = f"{'missing' if attempt.missing else 'failed'}: {attempt.error}"
             configuration = f"`{result.row.describe(book.profile)}`"
-            cells = [result.row.key, configuration, str(attempt.seed), attempt.run_id or "—"]
+            cells = [result.row.key, configuration, str(attempt.seed),
+                     attempt.tag("bench.config_hash") or "—", attempt.shown_id or "—"]  # fmt: skip
             lines.append(_markdown_row([*cells, state]))
-    return lines
+    return [*lines, "", "An imported run (`bench runs import`) is named by its original id. "
+            "`bench table N --check` recomputes every configuration hash under the current "
+            "code and data, training nothing."]  # fmt: skip
 
 
 def render_markdown(

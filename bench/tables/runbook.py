@@ -29,6 +29,18 @@ class Attempt:
     reused: bool = False
     error: str | None = None
     run: Any = None  # mlflow.entities.Run, FINISHED
+    missing: bool = False  # not trained on purpose (rendering only) and no run found
+    threads: int | None = None  # the configuration's `threads` (part of its hash)
+
+    def tag(self, name: str) -> str:
+        """A tag of the run ("" without a run): `bench.config_hash`, `bench.data_hash`..."""
+        return "" if self.run is None else self.run.data.tags.get(name, "")
+
+    @property
+    def shown_id(self) -> str | None:
+        """The run id a table names: an imported run's original id (`bench.source_run_id`),
+        so a table names the same run in every store it is rendered from."""
+        return self.tag("bench.source_run_id") or self.run_id
 
 
 @dataclass
@@ -65,6 +77,8 @@ class RowResult:
         if self.skipped is not None:
             return "skipped"
         done = len(self.finished)
+        if done == 0 and self.attempts and all(a.missing for a in self.attempts):
+            return "missing"
         if done == 0 or self.problems:
             return "failed"
         if done == len(self.attempts):
@@ -100,6 +114,7 @@ class RunBook:
         experiment: str | None,
         progress: bool,
         threads: int | None = None,
+        train: bool = True,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
@@ -110,7 +125,10 @@ class RunBook:
         self.progress = progress
         # Every run's `threads` setting (part of its hash); None: the harness's default.
         self.threads = threads
+        # False: only look runs up (`find_run`), never train; a row without one is missing.
+        self.train = train
         self._attempts: dict[tuple, Attempt] = {}
+        self._hashes: dict[tuple, tuple[str, str, str]] = {}
         self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
         self._targets: dict[tuple, tuple[pd.DataFrame, Any]] = {}  # dataset -> frames, targets
         self._mlflow = None
@@ -164,6 +182,9 @@ class RunBook:
         harness = _harness()
         try:
             config = self._config(row, sets, seed, split)
+            attempt.threads = getattr(config, "threads", None)
+            if not self.train:
+                return self._look_up(config, attempt)
             outcome = harness.run(config, experiment=self.experiment, progress=self.progress)
         except Exception as err:  # a failing row is reported, the other rows still render
             attempt.error = f"{type(err).__name__}: {err}"
@@ -178,6 +199,23 @@ class RunBook:
             return attempt
         attempt.run = run
         return attempt
+
+    def _look_up(self, config, attempt: Attempt) -> Attempt:
+        """`attempt` from the FINISHED run of `config` in the store, training nothing."""
+        run = _harness().find_run(config, experiment=self.experiment)
+        if run is None:
+            attempt.missing = True
+            attempt.error = "no FINISHED run of this configuration in the store (not trained)"
+            return attempt
+        attempt.run_id, attempt.reused, attempt.run = run.info.run_id, True, run
+        return attempt
+
+    def current_hash(self, row: Row, seed: int) -> tuple[str, str, str]:
+        """`run_hash` of `row` at `seed` as this book would resolve it now (no training)."""
+        key = (*self.key(row, seed), self.threads)
+        if key not in self._hashes:
+            self._hashes[key] = run_hash(_harness().resolve_config(**self.arguments(row, seed)))
+        return self._hashes[key]
 
     def skip_reason(self, row: Row) -> str | None:
         """Why the book's data cannot hold `row` at all, or None: a held-out condition
@@ -242,6 +280,17 @@ class RunBook:
         """The run's dense Figure 4 trace (trace.csv), or its test predictions if it has none."""
         names = {a.path for a in self.client.list_artifacts(run_id)}
         return self.predictions(run_id, "trace.csv" if "trace.csv" in names else "predictions.csv")
+
+
+def run_hash(config) -> tuple[str, str, str]:
+    """(configuration hash, data content hash, code version) of `config`, as `harness.run`
+    computes them before it trains -- the same three calls, looked up on the harness -- so
+    a committed table can be checked against the current code and data without training."""
+    harness = _harness()
+    data = harness.prepare_data(config, progress=False)
+    code = harness.code_version(config.model)
+    chash = harness.config_hash(config, data_hash=data.content_hash, code=code)
+    return chash, data.content_hash, code
 
 
 def _run_values(book: RunBook, table: Table, row: Row, run) -> tuple[dict[str, float], list[str]]:

@@ -1,0 +1,205 @@
+"""`bench runs export|import` and `bench table N --from DIR`: a committed table's runs as
+files, loaded into another store, rendering the same numbers without training.
+
+One real smoke training (Table 3: four rows on the Table 1 (h) run) is made and exported
+once for the module; each test imports the export into a store of its own.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import os
+import shutil
+from types import SimpleNamespace
+
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.cli import main
+from bench.runs_io import SOURCE_TAG, export_runs, import_runs, read_export
+from bench.tables import regenerate
+
+METRIC_COLUMNS = ["rmse", "mae", "mse", "r2", "rmse_diff", "mae_diff", "mse_diff", "r2_diff"]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs_io")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
+    mp.chdir(root)
+    # The code fingerprint is taken once for the module, so that an edit of the tree while
+    # these tests run is not read as a code change.
+    mp.setattr(harness, "code_version", functools.cache(harness.code_version))
+    regenerate("3", profile="smoke", out_dir=root / "results", progress=False)
+    csv_path = root / "results" / "smoke" / "table3.csv"
+    frame = pd.read_csv(csv_path, dtype={"key": str}).set_index("key")
+    run_id = frame.loc["tube", "run_ids"]
+    assert main(["runs", "export", "--profile", "smoke", "--results", str(root / "results")]) == 0
+    yield SimpleNamespace(root=root, frame=frame, run_id=run_id,
+                          folder=root / "results" / "smoke" / "runs",
+                          original=MlflowClient().get_run(run_id))  # fmt: skip
+    mp.undo()
+
+
+@pytest.fixture
+def empty_store(tmp_path, monkeypatch):
+    """A new, empty tracking store, and no training possible."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a run was trained")
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/empty.db")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(harness, "run", refuse)
+    return tmp_path
+
+
+def _all_runs() -> list:
+    client = MlflowClient()
+    ids = [e.experiment_id for e in client.search_experiments()]
+    return client.search_runs(ids) if ids else []
+
+
+def _copy(exported, tmp_path):
+    shutil.copytree(exported.folder, tmp_path / "export")
+    return tmp_path / "export"
+
+
+def test_export_writes_run_json_metric_histories_small_artifacts_and_an_index(exported):
+    folder = exported.folder / exported.run_id
+    meta = json.loads((folder / "run.json").read_text())
+    original = exported.original
+    assert meta["experiment"] == "visforce-smoke"
+    assert meta["run_name"] == "tdl_simplified-smoke-w32-s0"
+    assert (meta["status"], meta["start_time"], meta["end_time"]) == (
+        "FINISHED", original.info.start_time, original.info.end_time)  # fmt: skip
+    assert meta["params"] == original.data.params
+    assert meta["tags"]["bench.config_hash"] == original.data.tags["bench.config_hash"]
+    # The small artifacts only: no weights (model/), no logged model, no figures.
+    names = sorted(p.relative_to(folder / "artifacts").as_posix()
+                   for p in (folder / "artifacts").rglob("*") if p.is_file())  # fmt: skip
+    assert names == meta["artifacts"]
+    assert names[:2] == ["config.json", "predictions.csv"] and names[-1] == "trace.csv"
+    assert len(names) == 4 and names[2].startswith("split/")
+    # Every step of a history: the smoke profile trains 2 epochs (steps 0 and 1).
+    with (folder / "metrics.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    val_loss = [r for r in rows if r["key"] == "val_loss"]
+    history = MlflowClient().get_metric_history(exported.run_id, "val_loss")
+    assert [(int(r["step"]), float(r["value"]), int(r["timestamp"])) for r in val_loss] == sorted(
+        (m.step, m.value, m.timestamp) for m in history
+    )
+    assert len(val_loss) == 2
+    index = pd.read_csv(exported.folder / "index.csv", dtype=str)
+    assert index.to_dict("records") == [{
+        "run_id": exported.run_id, "experiment": "visforce-smoke", "model": "tdl_simplified",
+        "config_hash": original.data.tags["bench.config_hash"], "seed": "0",
+        "status": "FINISHED", "threads": "1"}]  # fmt: skip
+
+
+def test_import_then_render_gives_the_same_numbers_without_training(exported, empty_store):
+    assert main(["runs", "import", str(exported.folder)]) == 0
+    (imported,) = _all_runs()
+    assert imported.info.run_id != exported.run_id
+    assert imported.data.tags[SOURCE_TAG] == exported.run_id
+    assert imported.data.params == exported.original.data.params
+    assert imported.data.metrics == exported.original.data.metrics
+    assert imported.info.status == "FINISHED"
+    history = MlflowClient().get_metric_history(imported.info.run_id, "val_loss")
+    assert [m.step for m in history] == [0, 1]
+    # The run cache finds the imported run by its configuration hash.
+    config = harness.resolve_config("tdl_simplified", profile="smoke", window=32, seed=0)
+    assert harness.find_run(config).info.run_id == imported.info.run_id
+
+    md = regenerate("3", profile="smoke", out_dir=empty_store / "again", progress=False,
+                    train=False)  # fmt: skip
+    again = pd.read_csv(md.with_suffix(".csv"), dtype={"key": str}).set_index("key")
+    assert again[METRIC_COLUMNS].equals(exported.frame[METRIC_COLUMNS])
+    assert (again["status"] == "finished").all()
+    # The table names the original id in this store too, and so does its export.
+    assert set(again["run_ids"]) == {exported.run_id}
+    export_runs("smoke", empty_store / "again", empty_store / "re-export")
+    assert [r.run_id for r in read_export(empty_store / "re-export")] == [exported.run_id]
+
+
+def test_table_from_an_export_trains_nothing_and_leaves_the_store_alone(
+    exported, empty_store, capsys
+):
+    out = empty_store / "from"
+    code = main(["table", "3", "--profile", "smoke", "--from", str(exported.folder),
+                 "--out", str(out)])  # fmt: skip
+    assert code == 0
+    again = pd.read_csv(out / "smoke" / "table3.csv", dtype={"key": str}).set_index("key")
+    assert again[METRIC_COLUMNS].equals(exported.frame[METRIC_COLUMNS])
+    assert os.environ["MLFLOW_TRACKING_URI"] == f"sqlite:///{empty_store}/empty.db"
+    assert _all_runs() == []  # imported into a temporary store, not this one
+
+
+def test_a_row_without_a_run_in_the_export_is_missing_not_trained(exported, empty_store, capsys):
+    code = main(["table", "5", "--profile", "smoke", "--from", str(exported.folder),
+                 "--out", str(empty_store / "from")])  # fmt: skip
+    assert code == 1  # Table 5 has rows no exported run is
+    frame = pd.read_csv(empty_store / "from" / "smoke" / "table5.csv", dtype={"key": str})
+    status = dict(zip(frame["key"], frame["status"]))
+    assert status["5"] == "finished"  # (5) is the Table 1 (h) run, exported
+    assert status["1"] == status["6"] == "missing"
+
+
+def test_importing_twice_skips_the_runs_already_there(exported, empty_store, capsys):
+    assert main(["runs", "import", str(exported.folder)]) == 0
+    assert main(["runs", "import", str(exported.folder)]) == 0
+    assert "imported 0 run(s)" in capsys.readouterr().out.splitlines()[-1]
+    assert len(_all_runs()) == 1
+    assert import_runs(exported.folder) == ([], [exported.run_id])
+
+
+@pytest.mark.parametrize(
+    ("target", "content", "message"),
+    [
+        ("run.json", "{not json", "cannot read it (JSONDecodeError"),
+        ("run.json", '{"format": "visforce-run/1"}', "no field 'run_id'"),
+        ("metrics.csv", "key,value,step,timestamp\nval_loss,low,0,1\n", "line 2: bad metric"),
+    ],
+)
+def test_a_malformed_export_is_refused_naming_the_file(
+    exported, empty_store, capsys, target, content, message
+):
+    folder = _copy(exported, empty_store)
+    path = folder / exported.run_id / target
+    path.write_text(content)
+    assert main(["runs", "import", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and message in err
+    assert _all_runs() == []  # nothing imported
+    assert main(["table", "3", "--profile", "smoke", "--from", str(folder)]) == 2
+    assert str(path) in capsys.readouterr().err
+
+
+def test_an_export_with_a_wrong_status_or_missing_artifact_is_refused(exported, empty_store):
+    folder = _copy(exported, empty_store)
+    meta_path = folder / exported.run_id / "run.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "status": "RUNNING"}))
+    with pytest.raises(ValueError, match=f"{meta_path}: status 'RUNNING'"):
+        import_runs(folder)
+    meta_path.write_text(json.dumps(meta))
+    (folder / exported.run_id / "artifacts" / "trace.csv").unlink()
+    with pytest.raises(ValueError, match="trace.csv: listed in .*run.json, but missing"):
+        import_runs(folder)
+    (folder / "index.csv").unlink()
+    with pytest.raises(ValueError, match="index.csv: no such file"):
+        import_runs(folder)
+
+
+def test_export_refuses_a_table_naming_a_run_the_store_lacks(exported, tmp_path):
+    (tmp_path / "smoke").mkdir()
+    (tmp_path / "smoke" / "table9.csv").write_text("key,run_ids\na,0123456789abcdef\n")
+    with pytest.raises(ValueError, match="run 0123456789abcdef .named in .*table9.csv. is not"):
+        export_runs("smoke", tmp_path)
+    with pytest.raises(ValueError, match="no table CSV names a run"):
+        export_runs("quick", tmp_path)
