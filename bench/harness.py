@@ -243,11 +243,14 @@ def run(
     force: bool = False,
     resume: str | None = None,
     progress: bool = True,
+    time_inference: bool = True,
 ) -> RunOutcome:
     """Train, evaluate, time and log one configuration, or reuse its FINISHED run.
 
     One configuration trains once: a second process asking for it at the same time waits
-    (a lock per config hash) and then reuses the first one's run.
+    (a lock per config hash) and then reuses the first one's run. `time_inference=False`
+    leaves the inference time to a later step that measures alone (`bench.speed`): runs
+    trained side by side must not time each other's contention.
     """
     from bench.distributed import Distributed
     from bench.runtime import Runtime
@@ -276,7 +279,8 @@ def run(
         if config.sync_bn and runtime.device.type != "cuda":
             raise ValueError("sync_bn=true needs GPUs (SyncBatchNorm has no CPU implementation)")
         decode_frames(config, data, progress=progress)  # bad images fail here, before any run
-        return _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress)
+        return _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress,
+                            time_inference=time_inference)  # fmt: skip
 
 
 def resolve_device_type(device: str) -> str:
@@ -303,7 +307,9 @@ def _follow_rank_zero(config: RunConfig, dist, resume: str | None) -> RunOutcome
     return RunOutcome(run_id, "FINISHED", False, {})
 
 
-def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -> RunOutcome:
+def _tracked_run(
+    config, data, runtime, exp_id, chash, code, resume, progress, *, time_inference: bool = True
+) -> RunOutcome:
     """One MLflow run around the recipe; it ends FINISHED, KILLED (Ctrl-C, SIGTERM, SIGHUP;
     resumable) or FAILED, and a RUNNING run left by SIGKILL is found by `is_alive`."""
     import mlflow
@@ -324,7 +330,7 @@ def _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress) -
                 _describe_new_run(config, data, exp_id, run_id)
             with Heartbeat(run_id):
                 metrics = _train_and_log(config, data, runtime, run_id, chash, code, resume,
-                                         progress)  # fmt: skip
+                                         progress, time_inference)  # fmt: skip
     except KeyboardInterrupt as err:
         mlflow.set_tag("bench.error", f"interrupted ({type(err).__name__} {err})".strip())
         mlflow.end_run("KILLED")
@@ -490,11 +496,13 @@ def _train_and_log(
     code: str,
     resume: str | None,
     progress: bool,
+    time_inference: bool = True,
 ) -> dict[str, float]:
     """The recipe, then the measurements; every metric and artifact logged to the active run."""
     import mlflow
 
-    from bench.timing import measure
+    from bench.speed import measure_alone
+    from bench.timing import model_summary
     from bench.train import train_and_test
 
     def log_epoch(record: dict) -> None:
@@ -506,8 +514,12 @@ def _train_and_log(
                              progress=progress)  # fmt: skip
     state, split = trained.state, data.split
     metrics = dict(trained.test.metrics)
-    measured = measure(config.model, config.model_kwargs(), runtime, batch_sizes=(1, 32),
-                       repeats=config.timing_repeats, model=trained.model)  # fmt: skip
+    if time_inference:
+        measured, timing_tags = measure_alone(config, runtime, trained.model)
+        mlflow.set_tags(timing_tags)
+    else:  # size only (meta device); the time is measured alone later (bench.speed)
+        summary = model_summary(config.model, **config.model_kwargs())
+        measured = {"params": float(summary["params"]), "gflops_per_clip": summary["gflops"]}
     metrics.update(measured)
     metrics.update(
         {

@@ -20,6 +20,7 @@ from bench.tables.parallel import (
     EXECUTORS,
     ParallelOptions,
     SubmissionError,
+    default_jobs,
     describe_threads,
     table_threads,
     train_missing,
@@ -85,7 +86,7 @@ def regenerate(
         raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
     if parallel is not None and not train:
         raise ValueError("--jobs: nothing is trained when rendering from stored runs only")
-    threads = table_threads(parallel, threads)
+    threads = table_threads(parallel, threads, profile)
     book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
                    progress=progress, threads=threads, train=train)  # fmt: skip
     if parallel is not None:
@@ -230,8 +231,10 @@ def _what_changed(old_code: str, code: str, old_data: str, data: str) -> str:
 
 
 def _parallel_options(args: argparse.Namespace) -> ParallelOptions | None:
-    """`--jobs` and its companions as ParallelOptions; None without `--jobs`. Raises
-    ValueError, naming the option, for a companion without `--jobs` or a bad value."""
+    """`--jobs` and its companions as ParallelOptions; None for one job on this machine
+    (serial, in this process). Without `--jobs`, local jobs as `default_jobs` says (one per
+    usable core for a profile that fixes one thread per run). Raises ValueError, naming
+    the option, for a companion without `--jobs` or a bad value."""
     given = {"--executor": args.executor, "--partition": args.partition,
              "--gpus-per-job": args.gpus_per_job, "--time-limit": args.time_limit,
              "--cpus-per-job": args.cpus_per_job}  # fmt: skip
@@ -239,6 +242,11 @@ def _parallel_options(args: argparse.Namespace) -> ParallelOptions | None:
         for name, value in given.items():
             if value is not None:
                 raise ValueError(f"{name}: only with --jobs K (parallel training)")
+        jobs = default_jobs(args.profile)
+        return ParallelOptions(jobs=jobs) if jobs > 1 else None
+    if args.jobs == 1 and (args.executor or "local") == "local":
+        # One local job is the serial regeneration; Slurm-only options are still refused.
+        ParallelOptions(jobs=1, partition=args.partition, cpus_per_job=args.cpus_per_job)
         return None
     return ParallelOptions(
         jobs=args.jobs,
@@ -266,7 +274,7 @@ def _command(args: argparse.Namespace) -> int:
         if args.from_dir is not None and args.threads is None:
             args.threads = export_threads(Path(args.from_dir))  # the exported runs' count
         parallel = None if args.from_dir is not None else _parallel_options(args)
-        print(describe_threads(parallel, args.threads), flush=True)
+        print(describe_threads(parallel, args.threads, args.profile), flush=True)
     except ValueError as err:
         print(f"bench table: error: {err}", file=sys.stderr)
         return 2
@@ -409,12 +417,16 @@ def _register_parallel(parser: argparse.ArgumentParser) -> None:
         "server, and VISFORCE_CACHE on a shared filesystem); the table is then rendered from "
         "the store as without --jobs. Job logs and results are kept in "
         "$VISFORCE_CACHE/submitit/<time>-<pid>/. A failed job's rows render as failed and "
-        "the command exits 1. Each local job gets --threads (default cores // K) threads, "
-        "as its threads setting and OMP_NUM_THREADS.",
+        "the command exits 1. Each local job gets --threads threads (default: the profile's "
+        "fixed count, else cores // K), as its threads setting and OMP_NUM_THREADS. Local "
+        "jobs start longest first, a new one as soon as one ends, and print a line per epoch; "
+        "inference is timed afterwards, alone, once per architecture.",
     )
     group.add_argument(
         "--jobs", type=_at_least(1), default=None, metavar="K",
-        help="train the missing configurations as submitit jobs, at most K at once",
+        help="train the missing configurations as submitit jobs, at most K at once (default: "
+        "one per usable core for a profile with one thread per run, e.g. smoke and quick; "
+        "else 1). --jobs 1: one after another in this process",
     )  # fmt: skip
     group.add_argument(
         "--executor", choices=EXECUTORS, default=None,
