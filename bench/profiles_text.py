@@ -10,6 +10,5 @@ PROFILE_DESCRIPTIONS: dict[str, str] = {
     "smoke": "seconds per model; for tests and CI",
     "quick": "Table 1 at reduced scale on a CPU: three seeds, each to the stopping rule or a "
     "20-epoch budget",
-    "paper": "the paper's Sec. 4.1 settings (112x112, full width, Adam 1e-3, batch 32, "
-    "200 epochs)",
+    "paper": "the paper's Sec. 4.1 settings (112x112, full width, Adam 1e-3, batch 32, 200 epochs)",
 }

@@ -92,7 +92,9 @@ def _runs(sets: dict) -> dict:
 
 
 def report(out: Path) -> None:
-    predictions = json.loads(_predictions_file().read_text()) if _predictions_file().exists() else {}
+    predictions = (
+        json.loads(_predictions_file().read_text()) if _predictions_file().exists() else {}
+    )
     lines = ["# Sizing the quick profile", "",
              "Each candidate is the quick profile with the settings named, one thread per run. "
              f"Predicted: `bench perf train` (bench.cost) for Table 1, {SEEDS} seeds on {JOBS} "
