@@ -45,3 +45,28 @@ def test_runs_trained_without_timing_are_timed_once_for_all_seeds():
     assert timed[0].tags["bench.timing_key"] == speed.timing_key(configs[0])
     assert float(timed[0].tags["bench.timing_load_after"]) >= 0
     assert speed.time_runs(configs, say=said.append) == 0  # nothing left to time
+
+
+def _attempt(key: str, load_after: str):
+    from types import SimpleNamespace
+
+    from bench.tables.runbook import Attempt
+
+    tags = {"bench.timing_key": key, "bench.timing_cpu": "Test CPU", "bench.timing_cores": "2",
+            "bench.timing_load_before": "0.50", "bench.timing_load_after": load_after}  # fmt: skip
+    return Attempt(seed=0, run_id=key, run=SimpleNamespace(data=SimpleNamespace(tags=tags)))
+
+
+def test_a_table_marks_the_rows_timed_above_one_load_per_core():
+    from bench.tables import render
+    from bench.tables.declarations import Row
+    from bench.tables.runbook import RowResult
+
+    quiet = RowResult(Row("a", "quiet", "vgg19"), [_attempt("k1", "1.90")])
+    busy = RowResult(Row("b", "busy", "vgg19"), [_attempt("k2", "3.10")])
+    runs = [a.run for r in (quiet, busy) for a in r.finished]
+    (line,) = render._timing_line([quiet, busy], runs)
+    assert "on Test CPU; load average 3.10 at most" in line
+    assert "† rows b were timed with a load average above one per core" in line
+    assert not render._loaded(quiet) and render._loaded(busy)
+    assert render._timing_line([quiet], [quiet.finished[0].run])[0].endswith("1.90 at most")

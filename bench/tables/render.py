@@ -17,6 +17,7 @@ import pandas as pd
 
 from bench.config import Profile
 from bench.profiles_text import PROFILE_DESCRIPTIONS
+from bench.speed import is_loaded
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
 from bench.tables.runbook import RowResult, RunBook, _harness, order_agreement
 
@@ -186,6 +187,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"`{book.experiment or f'visforce-{profile.name}'}`",
     ]
     lines += [f"- {column.note}" for column in table.columns if column.note]
+    lines += _timing_line(results, runs)
     lines += _noise_floor_line(runs)
     lines.append(
         "- Diff = ours - paper. Only FINISHED MLflow runs enter the table."
@@ -194,6 +196,34 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
     )
     lines += [f"- {note}" for note in table.notes]
     return lines
+
+
+#: Marks an inference time measured with a load average above one per core.
+LOADED_MARK = "†"
+
+
+def _loaded(result: RowResult) -> bool:
+    return any(is_loaded(a.run.data.tags) for a in result.finished)
+
+
+def _timing_line(results: list[RowResult], runs: list) -> list[str]:
+    """Where and under what load the inference times were measured (`bench.speed`)."""
+    timed = [run for run in runs if "bench.timing_key" in run.data.tags]
+    if not timed:
+        return []
+    loads = [float(run.data.tags.get(f"bench.timing_load_{when}", 0) or 0)
+             for run in timed for when in ("before", "after")]  # fmt: skip
+    cpu = _one_or_mixed([run.data.tags.get("bench.timing_cpu", "") for run in timed])
+    line = (f"- Inference timing: measured alone, once per architecture, on {cpu}; load "
+            f"average {max(loads):.2f} at most")  # fmt: skip
+    loaded = [r.row.key for r in results if _loaded(r)]
+    if loaded:
+        line += (f"; {LOADED_MARK} rows {', '.join(loaded)} were timed with a load average "
+                 "above one per core: their times are not reliable")  # fmt: skip
+    untimed = len(runs) - len(timed)
+    if untimed:
+        line += f"; {untimed} run(s) record no timing tags (timed before they were kept)"
+    return [line]
 
 
 def _noise_floor_line(runs: list) -> list[str]:
@@ -254,9 +284,12 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
     for result, (_, record) in zip(results, frame.iterrows()):
         status = result.status + (": " + result.reason if result.reason else "")
         cells = [result.row.key, result.row.label, status, result.training()]
+        mark = LOADED_MARK if _loaded(result) else ""
         for column in table.columns:
             name, number_format = column.name, column.number_format
-            cells.append(_cell(record[name], number_format, record.get(f"{name}_std")))
+            cell = _cell(record[name], number_format, record.get(f"{name}_std"))
+            timing = column.metric.startswith("infer_") and cell not in ("—", "")
+            cells.append(cell + mark if timing else cell)
             if column.in_paper:
                 cells += [
                     _cell(record[f"{name}_paper"], number_format),
