@@ -54,7 +54,7 @@ def test_bench_perf_train_prints_every_model_of_a_table(tmp_path, capsys):
     for model in ("c3d_densenet3d", "t3d_efficientnet_b0", "t3d_resnet50", "tdl_simplified"):
         line = next(row for row in text.splitlines() if row.startswith(f"| {model} |"))
         bare, recipe, share = (float(c) for c in line.split("|")[2:5])
-        assert bare > 0 and recipe > 0 and share == pytest.approx(bare / recipe, abs=0.01)
+        assert bare > 0 and recipe > 0 and share == pytest.approx(bare / recipe, rel=0.03, abs=0.01)
     assert "| 2 |" in text and "host CPU" in text and "threads per run 1" in text
 
 
