@@ -30,6 +30,18 @@ CANDIDATES: dict[str, dict] = {
     "B: 32 px, stride 8, budget 20": {"image_size": 32, "target_stride": 8, "epochs": 20},
     "C: 32 px, stride 16, budget 20": {"image_size": 32, "target_stride": 16, "epochs": 20},
     "D: 32 px, stride 16, budget 12": {"image_size": 32, "target_stride": 16, "epochs": 12},
+    "E: 32 px, stride 8, budget 20, width 0.125": {
+        "image_size": 32,
+        "target_stride": 8,
+        "epochs": 20,
+        "width": 0.125,
+    },
+    "F: 32 px, stride 16, budget 20, width 0.125": {
+        "image_size": 32,
+        "target_stride": 16,
+        "epochs": 20,
+        "width": 0.125,
+    },
 }
 MODELS = ("resnet50", "tdl_simplified")
 PROFILE = "quick"
@@ -50,10 +62,15 @@ def _toml(name: str, sets: dict) -> str:
     return f'caption = "Sizing sweep, candidate {name}"\nrows = [\n{rows},\n]\n'
 
 
-def train() -> None:
+def _chosen(only: str | None) -> dict[str, dict]:
+    """The candidates whose letters are in `only` (e.g. "DE"), else all of them."""
+    return {n: s for n, s in CANDIDATES.items() if only is None or n[0] in only}
+
+
+def train(only: str | None = None) -> None:
     """Both models of every candidate, side by side, seed 0."""
     folder = Path(tempfile.mkdtemp(prefix="sweep-"))
-    for number, (name, sets) in enumerate(CANDIDATES.items()):
+    for number, (name, sets) in enumerate(_chosen(only).items()):
         rows = folder / f"sweep{number}.toml"
         rows.write_text(_toml(name, sets), encoding="utf-8")
         start = time.perf_counter()
@@ -63,12 +80,13 @@ def train() -> None:
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
 
 
-def predict() -> None:
+def predict(only: str | None = None) -> None:
     """The cost model's Table 1 time for every candidate (3 seeds on JOBS jobs)."""
     from bench.cost import load_average, plan_tables
 
-    found = {}
-    for name, sets in CANDIDATES.items():
+    path = _predictions_file()
+    found = json.loads(path.read_text()) if path.exists() else {}
+    for name, sets in _chosen(only).items():
         before = load_average()
         plan = plan_tables(["1"], profile=PROFILE, seeds=SEEDS, jobs=JOBS, sets=sets,
                            say=lambda m: print(m, flush=True))  # fmt: skip
@@ -76,9 +94,8 @@ def predict() -> None:
         found[name] = {"core_s": core, "wall_s": wall, "load": [before, load_average()],
                        "runs": {k: r.seconds for k, r in plan.runs.items()}}  # fmt: skip
         print(f"{name}: Table 1 predicted {wall / 60:.1f} min wall", flush=True)
-    path = _predictions_file()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(found, indent=2))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(found, indent=2))
 
 
 def _runs(sets: dict) -> dict:
@@ -129,8 +146,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=("train", "predict", "report"))
     parser.add_argument("--out", default=f"results/{PROFILE}")
+    parser.add_argument("--only", default=None, help="candidate letters, e.g. DE (default all)")
     args = parser.parse_args()
-    {"train": train, "predict": predict, "report": lambda: report(Path(args.out))}[args.step]()
+    steps = {"train": lambda: train(args.only), "predict": lambda: predict(args.only),
+             "report": lambda: report(Path(args.out))}  # fmt: skip
+    steps[args.step]()
     return 0
 
 
