@@ -99,12 +99,22 @@ def predict(only: str | None = None) -> None:
 
 
 def _runs(sets: dict) -> dict:
-    from bench import harness
+    """The newest FINISHED sweep run of each model with the candidate's settings, found by
+    its params (the sweep precedes the profile's final code, so hashes do not match)."""
+    import mlflow
 
+    from bench.config import PROFILES
+
+    client = mlflow.MlflowClient()
+    experiment = client.get_experiment_by_name(f"visforce-{PROFILE}")
     out = {}
     for model in MODELS:
-        config = harness.resolve_config(model, profile=PROFILE, sets={**sets, "threads": 1})
-        out[model] = harness.find_run(config)
+        wanted = {"model": model, "threads": 1, "width": PROFILES[PROFILE].width, **sets}
+        query = " and ".join(f"params.{k} = '{v}'" for k, v in wanted.items())
+        runs = [] if experiment is None else client.search_runs(
+            [experiment.experiment_id], f"{query} and attributes.status = 'FINISHED'",
+            order_by=["attributes.start_time DESC"], max_results=1)  # fmt: skip
+        out[model] = runs[0] if runs else None
     return out
 
 
@@ -121,6 +131,7 @@ def report(out: Path) -> None:
              "(`python benchmarks/profile_sweep.py train|predict|report`).", "",
              "| candidate | predicted Table 1 (min, 3 seeds) | resnet50 R2 | epochs | "
              "tdl_simplified R2 | epochs | run ids |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    versions: set[str] = set()
     for name, sets in CANDIDATES.items():
         runs = _runs(sets)
         cells, ids = [], []
@@ -134,9 +145,13 @@ def report(out: Path) -> None:
                       f"{int(metrics['epochs_trained'])} ({tags.get('bench.stopped_by', '?')}, "
                       f"best {int(metrics['best_epoch']) + 1})"]  # fmt: skip
             ids.append(run.info.run_id[:8])
+            versions.add(tags.get("bench.code_version", "?"))
         wall = predictions.get(name, {}).get("wall_s")
         predicted = "not measured" if wall is None else f"{wall / 60:.1f}"
         lines.append(f"| {name} | {predicted} | " + " | ".join(cells) + f" | {', '.join(ids)} |")
+    lines += ["", "The sweep's runs were trained while the profile's code was being finished "
+              f"(code fingerprints {', '.join(sorted(versions))}); the model and training code "
+              "were the same in substance, and no committed table uses them."]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
