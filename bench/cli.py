@@ -18,9 +18,9 @@ import sys
 # Modules that contribute subcommands, each with `register(subparsers)`; a subcommand sets
 # `func` (called with the parsed args, returns an exit code).
 _COMMAND_MODULES = (
-    "bench.data.commands",  # bench data check|index|synth
-    "bench.perf",  # bench list, bench perf models
-    "bench.harness",  # bench run, bench time, bench ui
+    "bench.data.commands",  # bench data check|index|synth|import
+    "bench.perf",  # bench list, bench perf models|train, bench time
+    "bench.run_commands",  # bench run, bench runs [export|import], bench ui
     "bench.tables",  # bench table N
     "bench.predict",  # bench register, bench predict
     "bench.server",  # bench server (shared MLflow tracking server)
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt as err:
-        # SIGTERM / SIGHUP arrive as `bench.harness.Terminated` (a KeyboardInterrupt).
+        # SIGTERM / SIGHUP arrive as `bench.processes.Terminated` (a KeyboardInterrupt).
         terminated = type(err).__name__ == "Terminated"
         print("terminated" if terminated else "interrupted", file=sys.stderr)
         return 143 if terminated else 130

@@ -1,4 +1,4 @@
-"""`bench run`: configuration, the run cache, the MLflow run's lifecycle and its artifacts.
+"""One run: the run cache, the MLflow run's lifecycle and its artifacts.
 
 What decides a run's numbers is the recipe in `bench.train`; this module only orchestrates:
 
@@ -7,37 +7,30 @@ What decides a run's numbers is the recipe in `bench.train`; this module only or
   MLflow run -> the recipe (`bench.train.train_and_test`) -> measure (`bench.timing`) ->
   log metrics and artifacts -> end the run FINISHED, KILLED (interrupted) or FAILED.
 Names of tags, metrics and artifacts are fixed: tables and the MLflow UI depend on them.
+
+The configuration comes from `bench.resolve` (`resolve_config`, re-exported here), the command
+lines from `bench.run_commands`, the signal handling from `bench.processes`. Tables, studies
+and tests call `run`, `find_run` and `resolve_config` as attributes of this module, so that a
+test can replace them here.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import json
-import os
-import signal
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from bench.config import (
-    IN_RUN_NAME,
-    PROFILES,
-    SETTABLE,
-    RunConfig,
-    config_hash,
-    flatten,
-    parse_sets,
-    profile_values,
-    validate,
-)
+from bench.config import IN_RUN_NAME, PROFILES, RunConfig, config_hash, flatten
 from bench.fingerprint import code_version
 from bench.paths import cache_root
+from bench.processes import Terminated, signals_as_interrupt
+from bench.resolve import changed_settings, resolve_config
+from bench.run_commands import resume_command
 from bench.tracking import TAG_PREFIX, experiment_id, find_finished_run, git_commit
 from bench.train import PreparedData, prepare_data, trace_rows
 
@@ -48,98 +41,6 @@ class RunOutcome:
     status: str
     reused: bool
     metrics: dict[str, float]
-
-
-# --------------------------------------------------------------------------- configuration
-
-
-def _profile_values(profile: str) -> dict:
-    """The values `profile` gives a RunConfig before the command line (`bench.config`)."""
-    return profile_values(profile)
-
-
-def _split_sets(model: str, sets: dict, values: dict) -> dict:
-    """Sort `--set` pairs into configuration keys (into `values`) and model arguments."""
-    from bench.registry import model_arguments
-
-    accepted = model_arguments(model)
-    model_args = {}
-    for key, value in sets.items():
-        if key in SETTABLE:
-            values[key] = value
-        elif key in accepted:
-            # A value equal to the model's default is no change: the same run, the same hash.
-            if not _same_value(value, accepted[key]):
-                model_args[key] = value
-        else:
-            raise ValueError(
-                f"unknown --set key {key!r}. Configuration keys: {', '.join(SETTABLE)}. "
-                f"Arguments of {model}: {', '.join(accepted) or '(none)'}"
-            )
-    return model_args
-
-
-def resolve_config(
-    model: str,
-    *,
-    profile: str = "quick",
-    data: str | None = None,
-    window: int | None = None,
-    split: str = "random",
-    seed: int = 0,
-    epochs: int | None = None,
-    batch_size: int | None = None,
-    sets: dict | None = None,
-    device: str = "auto",
-    num_workers: int = 0,
-) -> RunConfig:
-    """The full configuration of a run, validated before anything is trained.
-
-    `sets` holds `--set key=value` pairs: keys of `RunConfig` (lr, train_fraction, augment,
-    amp, ...) change the configuration; every other key is a model argument (alpha, beta,
-    gamma, pathways, ...). The model is built once on the meta device so that an unknown key
-    or an impossible setting fails here, with the model's own message.
-    """
-    from bench.registry import create_model, get_entry
-
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; known profiles: {', '.join(PROFILES)}")
-    try:
-        get_entry(model)
-    except KeyError as err:
-        raise ValueError(err.args[0]) from None
-    values = _profile_values(profile)
-    for key, value in (("window", window), ("epochs", epochs), ("batch_size", batch_size)):
-        if value is not None:
-            values[key] = value
-    model_args = _split_sets(model, dict(sets or {}), values)
-    data_value = (
-        str(Path(data).expanduser().resolve())
-        if data
-        else f"synthetic:{PROFILES[profile].synth}:seed{values.get('data_seed', 0)}"
-    )
-    config = RunConfig(model=model, profile=profile, data=data_value, split=split, seed=seed,
-                       model_args=model_args, device=device, num_workers=num_workers,
-                       **values)  # fmt: skip
-    validate(config)
-    import torch
-
-    try:
-        with torch.device("meta"):
-            create_model(model, **config.model_kwargs())
-    except TypeError as err:
-        raise ValueError(f"{model}: {err}") from None
-    return config
-
-
-def _same_value(value, default) -> bool:
-    if isinstance(default, bool) or isinstance(value, bool):
-        return value is default
-    if isinstance(default, (int, float)) and isinstance(value, (int, float)):
-        return float(value) == float(default)
-    if isinstance(default, tuple) and isinstance(value, (list, tuple)):
-        return tuple(value) == default
-    return value == default
 
 
 # --------------------------------------------------------------------------- the run
@@ -189,28 +90,6 @@ def find_run(config: RunConfig, *, experiment: str | None = None):
     chash = config_hash(config, data_hash=data.content_hash, code=code_version(config.model))
     found = mlflow.get_experiment_by_name(experiment or f"visforce-{config.profile}")
     return None if found is None else find_finished_run(found.experiment_id, chash)
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP (what `timeout`, schedulers and `kill` send), handled as Ctrl-C."""
-
-
-@contextlib.contextmanager
-def _signals_as_interrupt():
-    """Turn SIGTERM and SIGHUP into `Terminated` while a run trains (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise Terminated(signal.Signals(signum).name)
-
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def _wait_for_twins(exp_id: str, chash: str, resume: str | None) -> None:
@@ -323,7 +202,7 @@ def _tracked_run(
     run_id = active.info.run_id
     runtime.dist.broadcast(run_id)  # under torchrun: the other ranks train this run
     try:
-        with _signals_as_interrupt():
+        with signals_as_interrupt():
             mlflow.set_tags({**_tags(config, data, runtime, chash, code, run_id), **process_tags()})
             if resume is None:
                 mlflow.log_params(flatten(config))
@@ -366,14 +245,8 @@ def _differences(config: RunConfig) -> dict:
     `random`. Window and seed are left out (the run name shows them), and so are the
     settings that never change a name's meaning (threads, device, workers, data): the keys
     of `bench.config.IN_RUN_NAME`."""
-    base = RunConfig(model=config.model, profile=config.profile, data=config.data,
-                     split="random", seed=config.seed, **_profile_values(config.profile))  # fmt: skip
-    changed = dict(config.model_args)
-    for key in IN_RUN_NAME:
-        value = getattr(config, key)
-        if not _same_value(value, getattr(base, key)):
-            changed[key] = value
-    if config.split != base.split:
+    changed = {**config.model_args, **changed_settings(config, IN_RUN_NAME)}
+    if config.split != "random":
         changed["split"] = config.split
     return changed
 
@@ -580,317 +453,16 @@ def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, c
         log_force_model(config, data, trained, description, out / "state_dict.pt")
 
 
-# --------------------------------------------------------------------------- commands
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "run",
-        help="train, evaluate, time and log one model",
-        description="Train, evaluate, time and log one model to MLflow (reuses a FINISHED run "
-        "with the same configuration unless --force).",
-    )
-    p.add_argument("--model", required=True, help="a registered model (see `bench list`)")
-    p.add_argument("--profile", default="quick", choices=sorted(PROFILES))
-    p.add_argument(
-        "--data", default=None, help="dataset folder (default: the built-in synthetic data)"
-    )
-    p.add_argument("--window", type=int, default=None, help="window (frames per clip): 16 or 32")
-    p.add_argument("--split", default="random", help="random | grouped | condition:KEY=VALUE")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config key or model argument",
-    )
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    p.add_argument(
-        "--nproc",
-        type=int,
-        default=1,
-        help="processes of one DDP run (starts torchrun --nproc-per-node N; gloo on CPU, "
-        "nccl on GPUs)",
-    )
-    p.add_argument(
-        "--allow-gaps",
-        action="store_true",
-        help="accept frames without labels (and labels without frames)",
-    )
-    p.add_argument(
-        "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"
-    )
-    p.add_argument("--force", action="store_true", help="train anew even if a FINISHED run matches")
-    p.add_argument("--resume", default=None, metavar="RUN_ID", help="continue an interrupted run")
-    p.set_defaults(func=_cmd_run)
-
-    u = subparsers.add_parser("ui", help="start the MLflow UI on 127.0.0.1")
-    u.add_argument("--port", type=int, default=5000)
-    u.add_argument("--profile", default="quick", choices=sorted(PROFILES))
-    u.add_argument(
-        "--experiment", default=None, help="show this experiment (default visforce-<profile>)"
-    )
-    u.set_defaults(func=_cmd_ui)
-
-    r = subparsers.add_parser("runs", help="list RUNNING runs; --stale marks dead ones KILLED")
-    r.add_argument("--stale", action="store_true", help="find runs whose process is gone")
-    r.add_argument("--experiment", default=None, help="one experiment (default: all)")
-    r.set_defaults(func=_cmd_runs)
-    actions = r.add_subparsers(dest="runs_action", metavar="{export,import}")
-    e = actions.add_parser(
-        "export",
-        help="write the runs the committed tables name to files",
-        description="Write every run the table CSVs of <results>/<profile>/ name (run_ids) "
-        "to <out>: per run run.json (params, tags, status, times), metrics.csv (every "
-        "metric history) and its small artifacts (config.json, predictions.csv, trace.csv, "
-        "the split manifest; no weights, models or figures), and index.csv.",
-    )
-    e.add_argument("--profile", default="quick", choices=sorted(PROFILES))
-    e.add_argument("--results", default="results", help="tables folder (default results)")
-    e.add_argument("--out", default=None, help="default <results>/<profile>/runs")
-    e.set_defaults(func=_cmd_runs)
-    i = actions.add_parser(
-        "import",
-        help="load a `bench runs export` folder into the tracking store",
-        description="Load the runs of a `bench runs export` folder into the tracking store "
-        "(MLFLOW_TRACKING_URI) with their params, tags, metric histories and artifacts, the "
-        "original id as tag bench.source_run_id; runs already there are skipped.",
-    )
-    i.add_argument("folder", metavar="DIR", help="an export folder, e.g. results/quick/runs")
-    i.set_defaults(func=_cmd_runs)
-
-
-def _torchrun(nproc: int, given: list[str]) -> int:
-    """Run this very command again under torchrun with `nproc` processes on this machine
-    (model files reach the ranks through VISFORCE_MODEL_FILES)."""
-    import subprocess
-
-    argv, skip = [], False
-    for word in given:
-        if skip:
-            skip = False
-        elif word == "--nproc":
-            skip = True
-        elif not word.startswith("--nproc="):
-            argv.append(word)
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
-               f"--nproc-per-node={nproc}", "-m", "bench", *argv]  # fmt: skip
-    return subprocess.call(command)
-
-
-def _cmd_run(args: argparse.Namespace) -> int:
-    from bench.data.layout import DatasetError
-
-    if args.nproc < 1:
-        print(f"error: --nproc must be >= 1, got {args.nproc}", file=sys.stderr)
-        return 2
-    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
-        return _torchrun(args.nproc, getattr(args, "argv", sys.argv[1:]))
-    from bench.train import TrainingDiverged
-
-    try:
-        sets = parse_sets(args.set)
-        if args.allow_gaps:
-            sets["allow_gaps"] = True
-        config = resolve_config(
-            args.model,
-            profile=args.profile,
-            data=args.data,
-            window=args.window,
-            split=args.split,
-            seed=args.seed,
-            epochs=args.epochs,
-            batch_size=args.batch_size,
-            sets=sets,
-            device=args.device,
-            num_workers=args.workers,
-        )
-        outcome = run(config, experiment=args.experiment, force=args.force, resume=args.resume)
-    except (ValueError, DatasetError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except TrainingDiverged:  # the run is FAILED and `_tracked_run` printed why
-        return 1
-    return 0 if outcome.status == "FINISHED" else 1
-
-
-def _cmd_ui(args: argparse.Namespace) -> int:
-    """The MLflow UI as a child process group, stopped with this command however it ends
-    (Ctrl-C, SIGTERM, SIGHUP): no server is left behind serving. Prints the URL of the
-    default experiment's runs page in MLflow's classic training view. A tracking server
-    (an http(s) tracking URI) already serves the UI: its URL is printed, nothing started."""
-
-    import mlflow
-
-    uri = mlflow.get_tracking_uri()
-    # The experiment shown: --experiment, else visforce-<--profile> (default quick).
-    profile = getattr(args, "profile", None) or "quick"
-    name = getattr(args, "experiment", None) or f"visforce-{profile}"
-    if uri.startswith(("http://", "https://")):
-        print(f"MLflow UI of the tracking server: {_ui_url(uri, name)}", flush=True)
-        return 0
-    url = _ui_url(f"http://127.0.0.1:{args.port}", name, local=True)
-    print(f"MLflow UI for {uri} on {url}", flush=True)
-    command = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
-               "--host", "127.0.0.1", "--port", str(args.port)]  # fmt: skip
-
-    try:
-        with server_process_group(command) as server:
-            return server.wait()
-    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP as `Terminated`: a requested stop
-        return 0
-
-
-@contextlib.contextmanager
-def server_process_group(command: list[str]):
-    """`command` started as a server in its own process group, stopped (the whole group)
-    however the `with` block ends. SIGTERM and SIGHUP arrive as `Terminated`; the handlers
-    are installed before the server starts, so a signal during its start still stops it."""
-    import subprocess
-
-    def stop(signum=None, frame=None):
-        raise Terminated(signal.Signals(signum).name if signum else "")
-
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    server = None
-    try:
-        server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
-        yield server
-    finally:
-        if server is not None:
-            _stop_process_group(server)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
-    """The UI address of `experiment`'s runs page, `BASE/#/experiments/ID?workflowType=
-    machine_learning` (MLflow 3 opens in its GenAI view without the parameter), or of the
-    experiments list when the experiment does not exist (or the server does not answer).
-
-    The id is read from the tracking store when `local`, else asked of the server at `base`
-    over its REST API with a short timeout (MlflowClient retries for minutes against a
-    server that is down)."""
-    import urllib.parse
-    import urllib.request
-
-    base = base.rstrip("/")
-    found = None
-    try:
-        if local:
-            from mlflow.tracking import MlflowClient
-
-            from bench.tracking import open_store
-
-            open_store()  # a new SQLite store is initialised by one process at a time
-            known = MlflowClient().get_experiment_by_name(experiment)
-            found = known.experiment_id if known and known.lifecycle_stage == "active" else None
-        else:
-            query = urllib.parse.urlencode({"experiment_name": experiment})
-            url = f"{base}/api/2.0/mlflow/experiments/get-by-name?{query}"
-            with urllib.request.urlopen(url, timeout=5) as answer:
-                known = json.load(answer)["experiment"]
-            found = (
-                known["experiment_id"]
-                if known.get("lifecycle_stage", "active") == "active"
-                else None
-            )
-    except Exception:  # no such experiment, an unreadable store, a server that is down
-        found = None
-    page = f"experiments/{found}" if found else "experiments"
-    return f"{base}/#/{page}?workflowType=machine_learning"
-
-
-def _stop_process_group(process, grace: float = 10.0) -> None:
-    """SIGTERM to the whole group of `process` (the server and its workers), then SIGKILL."""
-    import os
-    import subprocess
-
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(process.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            process.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            continue
-        try:  # the leader is gone; workers of its group may still be stopping
-            os.killpg(process.pid, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.5)
-
-
-def resume_command(config: RunConfig, run_id: str) -> str:
-    """The `bench run` command line that continues `run_id` (same configuration hash)."""
-    import shlex
-
-    base = RunConfig(model=config.model, profile=config.profile, data=config.data,
-                     split=config.split, seed=config.seed, **_profile_values(config.profile))  # fmt: skip
-    words = ["bench", "run", "--model", config.model, "--profile", config.profile,
-             "--window", str(config.window), "--split", config.split, "--seed", str(config.seed)]  # fmt: skip
-    if not config.data.startswith("synthetic:"):
-        words += ["--data", config.data]
-    for key in SETTABLE:
-        value = getattr(config, key)
-        if key not in ("window", "seed", "device", "num_workers") and value != getattr(base, key):
-            words += ["--set", f"{key}={value}"]
-    words += [item for k, v in config.model_args.items() for item in ("--set", f"{k}={v}")]
-    if config.world_size > 1:
-        words += ["--nproc", str(config.world_size)]
-    return shlex.join([*words, "--resume", run_id])
-
-
-def _cmd_runs(args: argparse.Namespace) -> int:
-    """`bench runs --stale`: RUNNING runs whose process is gone, marked KILLED, with the
-    command that continues each. `bench runs export|import`: `bench.runs_io`."""
-    if getattr(args, "runs_action", None) is not None:
-        from bench.runs_io import command
-
-        return command(args)
-    from mlflow.tracking import MlflowClient
-
-    from bench.tracking import is_alive, open_store, running_runs, sweep_stale
-
-    open_store()
-    experiments = MlflowClient().search_experiments()
-    if args.experiment:
-        experiments = [e for e in experiments if e.name == args.experiment]
-    ids = [e.experiment_id for e in experiments]
-    if args.stale:
-        dead, alive = sweep_stale(ids) if ids else ([], [])
-    else:  # look only: mark nothing
-        found = running_runs(ids) if ids else []
-        alive = [r for r in found if is_alive(r)]
-        dead = [r for r in found if not is_alive(r)]
-    for run in alive:
-        tags = run.data.tags
-        print(f"RUNNING {run.info.run_id} {tags.get('bench.model', '?')}: alive "
-              f"(host {tags.get('bench.host', '?')}, pid {tags.get('bench.pid', '?')})")  # fmt: skip
-    for run in dead:
-        tags = run.data.tags
-        print(f"STALE   {run.info.run_id} {tags.get('bench.model', '?')}: process gone "
-              f"(host {tags.get('bench.host', '?')}, pid {tags.get('bench.pid', '?')}), "
-              + ("now KILLED" if args.stale else "mark it with --stale"))  # fmt: skip
-        print(f"        continue with: {tags.get('bench.resume_command', '(unknown)')}")
-    if not dead and not alive:
-        print("no RUNNING runs")
-    return 0
-
-
 __all__ = [
     "TAG_PREFIX",
     "PreparedData",
     "RunOutcome",
+    "Terminated",
     "find_finished_run",
     "git_commit",
     "prepare_data",
     "resolve_config",
+    "resume_command",
     "run",
     "trace_rows",
 ]

@@ -34,7 +34,7 @@ migrations before the workers start). The server binds to 127.0.0.1 unless `--ho
 otherwise; when it listens on other interfaces, `--allowed-hosts` names the host names that
 clients use (MLflow refuses unknown Host headers). It runs in its own process group and is
 stopped with this command however the command ends (Ctrl-C, SIGTERM, SIGHUP), as `bench ui`
-does (`bench.harness.server_process_group`).
+does (`bench.processes.server_process_group`).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
-from bench.harness import server_process_group
+from bench.processes import server_process_group
 
 #: Seconds between two `/health` probes while the server starts.
 _PROBE_EVERY = 0.5

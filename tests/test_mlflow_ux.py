@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
+from bench import harness, run_commands
 from bench.cli import main
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 
@@ -61,7 +61,7 @@ def test_ablation_run_is_named_described_and_has_its_dataset(tracking):
     described = client.get_experiment(experiment.experiment_id).tags
     assert "smoke" in described["mlflow.note.content"]
     assert described["mlflow.experimentKind"] == "custom_model_development"
-    page = harness._ui_url("http://127.0.0.1:5000", "visforce-smoke", local=True)
+    page = run_commands._ui_url("http://127.0.0.1:5000", "visforce-smoke", local=True)
     assert page == (
         f"http://127.0.0.1:5000/#/experiments/{experiment.experiment_id}"
         "?workflowType=machine_learning"

@@ -19,7 +19,8 @@ from bench.config import Profile
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 from bench.speed import is_loaded
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import RowResult, RunBook, _harness, order_agreement
+from bench.tables.runbook import RowResult, RunBook, order_agreement
+from bench.tracking import git_commit
 
 _NAN = float("nan")
 
@@ -182,7 +183,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "
         f"{tag('bench.threads')} (part of each run's configuration)",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {_harness().git_commit()}",
+        f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
         f"`{book.experiment or f'visforce-{profile.name}'}`",
     ]

@@ -8,7 +8,6 @@ a contact medium (Table 3) is cross-checked against the run's predictions.csv.
 
 from __future__ import annotations
 
-import importlib
 import math
 import tempfile
 from dataclasses import dataclass, field
@@ -18,6 +17,11 @@ import pandas as pd
 
 from bench.config import PROFILES
 from bench.tables.declarations import Row, Table
+
+# `bench.harness` is imported in the functions that call it: it loads torch and the recipe,
+# which importing the tables (for every `bench` command) does not need. Its `run`,
+# `find_run` and `resolve_config` are looked up on the module when called, so a test that
+# replaces them there replaces them here too.
 
 
 @dataclass
@@ -93,11 +97,6 @@ class RowResult:
         return "; ".join(errors + self.problems)
 
 
-def _harness():
-    """`bench.harness`, looked up when needed so its `run` can be replaced in tests."""
-    return importlib.import_module("bench.harness")
-
-
 class RunBook:
     """The runs one regeneration asked for, so a configuration is sent to the harness once.
 
@@ -143,7 +142,9 @@ class RunBook:
         return self._attempts[key]
 
     def _config(self, row: Row, sets: dict[str, Any], seed: int, split: str):
-        return _harness().resolve_config(**self._arguments(row, sets, seed, split))
+        from bench import harness
+
+        return harness.resolve_config(**self._arguments(row, sets, seed, split))
 
     def _arguments(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> dict:
         """The keyword arguments of `resolve_config` for `row` at `seed`, the book's
@@ -171,15 +172,18 @@ class RunBook:
     def lookup(self, row: Row, seed: int, split: str):
         """The FINISHED run of `row` at `seed` under another split, without training; None
         when there is none (the grouped Table 1's inflation reads the random runs)."""
+        from bench import harness
+
         try:
             config = self._config(row, row.run_sets(self.profile), seed, split)
-            return _harness().find_run(config, experiment=self.experiment)
+            return harness.find_run(config, experiment=self.experiment)
         except Exception:  # no run to compare with is no error of this table
             return None
 
     def _run(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> Attempt:
+        from bench import harness
+
         attempt = Attempt(seed=seed)
-        harness = _harness()
         try:
             config = self._config(row, sets, seed, split)
             attempt.threads = getattr(config, "threads", None)
@@ -202,7 +206,9 @@ class RunBook:
 
     def _look_up(self, config, attempt: Attempt) -> Attempt:
         """`attempt` from the FINISHED run of `config` in the store, training nothing."""
-        run = _harness().find_run(config, experiment=self.experiment)
+        from bench import harness
+
+        run = harness.find_run(config, experiment=self.experiment)
         if run is None:
             attempt.missing = True
             attempt.error = "no FINISHED run of this configuration in the store (not trained)"
@@ -212,9 +218,11 @@ class RunBook:
 
     def current_hash(self, row: Row, seed: int) -> tuple[str, str, str]:
         """`run_hash` of `row` at `seed` as this book would resolve it now (no training)."""
+        from bench import harness
+
         key = (*self.key(row, seed), self.threads)
         if key not in self._hashes:
-            self._hashes[key] = run_hash(_harness().resolve_config(**self.arguments(row, seed)))
+            self._hashes[key] = run_hash(harness.resolve_config(**self.arguments(row, seed)))
         return self._hashes[key]
 
     def skip_reason(self, row: Row) -> str | None:
@@ -286,7 +294,8 @@ def run_hash(config) -> tuple[str, str, str]:
     """(configuration hash, data content hash, code version) of `config`, as `harness.run`
     computes them before it trains -- the same three calls, looked up on the harness -- so
     a committed table can be checked against the current code and data without training."""
-    harness = _harness()
+    from bench import harness
+
     data = harness.prepare_data(config, progress=False)
     code = harness.code_version(config.model)
     chash = harness.config_hash(config, data_hash=data.content_hash, code=code)

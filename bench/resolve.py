@@ -1,0 +1,112 @@
+"""A run's configuration from a command line: the profile's values, then the command's.
+
+`resolve_config` turns a model name, a profile and `--set key=value` pairs into a validated
+`bench.config.RunConfig`; `changed_settings` compares one with what its profile gives, the
+comparison behind a run's name and its resume command (docs/architecture.md, "The run
+cache": a model argument equal to its default is dropped, so it does not change the hash).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bench.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
+
+
+def _split_sets(model: str, sets: dict, values: dict) -> dict:
+    """Sort `--set` pairs into configuration keys (into `values`) and model arguments."""
+    from bench.registry import model_arguments
+
+    accepted = model_arguments(model)
+    model_args = {}
+    for key, value in sets.items():
+        if key in SETTABLE:
+            values[key] = value
+        elif key in accepted:
+            # A value equal to the model's default is no change: the same run, the same hash.
+            if not same_value(value, accepted[key]):
+                model_args[key] = value
+        else:
+            raise ValueError(
+                f"unknown --set key {key!r}. Configuration keys: {', '.join(SETTABLE)}. "
+                f"Arguments of {model}: {', '.join(accepted) or '(none)'}"
+            )
+    return model_args
+
+
+def resolve_config(
+    model: str,
+    *,
+    profile: str = "quick",
+    data: str | None = None,
+    window: int | None = None,
+    split: str = "random",
+    seed: int = 0,
+    epochs: int | None = None,
+    batch_size: int | None = None,
+    sets: dict | None = None,
+    device: str = "auto",
+    num_workers: int = 0,
+) -> RunConfig:
+    """The full configuration of a run, validated before anything is trained.
+
+    `sets` holds `--set key=value` pairs: keys of `RunConfig` (lr, train_fraction, augment,
+    amp, ...) change the configuration; every other key is a model argument (alpha, beta,
+    gamma, pathways, ...). The model is built once on the meta device so that an unknown key
+    or an impossible setting fails here, with the model's own message.
+    """
+    from bench.registry import create_model, get_entry
+
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; known profiles: {', '.join(PROFILES)}")
+    try:
+        get_entry(model)
+    except KeyError as err:
+        raise ValueError(err.args[0]) from None
+    values = profile_values(profile)
+    for key, value in (("window", window), ("epochs", epochs), ("batch_size", batch_size)):
+        if value is not None:
+            values[key] = value
+    model_args = _split_sets(model, dict(sets or {}), values)
+    data_value = (
+        str(Path(data).expanduser().resolve())
+        if data
+        else f"synthetic:{PROFILES[profile].synth}:seed{values.get('data_seed', 0)}"
+    )
+    config = RunConfig(model=model, profile=profile, data=data_value, split=split, seed=seed,
+                       model_args=model_args, device=device, num_workers=num_workers,
+                       **values)  # fmt: skip
+    validate(config)
+    import torch
+
+    try:
+        with torch.device("meta"):
+            create_model(model, **config.model_kwargs())
+    except TypeError as err:
+        raise ValueError(f"{model}: {err}") from None
+    return config
+
+
+def same_value(value, default) -> bool:
+    """Whether `value` (from a command line) is `default`: numbers compare as numbers, a
+    list as the tuple it stands for, and a bool only with a bool (True is not 1 here)."""
+    if isinstance(default, bool) or isinstance(value, bool):
+        return value is default
+    if isinstance(default, (int, float)) and isinstance(value, (int, float)):
+        return float(value) == float(default)
+    if isinstance(default, tuple) and isinstance(value, (list, tuple)):
+        return tuple(value) == default
+    return value == default
+
+
+def changed_settings(config: RunConfig, keys) -> dict:
+    """The settings among `keys` (in their order) whose value in `config` differs from what
+    its profile gives: the profile's value, else RunConfig's default, with `threads` and
+    `world_size` taken from this process where the profile sets none."""
+    base = RunConfig(model=config.model, profile=config.profile, data=config.data,
+                     split=config.split, seed=config.seed, **profile_values(config.profile))  # fmt: skip
+    return {
+        key: getattr(config, key)
+        for key in keys
+        if not same_value(getattr(config, key), getattr(base, key))
+    }
