@@ -520,7 +520,9 @@ def test_table4_trains_its_rows_with_scaled_batch_sizes(fake, tracking):
 def test_split_suffix_and_cli(fake, tracking, capsys):
     from bench.cli import main
 
-    code = main(["table", "5", "--profile", "smoke", "--split", "grouped", "--out", "out"])
+    # --jobs 1: trained in this process, where the fake runs live.
+    code = main(["table", "5", "--profile", "smoke", "--split", "grouped", "--out", "out",
+                 "--jobs", "1"])  # fmt: skip
     assert code == 0
     assert {c.split for c in fake.trainings} == {"grouped"}
     printed = capsys.readouterr().out
@@ -533,7 +535,7 @@ def test_cli_exit_code_reports_failed_rows(tracking, monkeypatch, capsys):
     from bench.cli import main
 
     _install(monkeypatch, FakeHarness(tracking, crash={"tdl_full"}))
-    assert main(["table", "5", "--profile", "smoke", "--out", "out"]) == 1
+    assert main(["table", "5", "--profile", "smoke", "--out", "out", "--jobs", "1"]) == 1
     assert "without a FINISHED run" in capsys.readouterr().out
 
 
