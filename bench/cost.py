@@ -302,12 +302,21 @@ def _minutes(seconds: float) -> str:
 
 def render(plan: TablePlan, *, settings: dict, load: tuple[float, float], observed: dict) -> str:
     """`cost.md`: the host, the measured steps, each run's prediction, each table's."""
+    lines = _render_header(plan, settings, load)
+    lines += _render_steps(plan)
+    lines += _render_tables(plan)
+    lines += _render_observed(plan, observed)
+    return "\n".join([*lines, ""])
+
+
+def _render_header(plan: TablePlan, settings: dict, load: tuple[float, float]) -> list[str]:
     import torch
 
-    from bench.config import PROFILES
-
-    profile = PROFILES[plan.profile]
-    lines = [
+    loaded = max(load) > (os.cpu_count() or 1)
+    epochs = ("the budget (an upper bound: the stopping rule usually ends runs earlier)."
+              if settings.get("expected_epochs") is None
+              else f"{settings['expected_epochs']} expected per run.")  # fmt: skip
+    return [
         f"# Training cost, {plan.profile} profile",
         "",
         f"Measured by `bench perf train --profile {plan.profile}` on {time.strftime('%Y-%m-%d')}: "
@@ -315,12 +324,7 @@ def render(plan: TablePlan, *, settings: dict, load: tuple[float, float], observ
         f"threads per run {settings['threads']}, precision {settings['amp']}, "
         f"channels_last {settings['channels_last']}; load average {load[0]:.2f} before, "
         f"{load[1]:.2f} after the measurement"
-        + (
-            " (**above one per core: the figures are unreliable**)"
-            if max(load) > (os.cpu_count() or 1)
-            else ""
-        )  # fmt: skip
-        + ".",
+        + (" (**above one per core: the figures are unreliable**)." if loaded else "."),
         "",
         f"Settings: image {settings['image_size']} px, width {settings['width']}, window "
         f"{settings['window']}, batch {settings['batch_size']}, target stride "
@@ -332,26 +336,31 @@ def render(plan: TablePlan, *, settings: dict, load: tuple[float, float], observ
         f"batch) + test and trace batches + {RUN_OVERHEAD_S:.0f} s start-up and logging. Per "
         f"table: the runs x seeds on {plan.jobs} one-thread process(es), longest first, each "
         f"{SIDE_BY_SIDE_FACTOR:.2f}x slower beside another (measured 1.05-1.20x). Epochs: "
-        + (
-            "the budget (an upper bound: the stopping rule usually ends runs earlier)."
-            if settings.get("expected_epochs") is None
-            else f"{settings['expected_epochs']} expected per run."
-        ),  # fmt: skip
+        + epochs,
         "",
-        "## Measured steps (seconds, median of repeats after a warm-up, alone)",
-        "",
-        "| configuration | train step (bare) | train step (recipe) | step share | eval batch "
-        "| train batches / epoch | epochs | predicted run (min) |",
-        "|---|---|---|---|---|---|---|---|",
     ]
+
+
+def _render_steps(plan: TablePlan) -> list[str]:
+    lines = ["## Measured steps (seconds, median of repeats after a warm-up, alone)", "",
+             "The recipe step is `bench.train.train_one_epoch` on uint8 batches: loading, "
+             "standardisation and augmentation included as a run pays them. Step share = bare "
+             "/ recipe: the part of a run's training time spent in the step itself.", "",
+             "| configuration | train step (bare) | train step (recipe) | step share | eval batch "
+             "| train batches / epoch | epochs | predicted run (min) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for run in sorted(plan.runs.values(), key=lambda r: -r.seconds):
         s = run.step
         lines.append(f"| {run.label} | {s.train_step_seconds:.3f} | {s.recipe_step_seconds:.3f} "
                      f"| {s.step_share:.2f} | {s.eval_batch_seconds:.3f} | {run.train_batches} "
                      f"| {run.epochs} | {_minutes(run.seconds)} |")  # fmt: skip
-    lines += ["", "## Predicted wall time per table", "",
-              "| table | runs (configurations x seeds) | one-core minutes | wall minutes |",
-              "|---|---|---|---|"]  # fmt: skip
+    return lines
+
+
+def _render_tables(plan: TablePlan) -> list[str]:
+    lines = ["", "## Predicted wall time per table", "",
+             "| table | runs (configurations x seeds) | one-core minutes | wall minutes |",
+             "|---|---|---|---|"]  # fmt: skip
     for number in plan.tables:
         core, wall = plan.table_seconds(number)
         count = len(plan.members[number]) * plan.seeds
@@ -360,16 +369,19 @@ def render(plan: TablePlan, *, settings: dict, load: tuple[float, float], observ
         core, wall = plan.all_seconds()
         lines.append(f"| all (shared runs once) | {len(plan.runs) * plan.seeds} | "
                      f"{_minutes(core)} | **{_minutes(wall)}** |")  # fmt: skip
-    if observed:
-        lines += ["", "## Training samples/s: real runs against the bare step", "",
-                  "| model | run (samples/s) | bare step (samples/s) | ratio | run id |",
-                  "|---|---|---|---|---|"]  # fmt: skip
-        for label, (rate, run_id) in observed.items():
-            bare = plan.runs[label].step.step_samples_per_s
-            lines.append(f"| {label} | {rate:.1f} | {bare:.1f} | {rate / bare:.2f} | {run_id} |")
-    lines.append("")
-    del profile
-    return "\n".join(lines)
+    return lines
+
+
+def _render_observed(plan: TablePlan, observed: dict) -> list[str]:
+    if not observed:
+        return []
+    lines = ["", "## Training samples/s: real runs against the bare step", "",
+             "| configuration | run (samples/s) | bare step (samples/s) | ratio | run id |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for label, (rate, run_id) in observed.items():
+        bare = plan.runs[label].step.step_samples_per_s
+        lines.append(f"| {label} | {rate:.1f} | {bare:.1f} | {rate / bare:.2f} | {run_id} |")
+    return lines
 
 
 def observed_rates(plan: TablePlan, configs: dict) -> dict[str, tuple[float, str]]:
@@ -423,6 +435,9 @@ def run_command(args: argparse.Namespace) -> int:
     if args.write:
         out = Path(args.out) / args.profile / (args.write_name or "cost.md")
         out.parent.mkdir(parents=True, exist_ok=True)
+        sweep = out.parent / "sweep.md"
+        if sweep.exists():  # the sizing sweep behind the profile (benchmarks/profile_sweep.py)
+            text += "\n" + sweep.read_text(encoding="utf-8").replace("# ", "## ", 1)
         out.write_text(text, encoding="utf-8")
         print(f"wrote {out}", file=sys.stderr)
     return 0
