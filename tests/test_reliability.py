@@ -1,16 +1,20 @@
 """Every way a run can end leaves an honest state, with real processes on a real SQLite store:
 SIGTERM, SIGKILL, two runs racing on a new store, two identical runs at once, bad values,
-and `bench ui` stopped by its pid."""
+and `bench ui` stopped by its pid (slow); and the fault suite's counting of a store and its
+comparison of two counts (`benchmarks/faults.py`), on a tiny store."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import psutil
 import pytest
@@ -19,8 +23,6 @@ from mlflow.tracking import MlflowClient
 from bench import harness
 from bench.cli import main
 from bench.config import config_hash
-
-pytestmark = pytest.mark.slow
 
 
 @pytest.fixture
@@ -72,6 +74,7 @@ def _wait_for_epoch(timeout: float = 240.0):
     raise AssertionError("no run logged an epoch in time")
 
 
+@pytest.mark.slow
 def test_sigterm_leaves_a_killed_run_that_its_command_resumes(store):
     process = _bench(*_smoke("--set", "epochs=6"))
     run = _wait_for_epoch()
@@ -94,6 +97,7 @@ def test_sigterm_leaves_a_killed_run_that_its_command_resumes(store):
     assert sorted(set(steps)) == list(range(6))
 
 
+@pytest.mark.slow
 def test_sigkill_is_found_stale_and_resumed(store, capsys):
     process = _bench(*_smoke("--set", "epochs=4"))
     run = _wait_for_epoch()
@@ -113,6 +117,7 @@ def test_sigkill_is_found_stale_and_resumed(store, capsys):
     assert resumed.info.status == "FINISHED" and "bench.error" not in resumed.data.tags
 
 
+@pytest.mark.slow
 def test_a_dead_running_run_is_marked_by_the_next_run(store):
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     data = harness.prepare_data(config, progress=False)
@@ -127,6 +132,7 @@ def test_a_dead_running_run_is_marked_by_the_next_run(store):
     assert client.get_run(ghost.info.run_id).info.status == "KILLED"
 
 
+@pytest.mark.slow
 def test_two_first_runs_on_a_new_store_both_finish(store):
     first, second = _bench(*_smoke("--seed", "1")), _bench(*_smoke("--seed", "2"))
     results = [p.communicate(timeout=600) for p in (first, second)]
@@ -138,6 +144,7 @@ def test_two_first_runs_on_a_new_store_both_finish(store):
     assert all(r.info.status == "FINISHED" for r in runs)
 
 
+@pytest.mark.slow
 def test_identical_configurations_at_once_train_once(store):
     first, second = _bench(*_smoke()), _bench(*_smoke())
     outs = [p.communicate(timeout=600) for p in (first, second)]
@@ -147,6 +154,7 @@ def test_identical_configurations_at_once_train_once(store):
     assert sum("(reused)" in out for out, _ in outs) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("argv", "named"),
     [
@@ -169,6 +177,7 @@ def test_bad_values_exit_2_before_any_run(store, capsys, argv, named):
     assert _runs() == []
 
 
+@pytest.mark.slow
 def test_thread_count_is_part_of_the_configuration(store, monkeypatch):
     one = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 1})
     two = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 2})
@@ -187,6 +196,7 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
 def test_bench_ui_leaves_no_server_behind(store, stop):
     port = _free_port()
@@ -214,3 +224,109 @@ def test_bench_ui_leaves_no_server_behind(store, stop):
                 pass
     with pytest.raises(OSError):
         urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
+
+
+# --------------------------------------------------------------------------- the suite's counting
+
+
+def _faults_module():
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "faults.py"
+    spec = importlib.util.spec_from_file_location("faults", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["faults"] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+faults = _faults_module()
+
+
+def _files(folder: Path, names) -> Path:
+    for name in names:
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(f"{name}\n")
+    return folder
+
+
+def _finished_run(client, exp_id: str, tmp_path: Path) -> str:
+    """A FINISHED run with everything a table needs: val_loss twice, test_r2 once, the six
+    run artifacts, a split manifest and a READY force model with two files (9 artifacts)."""
+    run_id = client.create_run(exp_id).info.run_id
+    for step, value in enumerate((0.4, 0.3)):
+        client.log_metric(run_id, "val_loss", value, step=step)
+    client.log_metric(run_id, "test_r2", 0.5)
+    files = _files(tmp_path / "run", [*faults.RUN_ARTIFACTS, "split/manifest.csv"])
+    for name in ("config.json", "predictions.csv", "trace.csv", "loss_curve.png", "trace.png"):
+        client.log_artifact(run_id, str(files / name))
+    client.log_artifact(run_id, str(files / "model" / "state_dict.pt"), "model")
+    client.log_artifact(run_id, str(files / "split" / "manifest.csv"), "split")
+    from mlflow.entities import LoggedModelOutput
+
+    model = client.create_logged_model(exp_id, name="force_model", source_run_id=run_id)
+    client.log_model_artifacts(model.model_id, str(_files(tmp_path / "m", faults.MODEL_ARTIFACTS)))
+    client.finalize_logged_model(model.model_id, "READY")
+    client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+def test_a_store_is_counted_and_two_counts_compared(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert faults.snapshot(uri) == faults.Snapshot("absent", {})
+    assert not (tmp_path / "mlflow.db").exists()  # counting creates no store
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("tiny", artifact_location=str(tmp_path / "artifacts"))
+    done = _finished_run(client, exp_id, tmp_path)
+    killed = client.create_run(exp_id).info.run_id
+    client.log_metric(killed, "val_loss", 0.9, step=0)
+    client.log_artifact(killed, str(_files(tmp_path / "k", ["partial.csv"]) / "partial.csv"))
+    client.set_terminated(killed, "KILLED")
+
+    before = faults.snapshot(uri)
+    assert before.counts() == {"FINISHED": 1, "KILLED": 1, "metric values": 4, "artifacts": 10}
+    assert before.describe() == "1 FINISHED, 1 KILLED; 4 metric values; 10 artifacts"
+    assert faults.missing_artifacts(before.runs[done]) == []
+    assert faults.losses(before, before) == []
+
+    # A new FINISHED run without artifacts, a changed value, a deleted file, a state change.
+    bare = client.create_run(exp_id).info.run_id
+    client.set_terminated(bare, "FINISHED")
+    client.log_metric(done, "test_r2", 0.25)
+    (tmp_path / "artifacts" / done / "artifacts" / "trace.png").unlink()
+    client.set_terminated(killed, "FAILED")
+    after = faults.snapshot(uri)
+    assert after.counts() == {"FINISHED": 2, "FAILED": 1, "metric values": 5, "artifacts": 9}
+    model = faults.MODEL_ARTIFACTS
+    assert sorted(faults.losses(before, after)) == sorted([
+        f"run {done}: test_r2 changed from 0.5 to 0.25",
+        f"run {done}: artifact trace.png is gone",
+        f"run {killed} went from KILLED to FAILED",
+        f"FINISHED run {done} lacks trace.png",
+        f"FINISHED run {bare} lacks {', '.join(faults.RUN_ARTIFACTS)}, split/, a READY force "
+        f"model with {', '.join(model)}",
+    ])  # fmt: skip
+    # A run resumed to FINISHED loses nothing; a run gone is lost.
+    client.set_terminated(killed, "FINISHED")
+    resumed = faults.snapshot(uri)
+    assert f"run {killed} went from FAILED to FINISHED" not in faults.losses(after, resumed)
+    client.delete_run(bare)
+    assert f"run {bare} (FINISHED) is gone" in faults.losses(after, faults.snapshot(uri))
+
+
+def test_a_store_that_does_not_open_is_a_loss(tmp_path):
+    (tmp_path / "mlflow.db").write_bytes(b"not a database" * 100)
+    broken = faults.snapshot(f"sqlite:///{tmp_path}/mlflow.db")
+    assert broken.store.startswith("does not open") and broken.runs == {}
+    assert faults.losses(faults.Snapshot("opens", {}), broken) == [f"the store {broken.store}"]
+
+
+def test_a_cloned_store_names_its_own_folder(tmp_path):
+    db = tmp_path / "store.db"
+    with sqlite3.connect(db) as con:
+        con.execute("CREATE TABLE runs (id INTEGER, artifact_uri TEXT, note VARCHAR(20))")
+        con.execute("INSERT INTO runs VALUES (1, '/tmp/t/template/mlruns/1', 'template')")
+        con.execute("INSERT INTO runs VALUES (2, 'file:///tmp/t/template/x', NULL)")
+    faults._relocate(db, "/tmp/t/template", "/tmp/t/fault")
+    with sqlite3.connect(db) as con:
+        rows = con.execute("SELECT * FROM runs ORDER BY id").fetchall()
+    assert rows == [(1, "/tmp/t/fault/mlruns/1", "template"), (2, "file:///tmp/t/fault/x", None)]
