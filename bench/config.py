@@ -169,16 +169,17 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     Setting("seed", "int", Constraint("int", 0), "the training seed", in_name=False),
     Setting("seeds", "int", Constraint("int", 1), "training seeds a table reports (mean +- std "
             "over seeds 0..seeds-1)", default=1, profiles={"quick": 3}, run=False),
-    # The budget; quick's stopping rule usually ends training first.
+    # The budget. quick's is sized by the cost model (results/quick/cost.md): Table 1, three
+    # seeds, one thread per run, in at most 45 minutes on 2 cores even if every run used it.
     Setting("epochs", "int", Constraint("int", 1), "the epoch budget",
-            profiles={"smoke": 2, "quick": 20, "paper": 200}),
+            profiles={"smoke": 2, "quick": 12, "paper": 200}),
     Setting("batch_size", "int", Constraint("int", 1), "clips per global batch",
             profiles={"smoke": 8, "quick": 32, "paper": 32}),
     Setting("lr", "float", _POSITIVE, "Adam's learning rate", profiles=_every(1e-3)),
     Setting("image_size", "int", Constraint("int", 16), "frame height and width, in pixels",
-            profiles={"smoke": 32, "quick": 48, "paper": 112}),
+            profiles={"smoke": 32, "quick": 32, "paper": 112}),
     Setting("width", "float", _POSITIVE, "multiplier on every channel and hidden size",
-            profiles={"smoke": 0.125, "quick": 0.25, "paper": 1.0}),
+            profiles={"smoke": 0.125, "quick": 0.125, "paper": 1.0}),
     Setting("target_stride", "int", Constraint("int", 1), "lambda of paper Eq. 3: every "
             "lambda-th valid target frame", profiles={"smoke": 2, "quick": 8, "paper": 1}),
     Setting("weight_decay", "float", Constraint("number", 0), "Adam's weight decay",

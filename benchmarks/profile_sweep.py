@@ -42,6 +42,8 @@ CANDIDATES: dict[str, dict] = {
         "epochs": 20,
         "width": 0.125,
     },
+    # The quick profile's values (bench.config), so its sweep settings are no change at all.
+    "G: 32 px, stride 8, budget 12, width 0.125 (chosen)": {},
 }
 MODELS = ("resnet50", "tdl_simplified")
 PROFILE = "quick"
@@ -109,7 +111,10 @@ def _runs(sets: dict) -> dict:
     experiment = client.get_experiment_by_name(f"visforce-{PROFILE}")
     out = {}
     for model in MODELS:
-        wanted = {"model": model, "threads": 1, "width": PROFILES[PROFILE].width, **sets}
+        profile = PROFILES[PROFILE]
+        wanted = {"model": model, "threads": 1, "width": profile.width,
+                  "image_size": profile.image_size, "target_stride": profile.target_stride,
+                  "epochs": profile.epochs, **sets}  # fmt: skip
         query = " and ".join(f"params.{k} = '{v}'" for k, v in wanted.items())
         runs = [] if experiment is None else client.search_runs(
             [experiment.experiment_id], f"{query} and attributes.status = 'FINISHED'",

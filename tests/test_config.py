@@ -107,7 +107,7 @@ KEYS = (
         (
             {"model": "tdl_full", "profile": "quick",
              "sets": {"lr": 0.01, "amp": "off", "alpha": 8, "beta": 2}},
-            "fb5b70550ded4fee851f",
+            "faa78668e0ac7ef3bbf8",  # quick at 32 px, width 0.125, a 12-epoch budget
         ),
         (
             {"model": "tdl_simplified", "profile": "paper", "window": 16, "seed": 3,
@@ -145,8 +145,8 @@ def test_run_config_is_the_tables_run_settings():
 
 def test_profiles_take_their_values_from_the_table(monkeypatch):
     smoke, quick, paper = PROFILES["smoke"], PROFILES["quick"], PROFILES["paper"]
-    assert (smoke.image_size, quick.image_size, paper.image_size) == (32, 48, 112)
-    assert (smoke.epochs, quick.epochs, paper.epochs) == (2, 20, 200)
+    assert (smoke.image_size, quick.image_size, paper.image_size) == (32, 32, 112)
+    assert (smoke.epochs, quick.epochs, paper.epochs) == (2, 12, 200)
     assert (smoke.amp, quick.amp, paper.amp) == ("off", "bf16", "off")  # off: the default
     assert (smoke.seeds, quick.seeds, paper.seeds) == (1, 3, 1)
     assert (smoke.threads, quick.threads, paper.threads) == (1, 1, None)
