@@ -26,25 +26,22 @@ from bench.paths import cache_root
 
 #: Candidate settings of the quick profile (on top of its declared values).
 CANDIDATES: dict[str, dict] = {
-    "A: 48 px, stride 8, budget 20": {"image_size": 48, "target_stride": 8, "epochs": 20},
-    "B: 32 px, stride 8, budget 20": {"image_size": 32, "target_stride": 8, "epochs": 20},
-    "C: 32 px, stride 16, budget 20": {"image_size": 32, "target_stride": 16, "epochs": 20},
-    "D: 32 px, stride 16, budget 12": {"image_size": 32, "target_stride": 16, "epochs": 12},
+    "A: 48 px, stride 8, budget 20, width 0.25": {
+        "image_size": 48, "target_stride": 8, "epochs": 20, "width": 0.25},
+    "B: 32 px, stride 8, budget 20, width 0.25": {
+        "image_size": 32, "target_stride": 8, "epochs": 20, "width": 0.25},
+    "C: 32 px, stride 16, budget 20, width 0.25": {
+        "image_size": 32, "target_stride": 16, "epochs": 20, "width": 0.25},
+    "D: 32 px, stride 16, budget 12, width 0.25": {
+        "image_size": 32, "target_stride": 16, "epochs": 12, "width": 0.25},
     "E: 32 px, stride 8, budget 20, width 0.125": {
-        "image_size": 32,
-        "target_stride": 8,
-        "epochs": 20,
-        "width": 0.125,
-    },
+        "image_size": 32, "target_stride": 8, "epochs": 20, "width": 0.125},
     "F: 32 px, stride 16, budget 20, width 0.125": {
-        "image_size": 32,
-        "target_stride": 16,
-        "epochs": 20,
-        "width": 0.125,
-    },
-    # The quick profile's values (bench.config), so its sweep settings are no change at all.
-    "G: 32 px, stride 8, budget 12, width 0.125 (chosen)": {},
-}
+        "image_size": 32, "target_stride": 16, "epochs": 20, "width": 0.125},
+    # The quick profile's own values (bench.config).
+    "G: 32 px, stride 8, budget 12, width 0.125 (chosen)": {
+        "image_size": 32, "target_stride": 8, "epochs": 12, "width": 0.125},
+}  # fmt: skip
 MODELS = ("resnet50", "tdl_simplified")
 PROFILE = "quick"
 SEEDS = 3
