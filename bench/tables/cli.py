@@ -26,7 +26,7 @@ from bench.tables.parallel import (
     train_missing,
 )
 from bench.tables.render import output_suffix, render_markdown, table_frame
-from bench.tables.runbook import RowResult, RunBook, collect
+from bench.tables.runbook import RowResult, RunBook, check_rows, collect
 
 
 def _regenerate_table(
@@ -89,6 +89,7 @@ def regenerate(
     threads = table_threads(parallel, threads, profile)
     book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
                    progress=progress, threads=threads, train=train)  # fmt: skip
+    check_rows(book, [TABLES[n] for n in numbers], seeds)  # before any job or training
     if parallel is not None:
         train_missing(book, [TABLES[n] for n in numbers], seeds, parallel, threads)
     folder = Path(out_dir) / profile
@@ -358,6 +359,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"
     )
     parser.add_argument("--out", default="results", help="output folder (default results)")
+    _register_modes(parser)
+    _register_parallel(parser)
+    parser.set_defaults(func=_command)
+
+
+def _register_modes(parser: argparse.ArgumentParser) -> None:
+    """`--check`, `--from DIR` and `--threads T`: what is trained, rendered or checked."""
     parser.add_argument(
         "--check",
         action="store_true",
@@ -388,8 +396,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(else 1). The count in use is printed first; to render such a table again (or "
         "extend it) without training anew, pass the same --threads.",
     )
-    _register_parallel(parser)
-    parser.set_defaults(func=_command)
 
 
 def _at_least(low: int) -> Callable[[str], int]:

@@ -127,6 +127,7 @@ class RunBook:
         # False: only look runs up (`find_run`), never train; a row without one is missing.
         self.train = train
         self._attempts: dict[tuple, Attempt] = {}
+        self._configs: dict[str, Any] = {}  # resolved configurations, by their arguments
         self._hashes: dict[tuple, tuple[str, str, str]] = {}
         self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
         self._targets: dict[tuple, tuple[pd.DataFrame, Any]] = {}  # dataset -> frames, targets
@@ -142,9 +143,19 @@ class RunBook:
         return self._attempts[key]
 
     def _config(self, row: Row, sets: dict[str, Any], seed: int, split: str):
+        """`resolve_config` of the row's arguments, once per book: `check_rows` resolves
+        every row before anything trains, and the rows' attempts reuse what it resolved."""
         from bench import harness
 
-        return harness.resolve_config(**self._arguments(row, sets, seed, split))
+        arguments = self._arguments(row, sets, seed, split)
+        key = repr(sorted(arguments.items()))  # repr: a setting may be a list
+        if key not in self._configs:
+            self._configs[key] = harness.resolve_config(**arguments)
+        return self._configs[key]
+
+    def config(self, row: Row, seed: int):
+        """The configuration `attempt` trains `row` at `seed` with (ValueError if refused)."""
+        return self._config(row, row.run_sets(self.profile), seed, row.split or self.split)
 
     def _arguments(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> dict:
         """The keyword arguments of `resolve_config` for `row` at `seed`, the book's
@@ -288,6 +299,21 @@ class RunBook:
         """The run's dense Figure 4 trace (trace.csv), or its test predictions if it has none."""
         names = {a.path for a in self.client.list_artifacts(run_id)}
         return self.predictions(run_id, "trace.csv" if "trace.csv" in names else "predictions.csv")
+
+
+def check_rows(book: RunBook, tables: list[Table], seeds: int) -> None:
+    """Resolve every row of `tables` at every seed 0..seeds-1 as `attempt` would, training
+    nothing: a ValueError naming the table, the row and the seed (and, in the harness's
+    message, the setting) for the first that does not resolve. Called before any training,
+    so a bad row late in a table stops the table before its first row trains, not after."""
+    for table in tables:
+        for row in table.rows:
+            for seed in range(seeds):
+                try:
+                    book.config(row, seed)  # rows that share a run resolve once
+                except ValueError as err:
+                    raise ValueError(f"Table {table.number} row {row.key!r} seed {seed}: {err} "
+                                     "(nothing was trained)") from None  # fmt: skip
 
 
 def run_hash(config) -> tuple[str, str, str]:
