@@ -168,14 +168,26 @@ def _add_size_options(parser: argparse.ArgumentParser, defaults: Mapping[str, fl
     parser.add_argument("--width", type=_positive_float, default=defaults["width"])
 
 
+#: The keywords every factory takes (docs/architecture.md, "The model contract").
+CONTRACT_KEYWORDS = ("window", "image_size", "width", "dropout")
+
+
 def _run_list(args: argparse.Namespace) -> int:
-    summaries = [
-        model_summary(name, window=args.window, image_size=args.image_size, width=args.width)
-        for name in list_models()
-    ]
+    """Every model that builds at the size asked for; a model that does not (a plug-in
+    whose factory breaks the contract) is left out with a one-line warning naming it and
+    where it comes from, so one bad plug-in hides none of the others. Exit 1 if any was."""
+    summaries, left_out = [], 0
+    for name in list_models():
+        try:
+            summaries.append(model_summary(name, window=args.window, image_size=args.image_size,
+                                           width=args.width))  # fmt: skip
+        except Exception as err:  # a plug-in's factory may raise anything
+            print(f"bench list: warning: {not_listed(name, err)}", file=sys.stderr)
+            left_out += 1
+    status = 1 if left_out else 0
     if args.json:
         print(json.dumps(summaries, indent=2))
-        return 0
+        return status
     print(
         f"# window={args.window} image_size={args.image_size} width={args.width}; "
         f"GFLOPs per clip, a multiply-add counted as 2 FLOPs"
@@ -191,7 +203,25 @@ def _run_list(args: argparse.Namespace) -> int:
             ],
         )
     )
-    return 0
+    return status
+
+
+def not_listed(name: str, err: Exception) -> str:
+    """Why model `name` is left out of `bench list`, on one line: where it comes from, the
+    contract keywords its factory lacks (if any) and the error."""
+    import inspect
+
+    from bench.registry import model_source
+
+    parameters = inspect.signature(get_entry(name).factory).parameters.values()
+    accepted = {p.name for p in parameters if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    open_ended = any(p.kind is p.VAR_KEYWORD for p in parameters)
+    lacking = [] if open_ended else [k for k in CONTRACT_KEYWORDS if k not in accepted]
+    first = (str(err).splitlines() or [""])[0]
+    why = f"{type(err).__name__}: {first}"
+    if lacking:
+        why = f"its factory lacks the contract's keywords {', '.join(lacking)} ({why})"
+    return f"model {name} ({model_source(name)}) is not listed: {why}"
 
 
 def _run_perf_models(args: argparse.Namespace) -> int:
