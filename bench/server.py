@@ -97,6 +97,51 @@ def backend_uri(uri: str) -> str:
     return uri
 
 
+#: Seconds a database may take to accept the connection `check_connects` opens.
+CONNECT_TIMEOUT_S = 5
+
+
+def check_connects(uri: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Open one connection to the backend store and close it again, or a ValueError naming
+    `--backend-store-uri` and the database's answer. MLflow itself retries an unreachable
+    database for about 100 s, through its tracebacks, before the server gives up; this
+    says so at once. PostgreSQL and MySQL get a connect timeout of `timeout` seconds."""
+    from sqlalchemy import create_engine
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import SQLAlchemyError
+
+    url = make_url(uri)
+    backend = url.get_backend_name()
+    if backend == "sqlite" and _new_sqlite_file(uri, url.database):
+        return  # connecting would create the file, which the server's first start does
+    connect_args = {"connect_timeout": int(timeout)} if backend in ("postgresql", "mysql") else {}
+    engine = create_engine(uri, connect_args=connect_args)
+    try:
+        with engine.connect():
+            pass
+    except (SQLAlchemyError, OSError) as err:
+        cause = getattr(err, "orig", None) or err
+        reason = " ".join(str(cause).split()) or type(cause).__name__
+        raise ValueError(f"--backend-store-uri: cannot connect to {shown_uri(uri)}: "
+                         f"{reason}") from None  # fmt: skip
+    finally:
+        engine.dispose()
+
+
+def _new_sqlite_file(uri: str, database: str | None) -> bool:
+    """Whether the SQLite file `database` of `uri` is yet to be created (in a folder that
+    exists; a missing folder is refused, naming the argument)."""
+    if not database or database == ":memory:":
+        return False
+    path = Path(database).expanduser()
+    if path.exists():
+        return False
+    if not path.resolve().parent.is_dir():
+        raise ValueError(f"--backend-store-uri: {shown_uri(uri)}: the folder "
+                         f"{path.resolve().parent} does not exist")  # fmt: skip
+    return True
+
+
 def shown_uri(uri: str) -> str:
     """`uri` with its password hidden, for messages (a URI may carry one)."""
     from sqlalchemy.engine import make_url
@@ -194,6 +239,7 @@ def _cmd_server(args: argparse.Namespace) -> int:
         destination = artifacts_destination(args.artifacts_destination)
         command = server_command(args, backend, destination)
         check_port(args.host, args.port)
+        check_connects(backend)  # last: the other checks cost nothing
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
