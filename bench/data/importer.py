@@ -17,10 +17,11 @@ Everything that can be refused is refused before anything is written (`ImportRef
 2, the message names the argument, file, line or column): an unknown object, an angle the
 layout cannot read, a lux level without an illumination code, a force log or timestamps CSV
 with a missing column, a bad number or a time that does not increase, an unreadable or empty
-video, frames outside the force log's time span (dropped only with `--trim`), and an
-existing non-empty condition folder. The frames are written to a hidden staging folder
-(which the layout ignores) and renamed into place at the end, so an interrupted import never
-leaves a half-written condition.
+video, a video that decodes fewer frames than its container declares (a truncated file,
+imported only with `--allow-short`), frames outside the force log's time span (dropped only
+with `--trim`), and an existing non-empty condition folder. The frames are written to a
+hidden staging folder (which the layout ignores) and renamed into place at the end, so an
+interrupted import never leaves a half-written condition.
 """
 
 from __future__ import annotations
@@ -249,6 +250,7 @@ class FrameSource:
     energy: np.ndarray
     fps: float | None = None  # --fps, when it timed the frames
     nominal_fps: float | None = None  # what the video container declares
+    declared_frames: int | None = None  # the frame count the video container declares
     timestamps: Path | None = None
     files: list[Path] = field(default_factory=list)  # the frames folder's images, in order
 
@@ -300,13 +302,14 @@ def _open_video(path: Path):
     return capture
 
 
-def probe_video(path: Path, fps: float | None = None) -> FrameSource:
+def probe_video(path: Path, fps: float | None = None, *, allow_short: bool = False) -> FrameSource:
     """Decode the video once: each frame's time and the motion energy, nothing kept.
 
     Frame i (0-based) is at `CAP_PROP_POS_MSEC` / 1000 read right after decoding it (the
     container's presentation time; OpenCV's FFmpeg backend gives i / fps for a constant-rate
     file), or at i / fps with `--fps`. Container times that do not increase are refused,
-    with --fps as the way out.
+    with --fps as the way out. Fewer decoded frames than the container declares (a
+    truncated or damaged file) are refused unless `allow_short`, which warns instead.
     """
     import cv2
 
@@ -314,6 +317,7 @@ def probe_video(path: Path, fps: float | None = None) -> FrameSource:
     energy, times = _MotionEnergy(), []
     try:
         nominal = capture.get(cv2.CAP_PROP_FPS) or None
+        declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         while True:
             ok, frame = capture.read()
             if not ok or frame is None:
@@ -324,14 +328,29 @@ def probe_video(path: Path, fps: float | None = None) -> FrameSource:
         capture.release()
     if not times:
         raise ImportRefused(f"--video {path}: holds no frames that OpenCV can decode (empty)")
+    _check_frame_count(path, len(times), declared, allow_short)
     if fps is not None:
         times = [i / fps for i in range(len(times))]
     else:
         _check_container_times(path, np.asarray(times), nominal)
     source = "fps" if fps is not None else "container"
-    return FrameSource(
-        "video", path, np.asarray(times), source, np.asarray(energy.values), fps, nominal
-    )
+    return FrameSource("video", path, np.asarray(times), source, np.asarray(energy.values), fps,
+                       nominal, declared_frames=declared if declared > 0 else None)  # fmt: skip
+
+
+def _check_frame_count(path: Path, decoded: int, declared: int, allow_short: bool) -> None:
+    """Refuse (or, with `allow_short`, warn about) a video that decodes fewer frames than
+    its container declares (`CAP_PROP_FRAME_COUNT`): a truncated file otherwise imports
+    as a shorter recording without a word. A count the container does not give (0 or
+    less) is not checked."""
+    if declared <= 0 or decoded >= declared:
+        return
+    what = f"--video {path}: the container declares {declared} frames but {decoded} decode"
+    if not allow_short:
+        raise ImportRefused(f"{what} (a truncated or damaged file); pass --allow-short to "
+                            f"import the {decoded} that do")  # fmt: skip
+    print(f"bench data import: warning: {what}; importing those {decoded} (--allow-short)",
+          file=sys.stderr)  # fmt: skip
 
 
 def _check_container_times(path: Path, times: np.ndarray, nominal: float | None) -> None:
@@ -637,6 +656,7 @@ def import_record(
         },
         "frames": {
             "in_source": len(source.times),
+            "in_container": source.declared_frames,
             "written": len(keep),
             "dropped_before": int(keep[0]),
             "dropped_after": len(source.times) - int(keep[-1]) - 1,
@@ -693,6 +713,12 @@ def add_import_parser(commands: argparse._SubParsersAction) -> None:
         "--fps",
         metavar="F",
         help="with --video: time frame i (0-based) at i/F s instead of the container's times",
+    )
+    frames.add_argument(
+        "--allow-short",
+        action="store_true",
+        help="with --video: import a video that decodes fewer frames than its container "
+        "declares (a truncated file), with a warning; without it such a video is refused",
     )
     forces = parser.add_argument_group("forces")
     forces.add_argument("--forces", type=Path, required=True, metavar="F.csv", help="force log CSV")
@@ -765,6 +791,8 @@ def _plan(args: argparse.Namespace) -> _Plan:
         raise ImportRefused("--timestamps goes with --frames; a --video has its own frame times")
     if args.frames is not None and args.fps is not None:
         raise ImportRefused("--fps goes with --video; --frames takes its times from --timestamps")
+    if args.frames is not None and getattr(args, "allow_short", False):
+        raise ImportRefused("--allow-short goes with --video; --frames lists its own frames")
     condition = resolve_condition(args.object, args.angle, args.lux)
     auto = args.offset.strip().lower() == "auto"
     if args.max_offset is not None and not auto:
@@ -785,7 +813,7 @@ def import_recording(args: argparse.Namespace) -> Path:
     plan = _plan(args)
     log = read_force_log(args.forces, args.time_column, args.force_column)
     if args.video is not None:
-        source = probe_video(args.video, plan.fps)
+        source = probe_video(args.video, plan.fps, allow_short=getattr(args, "allow_short", False))
     else:
         source = probe_frames(args.frames, args.timestamps)
     estimate = None
