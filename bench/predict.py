@@ -42,9 +42,12 @@ class UsageError(Exception):
 # --------------------------------------------------------------------------- the logged model
 
 
-def logged_model_uri(run_id: str, *, argument: str = "RUN_ID") -> str:
+def logged_model_uri(
+    run_id: str, *, argument: str = "RUN_ID", purpose: str = "to predict with"
+) -> str:
     """`models:/<model id>` of the force model that run `run_id` logged, or a UsageError
-    naming `argument` (unknown run, or a run from before force models were logged)."""
+    naming `argument`: an unknown run, a run that did not finish (its state and
+    `bench.error`), or a FINISHED run from before force models were logged."""
     from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
@@ -57,6 +60,9 @@ def logged_model_uri(run_id: str, *, argument: str = "RUN_ID") -> str:
         run = client.get_run(run_id)
     except MlflowException as err:
         raise UsageError(f"{argument} {run_id!r}: no such MLflow run in {uri}") from err
+    if run.info.status != "FINISHED":
+        raise UsageError(f"{argument}: {_unfinished(run)}: only a FINISHED run "
+                         f"has a model {purpose}")  # fmt: skip
     outputs = run.outputs.model_outputs if run.outputs else []
     for output in outputs or []:
         model = client.get_logged_model(output.model_id)
@@ -67,6 +73,17 @@ def logged_model_uri(run_id: str, *, argument: str = "RUN_ID") -> str:
         "before bench.force_model existed has only model/state_dict.pt); train it again "
         "with `bench run ... --force`"
     )
+
+
+def _unfinished(run) -> str:
+    """`run X is FAILED (bench.error: ...)`: the state of a run that did not finish and,
+    when it has one, the first line of its error (a traceback's last line is kept short)."""
+    error = run.data.tags.get("bench.error", "").strip()
+    shown = error.splitlines()[0] if error else ""
+    if len(shown) > 200:
+        shown = shown[:197] + "..."
+    why = f" (bench.error: {shown})" if shown else ""
+    return f"run {run.info.run_id} is {run.info.status}{why}"
 
 
 @dataclass
@@ -325,7 +342,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
     from mlflow.exceptions import MlflowException
 
     try:
-        uri = logged_model_uri(args.run_id)
+        uri = logged_model_uri(args.run_id, purpose="to register")
         try:
             version = mlflow.register_model(uri, args.name)
         except MlflowException as err:

@@ -264,10 +264,16 @@ def _cmd_runs(args: argparse.Namespace) -> int:
 
     from bench.tracking import is_alive, open_store, running_runs, sweep_stale
 
-    open_store()
+    uri = open_store()
     experiments = MlflowClient().search_experiments()
     if args.experiment:
-        experiments = [e for e in experiments if e.name == args.experiment]
+        named = [e for e in experiments if e.name == args.experiment]
+        if not named:  # a mistyped name would otherwise look like "no RUNNING runs"
+            known = ", ".join(sorted(e.name for e in experiments)) or "(none)"
+            print(f"error: --experiment: no experiment named {args.experiment!r} in {uri}; "
+                  f"known: {known}", file=sys.stderr)  # fmt: skip
+            return 2
+        experiments = named
     ids = [e.experiment_id for e in experiments]
     if args.stale:
         dead, alive = sweep_stale(ids) if ids else ([], [])
