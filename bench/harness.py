@@ -28,6 +28,7 @@ import pandas as pd
 from bench.config import IN_RUN_NAME, PROFILES, RunConfig, config_hash, flatten
 from bench.fingerprint import code_version
 from bench.paths import cache_root
+from bench.preflight import check_model_output, resumed_run
 from bench.processes import Terminated, signals_as_interrupt
 from bench.resolve import changed_settings, resolve_config
 from bench.run_commands import resume_command
@@ -77,68 +78,6 @@ def _existing_outcome(exp_id: str, chash: str, force: bool, resume: str | None):
         return RunOutcome(resume, "FINISHED", True, dict(previous.data.metrics))
     if not checkpoint_path(resume).exists():
         raise ValueError(f"run {resume} has no checkpoint at {checkpoint_path(resume)}")
-    return None
-
-
-def resumed_run(resume: str):
-    """The run `--resume` names, or a ValueError naming it: MLflow answers an unknown id
-    with an exception whose traceback says less than this."""
-    from mlflow.exceptions import MlflowException
-    from mlflow.tracking import MlflowClient
-
-    from bench.tracking import open_store
-
-    uri = open_store()
-    try:
-        return MlflowClient().get_run(resume)
-    except MlflowException as err:
-        reason = str(err.message).splitlines()[0] if str(err.message) else type(err).__name__
-        raise ValueError(f"--resume {resume}: no such run in the tracking store {uri} "
-                         f"({reason})") from None  # fmt: skip
-
-
-def check_model_output(config: RunConfig, runtime) -> None:
-    """Refuse a model that breaks the output contract before any run exists: on a batch of
-    two standardised random clips of the run's window and size (eval mode, no grad), the
-    output must be a tensor of shape (2,) with every value strictly inside (0, 1)
-    (docs/architecture.md, "The model contract"). A wrong shape would otherwise fail deep in
-    the loss, and an output outside (0, 1) would train to a meaningless R2 without a word.
-    A model that raises while it is built or run is no answer to judge: it is left to the
-    run, which fails with that error and records it (FAILED, `bench.error`), as it always
-    has. The global RNG is left as it was (the recipe seeds the model it trains anyway)."""
-    import torch
-
-    from bench.registry import create_model
-
-    shape = (2, 3, config.window, config.image_size, config.image_size)
-    clips = torch.randn(shape, generator=torch.Generator().manual_seed(0))
-    try:
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
-            model = runtime.model(create_model(config.model, **config.model_kwargs())).eval()
-            output = model(runtime.inputs(clips.to(runtime.device)))
-    except Exception:  # a model file's code may raise anything; the run reports it
-        return
-    problem = _output_problem(output, len(clips))
-    if problem is not None:
-        raise ValueError(
-            f"model {config.model}: expected an output of shape ({len(clips)},) in (0, 1) "
-            f"(a sigmoid) on clips of shape {shape}, got {problem}"
-        )
-
-
-def _output_problem(output, batch: int) -> str | None:
-    """What is wrong with a model's output for a batch of `batch` clips, or None."""
-    import torch
-
-    if not isinstance(output, torch.Tensor):
-        return f"a {type(output).__name__}, not a tensor"
-    if tuple(output.shape) != (batch,):
-        return f"shape {tuple(output.shape)}"
-    values = output.detach().float()
-    if not torch.isfinite(values).all():
-        return f"non-finite values {values.tolist()}"
-    if not ((values > 0) & (values < 1)).all():
-        return f"values {values.min().item():.4g} .. {values.max().item():.4g}"
     return None
 
 
