@@ -1,4 +1,17 @@
-"""Every test runs against its own caches and tracking store, never the user's."""
+"""Every test runs against its own caches and tracking store, never the user's.
+
+The session gets one store and one cache (`_isolated_environment`). A test that needs a store
+of its own asks for `store` (or, for a module that trains once and tests many times,
+`module_store`). Tests that register models ask for `toy_model` (a small model file) or
+`registry_guard` (the registry, the plug-in state and the modules they import, put back
+afterwards).
+"""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -12,3 +25,144 @@ def _isolated_environment(tmp_path_factory):
     mp.setenv("MPLBACKEND", "Agg")
     yield
     mp.undo()
+
+
+def _own_store(mp: pytest.MonkeyPatch, root: Path) -> Path:
+    """`root` as cwd (MLflow's default artifact root is relative to it), holding the SQLite
+    tracking store and the caches."""
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
+    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
+    mp.chdir(root)
+    return root
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch) -> Path:
+    """The test's own folder as cwd, with its own SQLite tracking store and cache."""
+    return _own_store(monkeypatch, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def module_store(tmp_path_factory) -> Path:
+    """`store` shared by the tests of one module: what one test trains, the next finds."""
+    mp = pytest.MonkeyPatch()
+    yield _own_store(mp, tmp_path_factory.mktemp("store"))
+    mp.undo()
+
+
+# --------------------------------------------------------------------------- the registry
+
+
+@pytest.fixture
+def registry_guard(monkeypatch, tmp_path_factory):
+    """The model registry after the test as before it: its models and their sources, the
+    model files and plug-in errors it knows, whether it has read the entry points, and no
+    module imported from the test's folders left in `sys.modules`. VISFORCE_MODEL_FILES is
+    set empty for the test (and restored): `bench --model-file` exports what it loads."""
+    from bench import registry
+
+    registry.list_models()  # the built-in models are no model of the test's
+    monkeypatch.setenv(registry.MODEL_FILES_ENV, "")
+    saved = {name: dict(getattr(registry, name)) for name in _REGISTRY_DICTS}
+    flags = {name: getattr(registry, name) for name in _REGISTRY_FLAGS}
+    modules = set(sys.modules)
+    yield registry
+    for name, content in saved.items():
+        table = getattr(registry, name)
+        table.clear()  # in place: the registry's functions read these dicts by name
+        table.update(content)
+    for name, value in flags.items():
+        setattr(registry, name, value)
+    made_here = tmp_path_factory.getbasetemp().resolve()
+    for name in set(sys.modules) - modules:
+        file = getattr(sys.modules[name], "__file__", None)
+        if file and Path(file).resolve().is_relative_to(made_here):
+            del sys.modules[name]
+
+
+_REGISTRY_DICTS = ("_REGISTRY", "_SOURCES", "_PLUGIN_ERRORS", "_MODEL_FILES")
+_REGISTRY_FLAGS = ("_loaded", "_files_loaded", "_current_source")
+
+#: A small model: linear layers on the last frame's channel means, `hidden` units (times
+#: `width`): Linear(3, h) + Linear(h, 1) has 3h + h + h + 1 parameters.
+TOY_SOURCE = textwrap.dedent(
+    '''
+    """A toy force model: mean-pooled last frame, two linear layers, sigmoid."""
+    from dataclasses import dataclass
+
+    import torch
+    import torch.nn as nn
+
+    from bench.contract import check_model_arguments, check_positive_int
+    from bench.registry import register_model
+
+
+    @dataclass(frozen=True)
+    class ToySettings:
+        hidden: int
+
+
+    class LastFrameMean(nn.Module):
+        def __init__(self, hidden):
+            super().__init__()
+            self.proj = nn.Linear(3, hidden)
+            self.out = nn.Linear(hidden, 1)
+
+        def forward(self, clip):
+            if CRASH:
+                raise RuntimeError(CRASH)
+            pooled = clip[:, :, -1].mean(dim=(2, 3))
+            return torch.sigmoid(self.out(torch.relu(self.proj(pooled)))).squeeze(1)
+
+
+    @register_model(family=FAMILY)
+    def NAME(*, window=32, image_size=112, width=1.0, dropout=0.0, hidden=8):
+        """Toy: linear layers on the last frame's channel means."""
+        check_model_arguments("NAME", window=window, image_size=image_size, width=width,
+                              dropout=dropout)
+        check_positive_int("NAME", "hidden", hidden)
+        return LastFrameMean(ToySettings(max(1, round(hidden * width))).hidden)
+    '''
+)
+
+
+class ToyModels:
+    """Writes toy model files into `folder`; `write` registers them unless told not to."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    @staticmethod
+    def source(name: str, family: str = "toy", crash: str | None = None) -> str:
+        """The source of a module registering the toy model `name`; with `crash`, its
+        forward raises RuntimeError(crash)."""
+        text = TOY_SOURCE.replace("FAMILY", repr(family)).replace("CRASH", repr(crash))
+        return text.replace("NAME", name)
+
+    def write(
+        self,
+        name: str,
+        *,
+        family: str = "toy",
+        module: str | None = None,
+        folder: Path | None = None,
+        crash: str | None = None,
+        register: bool = True,
+    ) -> Path:
+        """`folder/module.py` (default: `<name>_model.py` in this fixture's folder), loaded
+        as a model file (registering `name`) unless `register` is false."""
+        path = (folder or self.folder) / f"{module or name + '_model'}.py"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(self.source(name, family, crash))
+        if register:
+            from bench import registry
+
+            registry.load_model_file(path)
+        return path
+
+
+@pytest.fixture
+def toy_model(registry_guard, tmp_path) -> ToyModels:
+    """`toy_model.write("mine")` writes a small model file registering `mine` and loads it;
+    every model and module the test made is unregistered afterwards (`registry_guard`)."""
+    return ToyModels(tmp_path / "models")

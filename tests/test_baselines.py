@@ -95,7 +95,7 @@ def first_conv(model: nn.Module) -> nn.Module:
 
 def test_every_baseline_is_registered_under_its_family():
     for name, family in FAMILIES.items():
-        entry = registry._REGISTRY[name]
+        entry = registry.get_entry(name)
         assert entry.factory is FACTORIES[name]
         assert entry.family == family
         assert entry.description

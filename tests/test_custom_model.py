@@ -4,8 +4,6 @@ the smoke harness like a built-in one, and its file is in the run's code fingerp
 from __future__ import annotations
 
 import importlib
-import sys
-import textwrap
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -15,53 +13,20 @@ from bench.fingerprint import code_files, code_version
 
 pytestmark = pytest.mark.slow
 
-TOY = textwrap.dedent(
-    '''
-    """A toy force model: mean-pooled last frame, one linear layer, sigmoid."""
-    import torch
-    import torch.nn as nn
-
-    from bench.contract import check_model_arguments
-    from bench.registry import register_model
-
-
-    class LastFrameMean(nn.Module):
-        def __init__(self, hidden):
-            super().__init__()
-            self.proj = nn.Linear(3, hidden)
-            self.out = nn.Linear(hidden, 1)
-
-        def forward(self, clip):
-            pooled = clip[:, :, -1].mean(dim=(2, 3))
-            return torch.sigmoid(self.out(torch.relu(self.proj(pooled)))).squeeze(1)
-
-
-    @register_model(family="toy")
-    def toy_last_frame(*, window=32, image_size=112, width=1.0, dropout=0.0, hidden=8):
-        """Toy: linear layers on the last frame's channel means."""
-        check_model_arguments("toy_last_frame", window=window, image_size=image_size,
-                              width=width, dropout=dropout)
-        return LastFrameMean(max(1, round(hidden * width)))
-    '''
-)
-
 
 @pytest.fixture
-def toy_module(tmp_path, monkeypatch):
-    root = tmp_path / "mine"
-    root.mkdir()
-    (root / "toy_force_model.py").write_text(TOY)
-    monkeypatch.syspath_prepend(str(root))
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.chdir(tmp_path)
+def toy_module(store, toy_model, monkeypatch):
+    """`toy_force_model.py` (registering `toy_last_frame`), imported from sys.path as any
+    module of one's own would be."""
+    path = toy_model.write("toy_last_frame", module="toy_force_model", register=False)
+    monkeypatch.syspath_prepend(str(path.parent))
     importlib.import_module("toy_force_model")
-    yield root / "toy_force_model.py"
-    registry._REGISTRY.pop("toy_last_frame", None)
-    sys.modules.pop("toy_force_model", None)
+    return path
 
 
 def test_a_model_from_a_temporary_module_runs_through_the_harness(toy_module):
     assert "toy_last_frame" in registry.list_models()
+    assert registry.model_source("toy_last_frame") == "module toy_force_model"
     assert "toy_force_model.py" in code_files("toy_last_frame")
     before = code_version("toy_last_frame")
     config = harness.resolve_config("toy_last_frame", profile="smoke", sets={"hidden": 16})
@@ -72,8 +37,12 @@ def test_a_model_from_a_temporary_module_runs_through_the_harness(toy_module):
     assert 0 <= run.data.metrics["test_mse"] < 1
     # smoke width 0.125: hidden 16 -> 2 units; Linear(3, 2) + Linear(2, 1), by hand
     assert run.data.metrics["params"] == 3 * 2 + 2 + 2 * 1 + 1
-    # Editing the model's own file changes the fingerprint, so the run is not reused.
-    toy_module.write_text(TOY + "\n# tuned\n")
+    # A comment in the model's file keeps the fingerprint; a changed statement changes it,
+    # so the run is not reused.
+    source = toy_module.read_text()
+    toy_module.write_text(source + "\n# tuned\n")
+    assert code_version("toy_last_frame") == before
+    toy_module.write_text(source.replace("hidden=8", "hidden=12"))
     assert code_version("toy_last_frame") != before
     with pytest.raises(ValueError, match="hidden"):
         harness.resolve_config("toy_last_frame", profile="smoke", sets={"hiden": 4})

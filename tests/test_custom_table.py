@@ -9,38 +9,8 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import registry
 from bench.cli import main
 from bench.tables.custom import load_rows_table
-
-MODEL = textwrap.dedent(
-    '''
-    import torch
-    import torch.nn as nn
-
-    from bench.contract import check_model_arguments
-    from bench.registry import register_model
-
-
-    @register_model(family="toy")
-    def toml_toy(*, window=32, image_size=112, width=1.0, dropout=0.0, hidden=8):
-        """Toy: a linear head on the last frame's channel means."""
-        check_model_arguments("toml_toy", window=window, image_size=image_size, width=width,
-                              dropout=dropout)
-        head = nn.Sequential(nn.Linear(3, max(1, round(hidden * width))), nn.ReLU(),
-                             nn.Linear(max(1, round(hidden * width)), 1))
-
-        class Toy(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.head = head
-
-            def forward(self, clip):
-                return torch.sigmoid(self.head(clip[:, :, -1].mean(dim=(2, 3)))).squeeze(1)
-
-        return Toy()
-    '''
-)
 
 TABLE = textwrap.dedent(
     """
@@ -55,23 +25,15 @@ TABLE = textwrap.dedent(
 
 
 @pytest.fixture
-def workspace(tmp_path, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.delenv("VISFORCE_MODEL_FILES", raising=False)
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "toy_for_toml.py").write_text(MODEL)
-    (tmp_path / "toys.toml").write_text(TABLE)
-    yield tmp_path
-    registry._REGISTRY.pop("toml_toy", None)
-    import sys
-
-    sys.modules.pop("toy_for_toml", None)
-    registry.reload_plugins()
+def workspace(store, toy_model):
+    """`toy_for_toml.py` (the model `toml_toy`, loaded by --model-file) and `toys.toml`."""
+    toy_model.write("toml_toy", module="toy_for_toml", folder=store, register=False)
+    (store / "toys.toml").write_text(TABLE)
+    return store
 
 
 @pytest.mark.slow
-def test_a_toml_table_of_a_model_file_renders_from_runs(workspace, monkeypatch):
-    monkeypatch.setenv("VISFORCE_MODEL_FILES", "")
+def test_a_toml_table_of_a_model_file_renders_from_runs(workspace):
     argv = ["--model-file", str(workspace / "toy_for_toml.py"), "table", "--rows",
             str(workspace / "toys.toml"), "--profile", "smoke", "--out", "out"]  # fmt: skip
     assert main(argv) == 0

@@ -33,9 +33,8 @@ def write_condition(root: Path, name: str, forces: dict[int, float], images=None
     return folder
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
+# Every test in its own folder, with its own cache (and store).
+pytestmark = pytest.mark.usefixtures("store")
 
 
 @pytest.fixture

@@ -97,18 +97,10 @@ def test_weighted_shard_gradients_average_to_the_full_batch_gradient():
     assert not torch.allclose((plain[0] + plain[1]) / 2, full, atol=1e-3, rtol=0)
 
 
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
-
-
 def _bench(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bench", *argv], env=os.environ.copy(),
-                          capture_output=True, text=True, timeout=900)  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "bench", *argv], env=env, capture_output=True,
+                          text=True, timeout=900)  # fmt: skip
 
 
 @pytest.mark.slow

@@ -21,15 +21,6 @@ from bench.runtime import Runtime
 from bench.train import TrainingDiverged, train_one_epoch
 
 
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
-
-
 def _only_run():
     client = MlflowClient()
     (run,) = client.search_runs([client.get_experiment_by_name("visforce-smoke").experiment_id])
@@ -75,7 +66,8 @@ def test_train_one_epoch_reports_the_epoch_and_batch_that_diverged():
 def test_a_diverging_run_fails_with_one_line_and_exit_status_1(store):
     """lr=1e9 makes VGG19's loss NaN within the first epoch of the smoke profile."""
     done = subprocess.run([sys.executable, "-m", "bench", "run", "--model", "vgg19",
-                           "--profile", "smoke", "--set", "lr=1e9"], env=os.environ.copy(),
+                           "--profile", "smoke", "--set", "lr=1e9"],
+                          env={**os.environ, "OMP_NUM_THREADS": "1"},
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 1, done.stderr[-3000:]
     assert "Traceback" not in done.stderr

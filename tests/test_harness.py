@@ -1,4 +1,5 @@
-"""`bench run` end to end on the smoke profile, against a temporary SQLite tracking store."""
+"""`bench run` end to end on the smoke profile, against a temporary SQLite tracking store: one
+for the module (`module_store`), so the smoke dataset is generated once."""
 
 from __future__ import annotations
 
@@ -17,18 +18,6 @@ from bench.perf import model_summary
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def tracking(tmp_path_factory):
-    """One tracking store and cache for the module: the smoke dataset is generated once."""
-    root = tmp_path_factory.mktemp("harness")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
-    mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
-    yield root
-    mp.undo()
-
-
 def _run(*extra: str) -> int:
     return main(["run", "--model", "tdl_simplified", "--profile", "smoke", *extra])
 
@@ -39,7 +28,7 @@ def _runs(experiment: str = "visforce-smoke"):
     return client.search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
 
 
-def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
+def test_run_logs_everything_and_metrics_match_predictions(module_store, capsys):
     assert _run() == 0
     out = capsys.readouterr().out
     (run,) = _runs()
@@ -95,7 +84,7 @@ def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
         "model",
     } <= artifacts
 
-    local = client.download_artifacts(run.info.run_id, "predictions.csv", str(tracking))
+    local = client.download_artifacts(run.info.run_id, "predictions.csv", str(module_store))
     pred = pd.read_csv(local)
     assert list(pred.columns) == [
         "condition",
@@ -127,13 +116,13 @@ def test_run_logs_everything_and_metrics_match_predictions(tracking, capsys):
         np.sqrt(mean_squared_error(pred.y_true_newton, pred.y_pred_newton)), rel=1e-9
     )
     config = json.loads(
-        open(client.download_artifacts(run.info.run_id, "config.json", str(tracking))).read()
+        open(client.download_artifacts(run.info.run_id, "config.json", str(module_store))).read()
     )
     assert config["config_hash"] == tags["bench.config_hash"]
     assert config["split"]["sha256"] == tags["bench.split_hash"]
 
 
-def test_repeat_reuses_and_force_reproduces_exactly(tracking, capsys):
+def test_repeat_reuses_and_force_reproduces_exactly(module_store, capsys):
     before = _runs()
     assert _run() == 0
     assert "reused" in capsys.readouterr().out
@@ -148,7 +137,7 @@ def test_repeat_reuses_and_force_reproduces_exactly(tracking, capsys):
     assert runs[-1].data.tags["bench.config_hash"] == runs[0].data.tags["bench.config_hash"]
 
 
-def test_interrupted_run_is_not_finished_and_resume_finishes(tracking, monkeypatch):
+def test_interrupted_run_is_not_finished_and_resume_finishes(module_store, monkeypatch):
     import bench.train
 
     real = bench.train.train_one_epoch
@@ -190,7 +179,7 @@ def test_interrupted_run_is_not_finished_and_resume_finishes(tracking, monkeypat
     ]
 
 
-def test_bad_input_fails_before_training(tracking, capsys):
+def test_bad_input_fails_before_training(module_store, capsys):
     before = len(_runs())
     assert _run("--set", "no_such_key=1") == 2
     err = capsys.readouterr().err
@@ -208,7 +197,7 @@ def test_bad_input_fails_before_training(tracking, capsys):
     assert len(_runs()) == before  # no MLflow run was even started
 
 
-def test_bench_time_logs_a_timing_run(tracking, capsys):
+def test_bench_time_logs_a_timing_run(module_store, capsys):
     argv = ["time", "--model", "tdl_simplified", "--image-size", "32", "--width", "0.125"]
     assert main([*argv, "--batch-sizes", "1,2", "--repeats", "2", "--experiment", "t"]) == 0
     out = capsys.readouterr().out

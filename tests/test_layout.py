@@ -52,9 +52,8 @@ def make_condition(
     return folder
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
+# Every test in its own folder, with its own cache (and store).
+pytestmark = pytest.mark.usefixtures("store")
 
 
 # --- condition names -------------------------------------------------------------------

@@ -18,20 +18,8 @@ from bench.cli import main
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 
 
-@pytest.fixture(scope="module")
-def tracking(tmp_path_factory):
-    """One tracking store and cache for the module."""
-    root = tmp_path_factory.mktemp("ux")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
-    mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
-    yield root
-    mp.undo()
-
-
 @pytest.mark.slow
-def test_ablation_run_is_named_described_and_has_its_dataset(tracking):
+def test_ablation_run_is_named_described_and_has_its_dataset(store):
     argv = ["run", "--model", "tdl_full", "--profile", "smoke", "--set", "pathways=scene",
             "--set", "augment=false"]  # fmt: skip
     assert main(argv) == 0

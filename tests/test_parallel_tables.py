@@ -11,15 +11,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import pickle
-import sys
-import textwrap
 from pathlib import Path
 
 import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness, registry
+from bench import harness
 from bench.cli import main
 from bench.tables import TABLES, Column, Row, RunBook, Table, regenerate
 from bench.tables import parallel as par
@@ -42,16 +40,6 @@ PAR_TABLE = Table(
     columns=_OURS,
     in_paper=False,
 )
-
-
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    """The test's folder as cwd, with its own SQLite store and cache."""
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv(registry.MODEL_FILES_ENV, "")  # set, so that monkeypatch restores it
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
 
 
 def _runs(experiment: str = "visforce-smoke") -> list:
@@ -389,44 +377,12 @@ def test_local_jobs_train_the_missing_runs_once_and_equal_a_serial_regeneration(
     assert (serial[columns].notna()).all().all()
 
 
-CRASHING_MODEL = textwrap.dedent(
-    '''
-    """A model that cannot train: its forward raises."""
-    import torch.nn as nn
-
-    from bench.contract import check_model_arguments
-    from bench.registry import register_model
-
-
-    class Crash(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.layer = nn.Linear(3, 1)
-
-        def forward(self, clip):
-            raise RuntimeError("boom from the job's model")
-
-
-    @register_model(family="crash")
-    def crash_in_job(*, window=32, image_size=112, width=1.0, dropout=0.0):
-        check_model_arguments("crash_in_job", window=window, image_size=image_size,
-                              width=width, dropout=dropout)
-        return Crash()
-    '''
-)
-
-
 @pytest.fixture
-def crashing_model(store):
-    """`crash_in_job_model.py`, loaded by `--model-file`; unregistered afterwards."""
-    path = store / "models" / "crash_in_job_model.py"
-    path.parent.mkdir()
-    path.write_text(CRASHING_MODEL)
-    yield path
-    registry._REGISTRY.pop("crash_in_job", None)
-    registry._SOURCES.pop("crash_in_job", None)
-    sys.modules.pop("crash_in_job_model", None)
-    registry.reload_plugins()
+def crashing_model(store, toy_model):
+    """`crash_in_job_model.py`, a model whose forward raises, for `--model-file`."""
+    return toy_model.write(
+        "crash_in_job", family="crash", crash="boom from the job's model", register=False
+    )
 
 
 @pytest.mark.slow

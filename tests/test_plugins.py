@@ -10,7 +10,6 @@ import os
 import pickle
 import subprocess
 import sys
-import textwrap
 import warnings
 from pathlib import Path
 
@@ -23,77 +22,13 @@ from bench.fingerprint import code_files
 
 TINY = ["--window", "16", "--image-size", "32", "--width", "0.125"]
 SMOKE = ["--profile", "smoke"]
-# Every module a test here may import; popped afterwards with the models they register.
-PLUGIN_MODULES = ("mypkg", "file_mean_model", "bad_model")
-
-TOY = textwrap.dedent(
-    '''
-    """A toy force model: mean-pooled last frame, one linear layer, sigmoid."""
-    from dataclasses import dataclass
-
-    import torch
-    import torch.nn as nn
-
-    from bench.contract import check_model_arguments, check_positive_int
-    from bench.registry import register_model
 
 
-    @dataclass(frozen=True)
-    class ToySettings:
-        hidden: int
-
-
-    class LastFrameMean(nn.Module):
-        def __init__(self, hidden):
-            super().__init__()
-            self.proj = nn.Linear(3, hidden)
-            self.out = nn.Linear(hidden, 1)
-
-        def forward(self, clip):
-            pooled = clip[:, :, -1].mean(dim=(2, 3))
-            return torch.sigmoid(self.out(torch.relu(self.proj(pooled)))).squeeze(1)
-
-
-    @register_model(family="FAMILY")
-    def NAME(*, window=32, image_size=112, width=1.0, dropout=0.0, hidden=8):
-        """Toy: linear layers on the last frame's channel means."""
-        check_model_arguments("NAME", window=window, image_size=image_size, width=width,
-                              dropout=dropout)
-        check_positive_int("NAME", "hidden", hidden)
-        return LastFrameMean(ToySettings(max(1, round(hidden * width))).hidden)
-    '''
-)
-
-
-def toy_source(name: str, family: str) -> str:
-    return TOY.replace("NAME", name).replace("FAMILY", family)
-
-
-@pytest.fixture
-def workspace(tmp_path, monkeypatch):
-    """The test's own folder as cwd, MLflow store and cache, an empty VISFORCE_MODEL_FILES; and
-    afterwards the registry as it was: plug-in models and their modules gone, entry points
-    read again at the next look-up (after monkeypatch has restored sys.path)."""
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
-    # Set (not deleted) so that monkeypatch restores it: `main` exports the files it loads.
-    monkeypatch.setenv(registry.MODEL_FILES_ENV, "")
-    monkeypatch.chdir(tmp_path)
-    before = set(registry.list_models())
-    yield tmp_path
-    for name in set(registry._REGISTRY) - before:
-        registry._REGISTRY.pop(name)
-        registry._SOURCES.pop(name, None)
-    for module in PLUGIN_MODULES:
-        sys.modules.pop(module, None)
-    registry.reload_plugins()
-
-
-def install_plugin(site: Path, entry_points: str, monkeypatch) -> None:
+def install_plugin(toy_model, site: Path, entry_points: str, monkeypatch) -> None:
     """A package `mypkg` (registering `plugin_mean`) with a dist-info that declares
     `entry_points`, on sys.path without pip; the registry reads entry points again."""
     (site / "mypkg").mkdir(parents=True)
-    (site / "mypkg" / "__init__.py").write_text(toy_source("plugin_mean", "plugin"))
+    (site / "mypkg" / "__init__.py").write_text(toy_model.source("plugin_mean", "plugin"))
     info = site / "mypkg-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: mypkg\nVersion: 0.1\n")
@@ -103,13 +38,11 @@ def install_plugin(site: Path, entry_points: str, monkeypatch) -> None:
 
 
 @pytest.fixture
-def model_file(workspace):
-    """`file_mean_model.py` (registering `file_mean`) outside the project and the cwd."""
-    folder = workspace / "elsewhere"
-    folder.mkdir()
-    path = folder / "file_mean_model.py"
-    path.write_text(toy_source("file_mean", "filetoy"))
-    return path
+def model_file(store, toy_model):
+    """`file_mean_model.py` (registering `file_mean` once loaded) outside the project and the
+    cwd."""
+    return toy_model.write("file_mean", family="filetoy", module="file_mean_model",
+                           folder=store / "elsewhere", register=False)  # fmt: skip
 
 
 def listed(capsys, *argv: str) -> dict[str, dict]:
@@ -120,8 +53,8 @@ def listed(capsys, *argv: str) -> dict[str, dict]:
 # --- entry points -------------------------------------------------------------------------
 
 
-def test_an_entry_point_plugin_is_listed_with_its_family(workspace, monkeypatch, capsys):
-    install_plugin(workspace / "site", "mine = mypkg", monkeypatch)
+def test_an_entry_point_plugin_is_listed_with_its_family(store, toy_model, monkeypatch, capsys):
+    install_plugin(toy_model, store / "site", "mine = mypkg", monkeypatch)
     rows = listed(capsys)
     assert rows["plugin_mean"]["family"] == "plugin"
     assert rows["plugin_mean"]["params"] == 3 * 1 + 1 + 1 * 1 + 1  # hidden 8 * width 0.125
@@ -134,8 +67,8 @@ def test_an_entry_point_plugin_is_listed_with_its_family(workspace, monkeypatch,
 
 
 @pytest.mark.slow
-def test_an_entry_point_plugin_trains_through_bench_run(workspace, monkeypatch, capsys):
-    install_plugin(workspace / "site", "mine = mypkg", monkeypatch)
+def test_an_entry_point_plugin_trains_through_bench_run(store, toy_model, monkeypatch, capsys):
+    install_plugin(toy_model, store / "site", "mine = mypkg", monkeypatch)
     assert main(["run", "--model", "plugin_mean", *SMOKE]) == 0
     out = capsys.readouterr().out
     assert "FINISHED" in out and "(reused)" not in out
@@ -146,10 +79,10 @@ def test_an_entry_point_plugin_trains_through_bench_run(workspace, monkeypatch, 
 
 
 def test_a_broken_entry_point_warns_once_and_built_in_models_still_work(
-    workspace, monkeypatch, capsys
+    store, toy_model, monkeypatch, capsys
 ):
     entry_points = "broken = nosuchpkg_visforce\nmine = mypkg"
-    install_plugin(workspace / "site", entry_points, monkeypatch)
+    install_plugin(toy_model, store / "site", entry_points, monkeypatch)
     with pytest.warns(registry.PluginWarning) as caught:
         names = registry.list_models()
     (warning,) = caught
@@ -211,13 +144,15 @@ def test_a_model_file_trains_is_reused_timed_and_checked(model_file, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_a_model_file_that_cannot_be_loaded_exits_2_naming_it(workspace, monkeypatch, capsys):
-    bad = workspace / "bad_model.py"
-    bad.write_text(toy_source("bad_mean", "bad") + "raise RuntimeError('boom')\n")
-    shadowing = workspace / "json.py"
+def test_a_model_file_that_cannot_be_loaded_exits_2_naming_it(
+    store, toy_model, monkeypatch, capsys
+):
+    bad = store / "bad_model.py"
+    bad.write_text(toy_model.source("bad_mean", "bad") + "raise RuntimeError('boom')\n")
+    shadowing = store / "json.py"
     shadowing.write_text("")
     cases = [
-        (["--model-file", str(workspace / "missing.py"), "list"], "missing.py: no such file"),
+        (["--model-file", str(store / "missing.py"), "list"], "missing.py: no such file"),
         (["list", "--model-file", str(bad)], f"model file {bad}: RuntimeError: boom"),
         # Again: what it registered before failing was taken back, so no "registered twice".
         (["--model-file", str(bad), "list"], f"model file {bad}: RuntimeError: boom"),
@@ -229,15 +164,15 @@ def test_a_model_file_that_cannot_be_loaded_exits_2_naming_it(workspace, monkeyp
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err
     assert "bad_model" not in sys.modules and "bad_mean" not in registry.list_models()
-    monkeypatch.setenv(registry.MODEL_FILES_ENV, str(workspace / "gone.py"))
+    monkeypatch.setenv(registry.MODEL_FILES_ENV, str(store / "gone.py"))
     assert main(["list"]) == 2
     assert "gone.py: no such file (named in $VISFORCE_MODEL_FILES)" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-def test_visforce_model_files_reaches_a_subprocess(model_file, workspace):
+def test_visforce_model_files_reaches_a_subprocess(model_file, store):
     env = {**os.environ, registry.MODEL_FILES_ENV: str(model_file)}
     command = [sys.executable, "-m", "bench", "run", "--model", "file_mean", *SMOKE]
-    done = subprocess.run(command, env=env, cwd=workspace, capture_output=True, text=True)
+    done = subprocess.run(command, env=env, cwd=store, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "FINISHED" in done.stdout

@@ -25,27 +25,22 @@ REGISTERED = "tdl-smoke-force"
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
+def smoke(module_store):
     """One smoke run of tdl_simplified in a temporary store, registered as REGISTERED."""
-    root = tmp_path_factory.mktemp("predict")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
-    mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
+    root = module_store
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     outcome = harness.run(config, progress=False)
     assert outcome.status == "FINISHED"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = main(["register", outcome.run_id, "--name", REGISTERED])
-    yield {
+    return {
         "root": root,
         "config": config,
         "run_id": outcome.run_id,
         "register": (code, out.getvalue()),
         "dataset": prepare_data(config, progress=False).path,
     }
-    mp.undo()
 
 
 def _write_video(path, n_frames: int, size: int = 64) -> None:

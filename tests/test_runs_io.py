@@ -27,11 +27,9 @@ METRIC_COLUMNS = ["rmse", "mae", "mse", "r2", "rmse_diff", "mae_diff", "mse_diff
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    root = tmp_path_factory.mktemp("runs_io")
+def exported(module_store):
+    root = module_store
     mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.chdir(root)
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
     mp.setattr(harness, "code_version", functools.cache(harness.code_version))

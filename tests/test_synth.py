@@ -40,9 +40,8 @@ TINY = replace(
 )
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
+# Every test in its own folder, with its own cache (and store).
+pytestmark = pytest.mark.usefixtures("store")
 
 
 def files_of(root: Path) -> dict[str, bytes]:

@@ -24,11 +24,9 @@ KEYS = ("papercup", "sponge", "stapler", "tube")
 
 
 @pytest.fixture(scope="module")
-def smoke_table(tmp_path_factory):
-    root = tmp_path_factory.mktemp("table_check")
+def smoke_table(module_store):
+    root = module_store
     mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.chdir(root)
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
     mp.setattr(harness, "code_version", functools.cache(harness.code_version))

@@ -63,13 +63,9 @@ if missing:
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def two_runs(module_store):
     """A fresh tracking store and cache with two FINISHED smoke runs (seeds 0 and 1)."""
-    root = tmp_path_factory.mktemp("e2e")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
-    mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
+    root = module_store
     for seed in ("0", "1"):
         argv = ["run", "--model", "tdl_simplified", "--profile", "smoke", "--seed", seed]
         assert main([*argv, "--experiment", EXPERIMENT]) == 0
@@ -77,8 +73,7 @@ def store(tmp_path_factory):
     experiment = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([experiment.experiment_id], order_by=["attributes.start_time"])
     assert [r.info.status for r in runs] == ["FINISHED", "FINISHED"]
-    yield root, experiment.experiment_id, runs
-    mp.undo()
+    return root, experiment.experiment_id, runs
 
 
 def _free_port() -> int:
@@ -106,10 +101,10 @@ def _wait_for_server(ui: subprocess.Popen, log: Path, port: int) -> str:
 
 
 @pytest.fixture(scope="module")
-def ui(store):
+def ui(two_runs):
     """`bench ui --port FREE` as a subprocess: (process, printed URL, its server processes).
     Stopped at the end whatever happened (the last test stops it with SIGTERM itself)."""
-    root, _, _ = store
+    root, _, _ = two_runs
     port, log = _free_port(), root / "ui.log"
     with open(log, "w") as out:
         ui = subprocess.Popen([sys.executable, "-m", "bench", "ui", "--port", str(port)],
@@ -191,14 +186,14 @@ def _screenshots(tmp_path: Path) -> Path:
     return folder
 
 
-def test_bench_ui_prints_the_runs_page_of_the_training_view(store, ui):
-    _, experiment_id, _ = store
+def test_bench_ui_prints_the_runs_page_of_the_training_view(two_runs, ui):
+    _, experiment_id, _ = two_runs
     _, url, _ = ui
     assert url.endswith(f"/#/experiments/{experiment_id}?workflowType=machine_learning"), url
 
 
-def test_browser_shows_runs_run_page_and_artifact(store, ui, tmp_path):
-    _, experiment_id, runs = store
+def test_browser_shows_runs_run_page_and_artifact(two_runs, ui, tmp_path):
+    _, experiment_id, runs = two_runs
     _, url, _ = ui
     shots = _screenshots(tmp_path)
     for attempt in (1, 2):  # a second try, in a fresh browser, before failing
