@@ -28,7 +28,12 @@ import pandas as pd
 from bench.config import IN_RUN_NAME, PROFILES, RunConfig, config_hash, flatten
 from bench.fingerprint import code_version
 from bench.paths import cache_root
-from bench.preflight import check_model_output, resumed_run
+from bench.preflight import (
+    check_model_output,
+    record_checkpoint_digest,
+    resumed_run,
+    verify_checkpoint,
+)
 from bench.processes import Terminated, signals_as_interrupt
 from bench.resolve import changed_settings, resolve_config
 from bench.run_commands import resume_command
@@ -78,6 +83,7 @@ def _existing_outcome(exp_id: str, chash: str, force: bool, resume: str | None):
         return RunOutcome(resume, "FINISHED", True, dict(previous.data.metrics))
     if not checkpoint_path(resume).exists():
         raise ValueError(f"run {resume} has no checkpoint at {checkpoint_path(resume)}")
+    verify_checkpoint(checkpoint_path(resume), resume, previous.info.status)
     return None
 
 
@@ -381,6 +387,9 @@ def _train_and_log(
     from bench.train import train_and_test
 
     def log_epoch(record: dict) -> None:
+        # The checkpoint of this epoch is on disk (the recipe writes it first): record its
+        # digest, so that `--resume` refuses a checkpoint damaged since (bench.preflight).
+        record_checkpoint_digest(checkpoint_path(run_id))
         step = record["epoch"]
         mlflow.log_metrics({k: v for k, v in record.items() if k != "epoch"}, step=step)
 

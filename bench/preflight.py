@@ -1,5 +1,6 @@
-"""What is refused before a run exists: a `--resume` id the store does not hold, and a model
-that breaks the output contract. Both raise a ValueError naming the argument, which the
+"""What is refused before a run exists (or continues): a `--resume` id the store does not hold,
+a checkpoint damaged since its epoch was written, and a model that breaks the output
+contract. Both raise a ValueError naming the argument, which the
 `bench run` command prints in one line (exit 2), with no MLflow run left behind.
 
 Orchestration, not recipe: this module is outside the code fingerprint (it decides whether a
@@ -8,7 +9,52 @@ run starts, never what it computes).
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 from bench.config import RunConfig
+
+#: The checkpoint's keys that `bench.train.load_checkpoint` reads.
+CHECKPOINT_KEYS = ("model", "optimizer", "state", "torch_rng")
+
+
+def _digest_path(checkpoint: Path) -> Path:
+    return checkpoint.with_name(checkpoint.name + ".sha256")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def record_checkpoint_digest(checkpoint: Path) -> None:
+    """Write the sha256 of the checkpoint just saved beside it (`<name>.sha256`)."""
+    if checkpoint.exists():
+        _digest_path(checkpoint).write_text(_sha256(checkpoint) + "\n")
+
+
+def verify_checkpoint(checkpoint: Path, run_id: str, state: str) -> None:
+    """Refuse, in one line, a checkpoint that `--resume` could not continue from: its bytes
+    differ from the digest recorded when its epoch ended (overwritten, truncated), or it
+    does not load as a checkpoint. The run keeps its state (`state`)."""
+    import torch
+
+    def refuse(why: str) -> None:
+        raise ValueError(f"--resume {run_id}: the checkpoint {checkpoint} {why}; the run stays "
+                         f"{state}. Start the configuration anew (without --resume)")  # fmt: skip
+
+    recorded = _digest_path(checkpoint)
+    if recorded.exists() and recorded.read_text().strip() != _sha256(checkpoint):
+        refuse("has changed since its epoch was recorded (its sha256 differs)")
+    try:
+        payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    except Exception as err:  # truncated or not a torch file: any loader error
+        refuse(f"does not load ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
+    if not isinstance(payload, dict) or not set(CHECKPOINT_KEYS) <= set(payload):
+        refuse(f"is not a checkpoint of a run (expected the keys {', '.join(CHECKPOINT_KEYS)})")
 
 
 def resumed_run(resume: str):
