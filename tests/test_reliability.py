@@ -25,14 +25,11 @@ from bench.cli import main
 from bench.config import config_hash
 
 
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    """A fresh store and cache for one test; subprocesses inherit them."""
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # two processes share the two cores
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
+@pytest.fixture(autouse=True)
+def _one_thread(monkeypatch):
+    """Subprocesses (which inherit conftest's `store`) run one thread: two processes share
+    the two cores."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
 
 
 def _default_sigint() -> None:
