@@ -48,25 +48,38 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), std
 
 
+def within_one_std(fp32: list[float], bf16: list[float]) -> bool:
+    """The precision rule for one model: bf16's mean test R2 lies within one fp32 seed-std
+    (the sample std over seeds) of fp32's mean. One fp32 seed has no std: never within."""
+    (m32, s32), (m16, _) = _mean_std(fp32), _mean_std(bf16)
+    return abs(m16 - m32) <= s32
+
+
+def keeps_bf16(r2: dict[str, tuple[list[float], list[float]]]) -> bool:
+    """The profile keeps bf16 only if `within_one_std` holds for every model of `r2`
+    ({model: (fp32 test R2 per seed, bf16 test R2 per seed)})."""
+    return all(within_one_std(fp32, bf16) for fp32, bf16 in r2.values())
+
+
 def precision(profile: str, seeds: int) -> list[str]:
     lines = [f"# Precision: bf16 autocast against fp32 ({profile} profile, seeds 0-{seeds - 1})",
              "", f"Code commit {git_commit()}. Test R2, mean ± sample std over seeds; seconds "
              "of training per run (mean).", "",
              "| Model | fp32 R2 | bf16 R2 | bf16 - fp32 | within one fp32 std | fp32 s | bf16 s | runs |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    verdicts = []
+    r2 = {}
     for model in PRECISION_MODELS:
         runs = {amp: [_run(model, profile, s, {"amp": amp}) for s in range(seeds)]
                 for amp in ("off", "bf16")}  # fmt: skip
-        (m32, s32), (m16, _) = (_mean_std([r["test_r2"] for r in runs[a]]) for a in ("off", "bf16"))
-        close = abs(m16 - m32) <= s32
-        verdicts.append(close)
+        r2[model] = tuple([r["test_r2"] for r in runs[a]] for a in ("off", "bf16"))
+        (m32, s32), (m16, _) = (_mean_std(values) for values in r2[model])
+        close = within_one_std(*r2[model])
         seconds = {a: statistics.fmean(r["train_minutes"] * 60 for r in runs[a]) for a in runs}
         ids = ", ".join(r["run_id"][:8] for a in runs for r in runs[a])
         lines.append(f"| {model} | {m32:.4f} ± {s32:.4f} | {m16:.4f} | {m16 - m32:+.4f} | "
                      f"{'yes' if close else 'no'} | {seconds['off']:.0f} | {seconds['bf16']:.0f} "
                      f"| {ids} |")  # fmt: skip
-    keep = all(verdicts)
+    keep = keeps_bf16(r2)
     lines += ["", f"Rule: keep bf16 only if it is within one fp32 seed-std for all three: "
               f"**{'keep bf16' if keep else 'train in fp32'}** (the profile now uses "
               f"`amp={PROFILES[profile].amp}`)."]  # fmt: skip

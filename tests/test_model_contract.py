@@ -3,7 +3,7 @@
 Parametrised over `bench.registry.list_models()` (timm's test style): a model registered
 tomorrow is held to the contract without a line changed here. CPU, small size (window 32,
 32x32 images, width 1/8, batch 2); the paper-size build runs on the meta device, which
-allocates nothing and runs shapes only.
+allocates nothing and runs shapes only, and once for real (slow).
 
 The helpers of `bench.contract` themselves are tested at the end.
 """
@@ -46,12 +46,28 @@ def test_every_model_takes_the_contract_arguments(name):
     assert "name" not in accepted  # TDL's name for messages is set by its factories
 
 
+PAPER_SIZE = {"window": 32, "image_size": 112, "width": 1.0}
+
+
 @pytest.mark.parametrize("name", MODELS)
 def test_builds_and_runs_at_the_papers_size(name):
     with torch.device("meta"):
-        model = registry.create_model(name, window=32, image_size=112, width=1.0)
+        model = registry.create_model(name, **PAPER_SIZE)
         force = model(torch.empty(1, 3, 32, 112, 112))
     assert force.shape == (1,)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MODELS)
+def test_one_real_forward_at_the_papers_size(name):
+    """The published network (width 1.0), one clip of 32 frames at 112x112, on the CPU."""
+    torch.manual_seed(0)
+    model = registry.create_model(name, **PAPER_SIZE).eval()
+    clip = torch.randn(1, 3, 32, 112, 112, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        force = model(clip)
+    assert force.shape == (1,) and force.dtype == torch.float32
+    assert 0 < force.item() < 1
 
 
 # ---- (B, 3, T, H, W) -> (B,), finite, strictly inside (0, 1) ---------------------------------

@@ -10,6 +10,7 @@ import torch.nn as nn
 
 import bench.registry as registry
 from bench.cli import build_parser, main
+from bench.config import PROFILES
 from bench.perf import count_gflops, count_parameters, model_summary
 
 PAPER_MODELS = {
@@ -52,14 +53,13 @@ def test_unknown_model_names_the_known_ones(tdl_only):
         registry.create_model("tdl_large")
 
 
-def test_a_name_registered_twice_is_refused(monkeypatch):
-    monkeypatch.setattr(registry, "_REGISTRY", {})
-
+def test_a_name_registered_twice_is_refused(registry_guard):
     def tiny_net(**kwargs):
         return nn.Identity()
 
     registry.register_model(tiny_net)
-    assert registry._REGISTRY["tiny_net"].family == "test_registry"
+    assert registry.get_entry("tiny_net").family == "test_registry"
+    registry.register_model(tiny_net)  # the same factory again: no error
 
     def other(**kwargs):
         return nn.Identity()
@@ -70,7 +70,6 @@ def test_a_name_registered_twice_is_refused(monkeypatch):
 
 
 def test_all_paper_models_are_registered():
-    pytest.importorskip("baselines.t3d")
     assert set(registry.list_models()) == PAPER_MODELS
 
 
@@ -132,7 +131,6 @@ def test_bench_list_table_at_the_papers_size(tdl_only, capsys):
 
 
 def test_bench_list_all_ten_models(capsys):
-    pytest.importorskip("baselines.t3d")
     assert main(["list", "--json", *TINY_SIZE]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {row["name"] for row in rows} == PAPER_MODELS
@@ -192,8 +190,7 @@ def test_bench_perf_models_refuses_unknown_names(tdl_only, capsys):
 
 
 def test_bench_perf_models_defaults_to_the_quick_profile():
-    config = pytest.importorskip("bench.config")
-    quick = config.PROFILES["quick"]
+    quick = PROFILES["quick"]
     args = build_parser().parse_args(["perf", "models"])
     assert (args.window, args.image_size, args.width) == (
         quick.window,

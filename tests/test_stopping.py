@@ -60,13 +60,6 @@ def test_cosine_and_onecycle_schedules():
     assert build_schedule(config, optimizer, 5) is None  # schedule "none"
 
 
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
-
-
 @pytest.mark.slow
 def test_a_run_logs_how_it_stopped_and_its_history_agrees(store):
     config = harness.resolve_config(
@@ -117,8 +110,14 @@ def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypat
         assert resumed[name] == whole[name], name
 
 
+def _ramp_clip() -> torch.Tensor:
+    """A (1, 3, 32, 32, 32) clip whose every pixel of frame k is k: sampled frames show
+    their own index."""
+    return torch.arange(32, dtype=torch.float32).view(1, 1, 32, 1, 1).expand(1, 3, 32, 32, 32)
+
+
 def test_anchor_end_puts_each_pathways_last_frame_on_the_labelled_frame():
-    clip = torch.arange(32, dtype=torch.float32).view(1, 1, 32, 1, 1).expand(1, 3, 32, 32, 32)
+    clip = _ramp_clip()
     for anchor, scene, action_last in (("start", [0, 16], 30), ("end", [15, 31], 31)):
         model = create_model("tdl_simplified", window=32, image_size=32, width=0.125,
                              anchor=anchor)  # fmt: skip
@@ -135,6 +134,27 @@ def test_anchor_end_puts_each_pathways_last_frame_on_the_labelled_frame():
 
 
 @pytest.mark.slow
-def test_bench_run_with_anchor_end(store):
+def test_bench_run_with_anchor_end_trains_and_records_it(store, monkeypatch):
+    import bench.train
+
+    built, real = [], bench.train.build_model
+
+    def recording(config, runtime):
+        built.append(real(config, runtime))
+        return built[-1]
+
+    monkeypatch.setattr(bench.train, "build_model", recording)
     assert main(["run", "--model", "tdl_simplified", "--profile", "smoke",
                  "--set", "anchor=end"]) == 0  # fmt: skip
+    client = MlflowClient()
+    (run,) = client.search_runs([harness.experiment_id("visforce-smoke")])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["model_args.anchor"] == "end"
+    assert run.info.run_name == "tdl_simplified-smoke-w32-s0-anchor=end"
+    # The model it trained samples from the window's end: scene frames 15 and 31 and the
+    # last action frame 31 (the default anchor, start, gives 0, 16 and 30).
+    assert built
+    for model in built:
+        scene, action = model.sample_pathways(_ramp_clip())
+        assert scene[0, 0, :, 0, 0].tolist() == [15, 31]
+        assert action[0, 0, -1, 0, 0].item() == 31

@@ -1,13 +1,22 @@
-"""The rank agreement of the fidelity study, by hand."""
+"""The two studies of benchmarks/studies.py: the rank agreement and the precision rule by
+hand, and both studies run at smoke scale into a temporary results folder (slow)."""
+
+from __future__ import annotations
 
 import importlib.util
+import os
+import re
+import statistics
+import subprocess
+import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
+from mlflow.tracking import MlflowClient
 
-_spec = importlib.util.spec_from_file_location(
-    "studies", Path(__file__).resolve().parent.parent / "benchmarks" / "studies.py"
-)
+SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "studies.py"
+_spec = importlib.util.spec_from_file_location("studies", SCRIPT)
 studies = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(studies)
 
@@ -19,3 +28,97 @@ def test_kendall_tau_by_hand():
     assert studies.kendall_tau(["a", "b", "c"], ["b", "a", "c"]) == pytest.approx(1 / 3)
     # four items, one adjacent swap: 5 concordant of 6 pairs -> (5 - 1) / 6
     assert studies.kendall_tau(list("abcd"), list("abdc")) == pytest.approx(4 / 6)
+
+
+def test_precision_rule_by_hand():
+    # fp32 R2 0.4 and 0.6: mean 0.5, sample std sqrt((0.01 + 0.01) / 1) = 0.141421...
+    fp32 = [0.4, 0.6]
+    assert studies.within_one_std(fp32, [0.55, 0.45])  # mean 0.5: no difference
+    assert studies.within_one_std(fp32, [0.6414, 0.6414])  # 0.1414 <= 0.141421
+    assert not studies.within_one_std(fp32, [0.6415, 0.6415])  # 0.1415 > 0.141421
+    assert studies.within_one_std(fp32, [0.3586])  # below as above; bf16's own std is not used
+    assert not studies.within_one_std([0.5], [0.5])  # one fp32 seed: no std, never within
+    close, far = (fp32, [0.5, 0.52]), (fp32, [0.7, 0.72])  # 0.01 and 0.21 from fp32's mean
+    assert studies.keeps_bf16({"a": close, "b": close})
+    assert not studies.keeps_bf16({"a": close, "b": far})  # every model, not most of them
+
+
+# --------------------------------------------------------------------------- smoke scale
+
+SMOKE_EPOCHS = 2  # the smoke profile's budget, without a stopping rule
+PRECISION_ROW = re.compile(
+    r"^\| (\w+) \| (-?[\d.]+) ± ([\d.]+) \| (-?[\d.]+) \| ([+-][\d.]+) \| (yes|no) \|"
+)
+
+
+@pytest.fixture(scope="module")
+def smoke_studies(module_store):
+    """`studies.py precision --seeds 2` and `fidelity --factor 2` on the smoke profile (the
+    least each accepts that still has a std and a longer budget), one store for both."""
+    out = module_store / "results"
+    for argv in (["precision", "--seeds", "2"], ["fidelity", "--factor", "2"]):
+        command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
+        done = subprocess.run(command, cwd=module_store, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                              capture_output=True, text=True, timeout=1800)  # fmt: skip
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    client = MlflowClient()
+    experiment = client.get_experiment_by_name("visforce-smoke")
+    runs = client.search_runs([experiment.experiment_id])
+    return SimpleNamespace(
+        precision=(out / "smoke" / "precision.md").read_text(),
+        fidelity=(out / "smoke" / "fidelity.md").read_text(),
+        runs=runs,
+    )
+
+
+def _r2(runs, model: str, **params: str) -> list[float]:
+    """test_r2 of `model`'s runs whose params match, in seed order."""
+    chosen = [r for r in runs if r.data.tags["bench.model"] == model
+              and all(r.data.params[k] == v for k, v in params.items())]  # fmt: skip
+    return [r.data.metrics["test_r2"] for r in sorted(chosen, key=lambda r: r.data.params["seed"])]
+
+
+@pytest.mark.slow
+def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
+    assert {r.info.status for r in smoke_studies.runs} == {"FINISHED"}
+    # 3 models x 2 precisions x 2 seeds, then fidelity's 4 long runs and its 2 budget runs
+    # that precision has not trained (tdl_simplified's and resnet50's fp32 seed 0 are reused).
+    assert len(smoke_studies.runs) == 12 + 4 + 2
+    rows = {}
+    for line in smoke_studies.precision.splitlines():
+        found = PRECISION_ROW.match(line)
+        if found:
+            rows[found.group(1)] = found.groups()[1:]
+    assert list(rows) == list(studies.PRECISION_MODELS)
+    r2 = {}
+    for model, (m32, s32, m16, diff, within) in rows.items():
+        epochs = str(SMOKE_EPOCHS)
+        r2[model] = (_r2(smoke_studies.runs, model, amp="off", epochs=epochs),
+                     _r2(smoke_studies.runs, model, amp="bf16", epochs=epochs))  # fmt: skip
+        fp32, bf16 = r2[model]
+        assert len(fp32) == len(bf16) == 2
+        assert m32 == f"{statistics.fmean(fp32):.4f}" and s32 == f"{statistics.stdev(fp32):.4f}"
+        assert m16 == f"{statistics.fmean(bf16):.4f}"
+        assert diff == f"{statistics.fmean(bf16) - statistics.fmean(fp32):+.4f}"
+        assert within == ("yes" if studies.within_one_std(fp32, bf16) else "no")
+    verdict = "keep bf16" if studies.keeps_bf16(r2) else "train in fp32"
+    assert f"**{verdict}** (the profile now uses `amp=off`)" in smoke_studies.precision
+
+
+@pytest.mark.slow
+def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies):
+    models = studies.FIDELITY_MODELS
+    # Seed 0 at the smoke budget (fp32, the profile's precision) and at twice it.
+    short, long = (
+        {m: _r2(smoke_studies.runs, m, seed="0", amp="off", epochs=str(epochs)) for m in models}
+        for epochs in (SMOKE_EPOCHS, 2 * SMOKE_EPOCHS)
+    )
+    assert all(len(short[m]) == len(long[m]) == 1 for m in models)
+    rank_short = sorted(models, key=lambda m: -short[m][0])
+    rank_long = sorted(models, key=lambda m: -long[m][0])
+    for m in models:
+        row = (f"| {m} | {short[m][0]:.4f} | {SMOKE_EPOCHS} | {rank_short.index(m) + 1} | "
+               f"{long[m][0]:.4f} | {2 * SMOKE_EPOCHS} | {rank_long.index(m) + 1} |")  # fmt: skip
+        assert row in smoke_studies.fidelity
+    tau = studies.kendall_tau(rank_short, rank_long)
+    assert f"Kendall's tau between the two rankings: **{tau:+.3f}**" in smoke_studies.fidelity

@@ -12,6 +12,7 @@ import dataclasses
 import inspect
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -312,13 +313,6 @@ class FakeHarness:
         return pd.concat(frames, ignore_index=True)
 
 
-@pytest.fixture
-def tracking(tmp_path, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
-
-
 def _install(monkeypatch, fake: FakeHarness) -> FakeHarness:
     monkeypatch.setattr(harness, "resolve_config", fake.resolve_config)
     monkeypatch.setattr(harness, "run", fake.run)
@@ -327,8 +321,8 @@ def _install(monkeypatch, fake: FakeHarness) -> FakeHarness:
 
 
 @pytest.fixture
-def fake(tracking, monkeypatch):
-    return _install(monkeypatch, FakeHarness(tracking))
+def fake(store, monkeypatch):
+    return _install(monkeypatch, FakeHarness(store))
 
 
 def _logged(run_id: str) -> dict[str, float]:
@@ -340,9 +334,9 @@ def _logged(run_id: str) -> dict[str, float]:
 # --------------------------------------------------------------------------- regeneration
 
 
-def test_table1_csv_equals_the_logged_metrics(fake, tracking):
-    md_path = regenerate("1", profile="smoke", out_dir=tracking / "results", progress=False)
-    folder = tracking / "results" / "smoke"
+def test_table1_csv_equals_the_logged_metrics(fake, store):
+    md_path = regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
+    folder = store / "results" / "smoke"
     assert md_path == folder / "table1.md"
     frame = pd.read_csv(folder / "table1.csv", dtype={"key": str})
     assert frame["key"].tolist() == list("abcdefghi")
@@ -381,8 +375,8 @@ def test_table1_csv_equals_the_logged_metrics(fake, tracking):
     assert h_line.endswith(f"| {b1} |") and not h_line.endswith("| — |")
 
 
-def test_table1_rows_are_trained_with_their_configuration(fake, tracking):
-    regenerate("1", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
+def test_table1_rows_are_trained_with_their_configuration(fake, store):
+    regenerate("1", profile="quick", seeds=1, out_dir=store / "results", progress=False)
     trained = {(c.model, c.window, c.sets) for c in fake.trainings}
     assert ("tdl_full", 32, (("train_fraction", 0.1),)) in trained
     assert ("tdl_simplified", 16, ()) in trained
@@ -391,8 +385,8 @@ def test_table1_rows_are_trained_with_their_configuration(fake, tracking):
     assert {c.profile for c in fake.trainings} == {"quick"}
 
 
-def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, tracking):
-    out = tracking / "results"
+def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, store):
+    out = store / "results"
     regenerate("1", profile="smoke", out_dir=out, progress=False)
     assert len(fake.trainings) == 9
     regenerate("2", profile="smoke", out_dir=out, progress=False)
@@ -414,9 +408,9 @@ def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, tracki
     assert t5.loc["5", "r2"] == t1.loc["h", "r2"]
 
 
-def test_all_writes_every_table_and_both_figures_training_each_configuration_once(fake, tracking):
-    folder = regenerate("all", profile="smoke", out_dir=tracking / "results", progress=False)
-    assert folder == tracking / "results" / "smoke"
+def test_all_writes_every_table_and_both_figures_training_each_configuration_once(fake, store):
+    folder = regenerate("all", profile="smoke", out_dir=store / "results", progress=False)
+    assert folder == store / "results" / "smoke"
     names = sorted(p.name for p in folder.iterdir())
     assert names == sorted(
         [f"table{n}.{ext}" for n in "12345" for ext in ("csv", "md")]
@@ -428,10 +422,10 @@ def test_all_writes_every_table_and_both_figures_training_each_configuration_onc
     assert len(set(fake.trainings)) == 24
 
 
-def test_a_failing_row_renders_as_failed_and_the_others_render(tracking, monkeypatch):
-    fake = _install(monkeypatch, FakeHarness(tracking, crash={"vgg19"}, refuse={"resnet50"}))
-    regenerate("1", profile="smoke", out_dir=tracking / "results", progress=False)
-    frame = pd.read_csv(tracking / "results" / "smoke" / "table1.csv", dtype={"key": str})
+def test_a_failing_row_renders_as_failed_and_the_others_render(store, monkeypatch):
+    fake = _install(monkeypatch, FakeHarness(store, crash={"vgg19"}, refuse={"resnet50"}))
+    regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
+    frame = pd.read_csv(store / "results" / "smoke" / "table1.csv", dtype={"key": str})
     frame = frame.set_index("key")
     assert frame.loc["a", "status"] == "failed"
     assert "RuntimeError: out of memory" in frame.loc["a", "error"]
@@ -440,12 +434,12 @@ def test_a_failing_row_renders_as_failed_and_the_others_render(tracking, monkeyp
     assert "ValueError: the scene pathway gets no frame" in frame.loc["b", "error"]
     assert (frame.drop(index=["a", "b"])["status"] == "finished").all()
     assert frame.drop(index=["a", "b"])["rmse"].notna().all()
-    text = (tracking / "results" / "smoke" / "table1.md").read_text()
+    text = (store / "results" / "smoke" / "table1.md").read_text()
     assert "failed: seed 0: RuntimeError: out of memory" in text
     assert len(fake.trainings) == 8  # the refused row never reached training
 
 
-def test_a_run_that_is_not_finished_is_never_used(fake, tracking):
+def test_a_run_that_is_not_finished_is_never_used(fake, store):
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
@@ -456,8 +450,8 @@ def test_a_run_that_is_not_finished_is_never_used(fake, tracking):
     running = client.create_run(exp_id)
     client.log_metric(running.info.run_id, "test_rmse", 0.002)
     fake.return_instead = {"vgg19": failed.info.run_id, "resnet50": running.info.run_id}
-    regenerate("1", profile="smoke", out_dir=tracking / "results", progress=False)
-    frame = pd.read_csv(tracking / "results" / "smoke" / "table1.csv", dtype={"key": str})
+    regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
+    frame = pd.read_csv(store / "results" / "smoke" / "table1.csv", dtype={"key": str})
     frame = frame.set_index("key")
     assert frame.loc["a", "status"] == "failed" and math.isnan(frame.loc["a", "rmse"])
     assert "is FAILED, not FINISHED (ValueError: nan loss)" in frame.loc["a", "error"]
@@ -465,10 +459,10 @@ def test_a_run_that_is_not_finished_is_never_used(fake, tracking):
     assert "is RUNNING, not FINISHED" in frame.loc["b", "error"]
 
 
-def test_table3_reads_each_medium_and_checks_predictions(fake, tracking):
-    regenerate("3", profile="smoke", out_dir=tracking / "results", progress=False)
+def test_table3_reads_each_medium_and_checks_predictions(fake, store):
+    regenerate("3", profile="smoke", out_dir=store / "results", progress=False)
     assert len(fake.trainings) == 1  # four rows, one run: Table 1 (h)
-    frame = pd.read_csv(tracking / "results" / "smoke" / "table3.csv").set_index("key")
+    frame = pd.read_csv(store / "results" / "smoke" / "table3.csv").set_index("key")
     run_id = frame.loc["sponge", "run_ids"]
     logged = _logged(run_id)
     for medium in OBJECTS:
@@ -482,17 +476,17 @@ def test_table3_reads_each_medium_and_checks_predictions(fake, tracking):
     from mlflow.tracking import MlflowClient
 
     MlflowClient().log_metric(run_id, "test_rmse_sponge", 0.5)
-    regenerate("3", profile="smoke", out_dir=tracking / "results", progress=False)
-    frame = pd.read_csv(tracking / "results" / "smoke" / "table3.csv").set_index("key")
+    regenerate("3", profile="smoke", out_dir=store / "results", progress=False)
+    frame = pd.read_csv(store / "results" / "smoke" / "table3.csv").set_index("key")
     assert frame.loc["sponge", "status"] == "failed"
     assert "predictions.csv gives" in frame.loc["sponge", "error"]
     assert frame.loc["tube", "status"] == "finished"
 
 
-def test_seeds_give_mean_and_std(fake, tracking):
-    regenerate("5", profile="smoke", seeds=2, out_dir=tracking / "results", progress=False)
+def test_seeds_give_mean_and_std(fake, store):
+    regenerate("5", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
     assert sorted({c.seed for c in fake.trainings}) == [0, 1]
-    folder = tracking / "results" / "smoke"
+    folder = store / "results" / "smoke"
     frame = pd.read_csv(folder / "table5_seeds2.csv", dtype={"key": str}).set_index("key")
     run_ids = frame.loc["2", "run_ids"].split(";")
     assert len(run_ids) == 2
@@ -503,21 +497,21 @@ def test_seeds_give_mean_and_std(fake, tracking):
     assert "±" in (folder / "table5_seeds2.md").read_text()
 
 
-def test_table4_trains_its_rows_with_scaled_batch_sizes(fake, tracking):
-    regenerate("1", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
+def test_table4_trains_its_rows_with_scaled_batch_sizes(fake, store):
+    regenerate("1", profile="quick", seeds=1, out_dir=store / "results", progress=False)
     before = len(fake.trainings)
-    regenerate("4", profile="quick", seeds=1, out_dir=tracking / "results", progress=False)
+    regenerate("4", profile="quick", seeds=1, out_dir=store / "results", progress=False)
     table4 = fake.trainings[before:]
     assert len(table4) == 8  # the baseline row is Table 1 (h)
     assert ("tdl_simplified", (("alpha", 8), ("batch_size", 16))) in {
         (c.model, c.sets) for c in table4
     }
     # One seed where the quick profile reports three: the file name says so.
-    text = (tracking / "results" / "quick" / "table4_seeds1.md").read_text()
+    text = (store / "results" / "quick" / "table4_seeds1.md").read_text()
     assert "IS the Table 1 (h) run" in text
 
 
-def test_split_suffix_and_cli(fake, tracking, capsys):
+def test_split_suffix_and_cli(fake, store, capsys):
     from bench.cli import main
 
     # --jobs 1: trained in this process, where the fake runs live.
@@ -528,27 +522,35 @@ def test_split_suffix_and_cli(fake, tracking, capsys):
     printed = capsys.readouterr().out
     assert "out/smoke/table5_grouped.md" in printed
     assert "| 5 | (5) = (4) + lightweight design" in printed
-    assert (tracking / "out" / "smoke" / "table5_grouped.csv").exists()
+    assert (store / "out" / "smoke" / "table5_grouped.csv").exists()
 
 
-def test_cli_exit_code_reports_failed_rows(tracking, monkeypatch, capsys):
+def test_cli_exit_code_reports_failed_rows(store, monkeypatch, capsys):
     from bench.cli import main
 
-    _install(monkeypatch, FakeHarness(tracking, crash={"tdl_full"}))
+    _install(monkeypatch, FakeHarness(store, crash={"tdl_full"}))
     assert main(["table", "5", "--profile", "smoke", "--out", "out", "--jobs", "1"]) == 1
     assert "without a FINISHED run" in capsys.readouterr().out
 
 
-def test_unknown_table_and_profile_fail_before_training(fake, tracking):
+def test_unknown_table_and_profile_fail_before_training(fake, store):
     with pytest.raises(ValueError, match="expected one of"):
-        regenerate("6", profile="smoke", out_dir=tracking)
+        regenerate("6", profile="smoke", out_dir=store)
     with pytest.raises(ValueError, match="unknown profile"):
-        regenerate("1", profile="huge", out_dir=tracking)
+        regenerate("1", profile="huge", out_dir=store)
     assert fake.trainings == []
 
 
 def test_tables_module_reads_paper_dir():
-    assert (tables.PAPER_DIR / "table1.csv").exists()
+    assert tables.PAPER_DIR == Path(__file__).resolve().parent.parent / "results" / "paper"
+    paper = load_paper_table("1")
+    # results/paper/table1.csv as printed: (h) RMSE 0.0313 and R2 0.9833, (a) 2.0052e-3 s per
+    # clip, and (e) without R2 (the paper quotes it from [19]: "—").
+    assert list(paper.index) == list("abcdefghi")
+    assert paper.loc["h", "RMSE"] == 0.0313 and paper.loc["h", "R2"] == 0.9833
+    assert paper.loc["a", "Inference time (s)"] == pytest.approx(2.0052e-3)
+    assert math.isnan(paper.loc["e", "R2"]) and paper.loc["e", "MSE"] == 0.0091
+    assert paper.loc["i", "Method"].startswith("Simplified version of our method")
 
 
 def test_every_row_has_paper_values_and_every_paper_row_a_row():
@@ -571,9 +573,8 @@ def test_holdout_table_declares_every_object_and_light_for_three_models():
 
 
 @pytest.fixture
-def counted_harness(tracking, monkeypatch):
+def counted_harness(store, monkeypatch):
     """The real harness on the smoke profile, counting the runs it actually trains."""
-    monkeypatch.setenv("VISFORCE_CACHE", str(tracking / "cache"))
     trained: list[str] = []
     real_run = harness.run
 
@@ -589,13 +590,13 @@ def counted_harness(tracking, monkeypatch):
 
 @pytest.mark.slow
 def test_end_to_end_smoke_tables_reuse_runs_and_skip_failed_ones(
-    counted_harness, tracking, monkeypatch
+    counted_harness, store, monkeypatch
 ):
     """Two smoke trainings in all: Table 1 (h), and (h) again once its run is FAILED."""
     from mlflow.tracking import MlflowClient
 
     trained = counted_harness
-    out = tracking / "results"
+    out = store / "results"
 
     def cut(number, *keys):  # a table cut to a few rows, to keep this to a few smoke runs
         table = TABLES[number]
@@ -642,10 +643,8 @@ def test_end_to_end_smoke_tables_reuse_runs_and_skip_failed_ones(
     assert set(table("3")["run_ids"]) == {trained[1]}
 
 
-def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, tracking):
-    md_path = regenerate(
-        "5", profile="smoke", seeds=2, out_dir=tracking / "results", progress=False
-    )
+def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, store):
+    md_path = regenerate("5", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
     frame = pd.read_csv(md_path.with_suffix(".csv"), dtype={"key": str}).set_index("key")
     text = md_path.read_text()
     # Mean and sample std over the two seeds, from the runs' own metrics.
@@ -665,8 +664,8 @@ def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, trac
     assert f"- ({upper}) above ({lower}): {holds} of 2 seeds" in text
 
 
-def test_holdout_and_grouped_tables_on_smoke(fake, tracking):
-    out = tracking / "results"
+def test_holdout_and_grouped_tables_on_smoke(fake, store):
+    out = store / "results"
     # The random-split Table 1 first, then the grouped one reads it for the inflation.
     regenerate("1", profile="smoke", out_dir=out, progress=False)
     md = regenerate("1", profile="smoke", split="grouped", out_dir=out, progress=False)
