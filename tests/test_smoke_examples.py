@@ -1,19 +1,15 @@
-"""The README's smoke-profile table examples, as a new user runs them on a fresh store.
+"""What the smoke data makes of the hold-out rows of the README's tables, on a fresh store.
 
 The smoke data has 8 conditions (4 objects x 2 angles) of 80 frames under one light, 550 lux:
 too small for grouped blocks of 4 x window frames, and with two of the hold-out table's three
-lights missing and the third under every condition. The fast tests check what that data makes
-of the hold-out rows without training anything; the slow ones run the two commands.
+lights missing and the third under every condition. These tests check what that data makes
+of the hold-out rows without training anything; tests/test_readme.py runs the README's
+commands themselves.
 """
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import pandas as pd
-import pytest
 
 from bench.cli import main
 from bench.tables import TABLES, RunBook
@@ -21,14 +17,6 @@ from bench.tables import TABLES, RunBook
 DATA = "synthetic:smoke:seed0"
 NO_350 = f"no condition with lux=350 in {DATA} (lux values present: 550)"
 ALL_550 = f"holding out lux=550 leaves nothing to train on: every condition of {DATA} has it"
-
-
-@pytest.fixture
-def fresh_store(tmp_path, monkeypatch):
-    """An empty tracking store of this test's own (the caches stay the session's)."""
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
 
 
 def test_holdout_rows_the_smoke_data_cannot_hold_are_skipped_with_the_reason():
@@ -50,9 +38,9 @@ def _rows_file(path, rows: list[str]):
     return path
 
 
-def test_skipped_rows_exit_0_and_render_as_skipped(fresh_store, capsys):
+def test_skipped_rows_exit_0_and_render_as_skipped(store, capsys):
     toml = _rows_file(
-        fresh_store / "lights.toml",
+        store / "lights.toml",
         [
             '{ key = "l350", model = "resnet50", split = "condition:lux=350" }',
             '{ key = "l550", model = "resnet50", split = "condition:lux=550" }',
@@ -60,17 +48,17 @@ def test_skipped_rows_exit_0_and_render_as_skipped(fresh_store, capsys):
     )
     code = main(["table", "--rows", str(toml), "--profile", "smoke", "--out", "out"])
     assert code == 0, capsys.readouterr().out
-    frame = pd.read_csv(fresh_store / "out" / "smoke" / "lights.csv").set_index("key")
+    frame = pd.read_csv(store / "out" / "smoke" / "lights.csv").set_index("key")
     assert frame["status"].tolist() == ["skipped", "skipped"]
     assert frame.loc["l350", "error"] == NO_350 and frame.loc["l550", "error"] == ALL_550
-    text = (fresh_store / "out" / "smoke" / "lights.md").read_text()
+    text = (store / "out" / "smoke" / "lights.md").read_text()
     assert f"| skipped: {NO_350} |" in text  # the values table and the runs table
     assert text.count(f"skipped: {ALL_550}") == 2
 
 
-def test_a_failing_row_beside_a_skipped_one_still_fails(fresh_store, capsys):
+def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
     toml = _rows_file(
-        fresh_store / "broken.toml",
+        store / "broken.toml",
         [
             '{ key = "l350", model = "resnet50", split = "condition:lux=350" }',
             '{ key = "nope", model = "no_such_model", split = "condition:object=sponge" }',
@@ -80,33 +68,5 @@ def test_a_failing_row_beside_a_skipped_one_still_fails(fresh_store, capsys):
     printed = capsys.readouterr().out
     assert code == 1
     assert "1 row(s) without a FINISHED run" in printed and "broken (nope)" in printed
-    frame = pd.read_csv(fresh_store / "out" / "smoke" / "broken.csv").set_index("key")
+    frame = pd.read_csv(store / "out" / "smoke" / "broken.csv").set_index("key")
     assert frame.loc["l350", "status"] == "skipped" and frame.loc["nope", "status"] == "failed"
-
-
-def _bench(*args: str, cwd) -> subprocess.CompletedProcess:
-    """`bench ARGS` in a process of its own, with this test's store and caches."""
-    command = [sys.executable, "-m", "bench", *args]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=3600)
-
-
-@pytest.mark.slow
-def test_readme_grouped_table1_on_smoke_exits_0(fresh_store):
-    done = _bench("table", "1", "--profile", "smoke", "--split", "grouped", "--out", "out",
-                  cwd=fresh_store)  # fmt: skip
-    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
-    frame = pd.read_csv(fresh_store / "out" / "smoke" / "table1_grouped.csv", dtype={"key": str})
-    assert frame["status"].tolist() == ["finished"] * 9
-
-
-@pytest.mark.slow
-def test_readme_holdout_table_on_smoke_exits_0(fresh_store):
-    done = _bench("table", "holdout", "--profile", "smoke", "--out", "out", cwd=fresh_store)
-    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
-    frame = pd.read_csv(fresh_store / "out" / "smoke" / "tableholdout.csv").set_index("key")
-    skipped = frame.index[frame["status"] == "skipped"]
-    assert sorted(skipped) == sorted(k for k in frame.index if "-lux" in k) and len(skipped) == 9
-    assert (frame.drop(skipped)["status"] == "finished").all() and len(frame) == 21
-    assert (frame.loc[skipped, "error"].isin([NO_350, NO_350.replace("350", "750"), ALL_550])).all()
-    assert f"skipped: {NO_350}" in (fresh_store / "out" / "smoke" / "tableholdout.md").read_text()
