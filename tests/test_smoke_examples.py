@@ -61,7 +61,9 @@ def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
         store / "broken.toml",
         [
             '{ key = "l350", model = "resnet50", split = "condition:lux=350" }',
-            '{ key = "nope", model = "no_such_model", split = "condition:object=sponge" }',
+            # A run that really fails (it diverges), not a row refused before training.
+            '{ key = "nope", model = "vgg19", split = "condition:object=sponge", '
+            "settings = { lr = 1e9 } }",
         ],
     )
     code = main(["table", "--rows", str(toml), "--profile", "smoke", "--out", "out"])

@@ -423,20 +423,26 @@ def test_all_writes_every_table_and_both_figures_training_each_configuration_onc
 
 
 def test_a_failing_row_renders_as_failed_and_the_others_render(store, monkeypatch):
-    fake = _install(monkeypatch, FakeHarness(store, crash={"vgg19"}, refuse={"resnet50"}))
+    fake = _install(monkeypatch, FakeHarness(store, crash={"vgg19"}))
     regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
     frame = pd.read_csv(store / "results" / "smoke" / "table1.csv", dtype={"key": str})
     frame = frame.set_index("key")
     assert frame.loc["a", "status"] == "failed"
     assert "RuntimeError: out of memory" in frame.loc["a", "error"]
     assert math.isnan(frame.loc["a", "rmse"])
-    assert frame.loc["b", "status"] == "failed"
-    assert "ValueError: the scene pathway gets no frame" in frame.loc["b", "error"]
-    assert (frame.drop(index=["a", "b"])["status"] == "finished").all()
-    assert frame.drop(index=["a", "b"])["rmse"].notna().all()
+    assert (frame.drop(index=["a"])["status"] == "finished").all()
+    assert frame.drop(index=["a"])["rmse"].notna().all()
     text = (store / "results" / "smoke" / "table1.md").read_text()
     assert "failed: seed 0: RuntimeError: out of memory" in text
-    assert len(fake.trainings) == 8  # the refused row never reached training
+    assert len(fake.trainings) == 9
+
+
+def test_a_row_the_configuration_refuses_stops_the_table_before_any_training(store, monkeypatch):
+    fake = _install(monkeypatch, FakeHarness(store, refuse={"resnet50"}))
+    with pytest.raises(ValueError, match=r"row 'b' seed 0: .*the scene pathway gets no frame"):
+        regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
+    assert fake.trainings == []  # every row is resolved before the first one trains
+    assert not (store / "results" / "smoke" / "table1.csv").exists()
 
 
 def test_a_run_that_is_not_finished_is_never_used(fake, store):
