@@ -418,6 +418,8 @@ def run_command(args: argparse.Namespace) -> int:
             raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
         models = [m.strip() for m in args.models.split(",")] if args.models else None
         seeds = args.seeds or PROFILES[args.profile].seeds
+        from bench.tables.parallel import available_cores
+
         jobs = args.jobs or available_cores()
         before = load_average()
         plan = plan_tables(tables, profile=args.profile, seeds=seeds, jobs=jobs, sets=sets,
@@ -449,13 +451,6 @@ def _settings(profile: str, sets: dict, *, data: str | None) -> dict:
 
     config = resolve_config("resnet50", profile=profile, data=data, sets=dict(sets))
     return config.to_dict()
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def register(perf_subparsers: argparse._SubParsersAction) -> None:

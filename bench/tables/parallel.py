@@ -385,15 +385,10 @@ class Progress:
     def _hash(self, index: int) -> str | None:
         if index not in self.hashes:
             try:
-                from bench.config import RunConfig, config_hash
-                from bench.fingerprint import code_version
-                from bench.train import prepare_data
+                from bench.config import RunConfig
+                from bench.tables.runbook import run_hash
 
-                expected = dict(self.jobs[index].expected)
-                config = RunConfig(**expected)
-                data = prepare_data(config, progress=False)
-                self.hashes[index] = config_hash(config, data_hash=data.content_hash,
-                                                 code=code_version(config.model))  # fmt: skip
+                self.hashes[index] = run_hash(RunConfig(**self.jobs[index].expected))[0]
             except Exception:  # progress is a courtesy: a job is never failed by it
                 self.hashes[index] = None
         return self.hashes[index]
