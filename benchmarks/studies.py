@@ -10,29 +10,74 @@ fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified at the profile's
   `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
   the two rankings. Writes `results/<profile>/fidelity.md`.
 
-Every number comes from a FINISHED MLflow run that the harness trains or reuses (same cache as
-`bench run`), and each report lists its run ids.
+Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
+each report lists its run ids. A study first resolves all its configurations; those without a
+FINISHED run are trained as the tables train theirs (`bench.tables.parallel`): one local job
+per usable core for a one-thread profile, longest first, `--jobs 1` one after another in this
+process. The inference times are then measured alone (`bench.speed`).
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import statistics
+import time
 from pathlib import Path
 
 from bench import harness
 from bench.config import PROFILES
+from bench.tables import parallel
 from bench.tracking import git_commit
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
 
 
-def _run(model: str, profile: str, seed: int, sets: dict) -> dict:
-    config = harness.resolve_config(model, profile=profile, seed=seed, sets=sets)
-    outcome = harness.run(config, progress=False)
-    return {"run_id": outcome.run_id, **outcome.metrics}
+def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | None) -> list[dict]:
+    """The FINISHED run of each (model, seed, sets) of `wanted`, as {"run_id", metrics...}.
+
+    Configurations without one are trained first: `jobs` (default: one per usable core for
+    a one-thread profile) local submitit jobs at a time, longest first, or in this process
+    with `jobs=1`. A job that fails stops the study with its reason."""
+    arguments = [{"model": m, "profile": profile, "seed": s, "sets": dict(sets)}
+                 for m, s, sets in wanted]  # fmt: skip
+    configs = [harness.resolve_config(**a) for a in arguments]
+    count = parallel.default_jobs(profile) if jobs is None else jobs
+    missing = [k for k, c in enumerate(configs) if harness.find_run(c) is None]
+    if missing and count > 1:
+        _train_side_by_side(profile, [arguments[k] for k in missing],
+                            [configs[k] for k in missing], count)  # fmt: skip
+        parallel.time_alone(configs, None)
+    results = []
+    for config in configs:
+        outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
+        results.append({"run_id": outcome.run_id, **outcome.metrics})
+    return results
+
+
+def _train_side_by_side(profile: str, arguments: list[dict], configs: list, count: int) -> None:
+    from bench.paths import cache_root
+    from bench.tracking import experiment_id, open_store
+
+    options = parallel.ParallelOptions(jobs=count)
+    threads = parallel.table_threads(options, None, profile)
+    open_store()  # a new SQLite store is initialised here, not by racing jobs
+    experiment_id(f"visforce-{profile}")
+    env = parallel.job_environment(threads)
+    jobs = [parallel.Job(f"{c.model} seed {c.seed} amp={c.amp}" + (f" epochs={c.epochs}"
+                         if c.epochs != PROFILES[profile].epochs else ""),
+                         a, c.to_dict(), None, dict(env), parallel.estimated_cost(c))
+            for a, c in zip(arguments, configs)]  # fmt: skip
+    jobs.sort(key=lambda j: -j.cost)
+    folder = cache_root() / "submitit" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    executor = parallel.make_executor(options, folder, env, threads)
+    print(f"submitting {len(jobs)} job(s), {count} at a time, threads={threads} each; logs in "
+          f"{folder}", flush=True)  # fmt: skip
+    failures = [r for r in parallel.run_jobs(executor, options, jobs) if r is not None]
+    if failures:
+        raise SystemExit("study stopped: " + "; ".join(failures))
 
 
 def kendall_tau(first: list[str], second: list[str]) -> float:
@@ -61,16 +106,18 @@ def keeps_bf16(r2: dict[str, tuple[list[float], list[float]]]) -> bool:
     return all(within_one_std(fp32, bf16) for fp32, bf16 in r2.values())
 
 
-def precision(profile: str, seeds: int) -> list[str]:
+def precision(profile: str, seeds: int, jobs: int | None = None) -> list[str]:
     lines = [f"# Precision: bf16 autocast against fp32 ({profile} profile, seeds 0-{seeds - 1})",
              "", f"Code commit {git_commit()}. Test R2, mean ± sample std over seeds; seconds "
              "of training per run (mean).", "",
              "| Model | fp32 R2 | bf16 R2 | bf16 - fp32 | within one fp32 std | fp32 s | bf16 s | runs |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    wanted = [(m, s, {"amp": a}) for m in PRECISION_MODELS for a in ("off", "bf16")
+              for s in range(seeds)]  # fmt: skip
+    found = iter(train_all(profile, wanted, jobs))
     r2 = {}
     for model in PRECISION_MODELS:
-        runs = {amp: [_run(model, profile, s, {"amp": amp}) for s in range(seeds)]
-                for amp in ("off", "bf16")}  # fmt: skip
+        runs = {amp: [next(found) for _ in range(seeds)] for amp in ("off", "bf16")}
         r2[model] = tuple([r["test_r2"] for r in runs[a]] for a in ("off", "bf16"))
         (m32, s32), (m16, _) = (_mean_std(values) for values in r2[model])
         close = within_one_std(*r2[model])
@@ -86,11 +133,12 @@ def precision(profile: str, seeds: int) -> list[str]:
     return lines
 
 
-def fidelity(profile: str, factor: int) -> list[str]:
+def fidelity(profile: str, factor: int, jobs: int | None = None) -> list[str]:
     budget = PROFILES[profile].epochs
-    short = {m: _run(m, profile, 0, {}) for m in FIDELITY_MODELS}
-    long = {m: _run(m, profile, 0, {"epochs": budget * factor, "patience": 0})
-            for m in FIDELITY_MODELS}  # fmt: skip
+    settings = ({}, {"epochs": budget * factor, "patience": 0})
+    found = iter(train_all(profile, [(m, 0, s) for s in settings for m in FIDELITY_MODELS], jobs))
+    short = {m: next(found) for m in FIDELITY_MODELS}
+    long = {m: next(found) for m in FIDELITY_MODELS}
     rank_short = sorted(FIDELITY_MODELS, key=lambda m: -short[m]["test_r2"])
     rank_long = sorted(FIDELITY_MODELS, key=lambda m: -long[m]["test_r2"])
     tau = kendall_tau(rank_short, rank_long)
@@ -115,12 +163,15 @@ def main() -> None:
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--factor", type=int, default=4)
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="local jobs side by side (default: one per usable core for a "
+                        "one-thread profile; 1: one run after another in this process)")  # fmt: skip
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
     if args.study == "precision":
-        lines = precision(args.profile, args.seeds)
+        lines = precision(args.profile, args.seeds, args.jobs)
     else:
-        lines = fidelity(args.profile, args.factor)
+        lines = fidelity(args.profile, args.factor, args.jobs)
     path = Path(args.out) / args.profile / f"{args.study}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

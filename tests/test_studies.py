@@ -56,7 +56,8 @@ def smoke_studies(module_store):
     """`studies.py precision --seeds 2` and `fidelity --factor 2` on the smoke profile (the
     least each accepts that still has a std and a longer budget), one store for both."""
     out = module_store / "results"
-    for argv in (["precision", "--seeds", "2"], ["fidelity", "--factor", "2"]):
+    # precision side by side (the default: one job per core), fidelity in this process.
+    for argv in (["precision", "--seeds", "2"], ["fidelity", "--factor", "2", "--jobs", "1"]):
         command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
         done = subprocess.run(command, cwd=module_store, env={**os.environ, "OMP_NUM_THREADS": "1"},
                               capture_output=True, text=True, timeout=1800)  # fmt: skip
