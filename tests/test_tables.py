@@ -370,7 +370,8 @@ def test_table1_csv_equals_the_logged_metrics(fake, store):
     # The paper has no batch-1 time: the column stands alone, without paper and Diff cells.
     assert "| Diff | Inference time b1 (s) |" in text.replace("\n", " ")
     assert "Inference time b1 (s) paper" not in text
-    h_line = next(line for line in text.splitlines() if line.startswith("| h |"))
+    every_number = text.split("## All numbers")[1]
+    h_line = next(line for line in every_number.splitlines() if line.startswith("| h |"))
     b1 = f"{h['infer_s_b1']:.4e}"
     assert h_line.endswith(f"| {b1} |") and not h_line.endswith("| — |")
 
@@ -689,3 +690,53 @@ def test_holdout_and_grouped_tables_on_smoke(fake, store):
     assert {c.split for c in fake.trainings[before:]} >= {"condition:object=sponge"}
     text = held.read_text()
     assert "A table of ours" in text and "| tdl_simplified-objectsponge |" in text
+
+
+def test_the_first_table_is_the_answer_at_a_glance(fake, store):
+    """Table 1 over two seeds: the narrow table per row (R2 and RMSE in newtons, mean ± std,
+    the paper's R2, epochs and how each seed stopped, ms per sample), the sentence naming the
+    rows the seeds cannot separate, then every number; the CSV keeps the unrounded values."""
+    md_path = regenerate("1", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
+    frame = pd.read_csv(md_path.with_suffix(".csv"), dtype={"key": str}).set_index("key")
+    text = md_path.read_text()
+    first, rest = text.split("## All numbers")
+    client = MlflowClient()
+    r2 = {}
+    for key in frame.index:
+        runs = [client.get_run(i).data.metrics for i in frame.loc[key, "run_ids"].split(";")]
+        r2[key] = [m["test_r2"] for m in runs]
+        newton = [m["test_rmse_newton"] for m in runs]
+        # The fake's forces in newtons are 10 x the normalised ones.
+        assert newton == pytest.approx([10 * m["test_rmse"] for m in runs])
+        assert frame.loc[key, "rmse_newton"] == pytest.approx(np.mean(newton))
+        assert frame.loc[key, "rmse_newton_std"] == pytest.approx(np.std(newton, ddof=1))
+        assert frame.loc[key, "epochs_per_seed"] == "3;3"
+        assert frame.loc[key, "stopped_by_per_seed"] == "budget;rule"
+        paper = "—" if key == "e" else f"{frame.loc[key, 'r2_paper']:.3f}"
+        row = (f"| {key} | {frame.loc[key, 'label']} | {np.mean(r2[key]):.3f} ± "
+               f"{np.std(r2[key], ddof=1):.3f} | {np.mean(newton):.3f} ± "
+               f"{np.std(newton, ddof=1):.3f} | {paper} | 3 budget, 3 rule | "
+               f"{np.mean([m['infer_ms_per_sample_b32'] for m in runs]):.2f} |")  # fmt: skip
+        assert row in first.splitlines(), row
+    # Only the narrow table before "All numbers": its head, rule and one line per row.
+    assert sum(line.startswith("|") for line in first.splitlines()) == 2 + len(frame)
+    assert "| 0.983 |" in first  # (h): the paper's 0.9833
+    # Neighbours in mean R2 order whose order does not hold in both seeds.
+    ranked = sorted(r2, key=lambda k: np.mean(r2[k]), reverse=True)
+    close = [f"({u}) from ({d}) ({sum(a > b for a, b in zip(r2[u], r2[d]))} of 2)"
+             for u, d in zip(ranked, ranked[1:])
+             if sum(a > b for a, b in zip(r2[u], r2[d])) < 2]  # fmt: skip
+    if close:
+        assert "The seeds cannot separate " + close[0] in first
+        assert all(c in first for c in close)
+        assert "fewer than 2 of 2 seeds." in first
+    else:
+        assert "keeps its order in all 2 seeds." in first
+    # Every run was started by this regeneration.
+    assert f"which trained {2 * len(frame)} of the table's {2 * len(frame)} runs" in first
+    assert "| Row | Method | Status | Training | RMSE | RMSE paper |" in rest
+    # A second rendering trains nothing and says so.
+    regenerate("1", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
+    again = md_path.read_text()
+    assert f"which trained 0 of the table's {2 * len(frame)} runs" in again
+    assert "FINISHED, trained now" not in again

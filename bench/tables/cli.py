@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shlex
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,12 +27,20 @@ from bench.tables.parallel import (
     table_threads,
     train_missing,
 )
-from bench.tables.render import output_suffix, render_markdown, table_frame
+from bench.tables.render import made_line, output_suffix, render_markdown, table_frame
 from bench.tables.runbook import RowResult, RunBook, check_rows, collect
 
 
+def _command_text() -> str:
+    """The command line that is regenerating a table, as a user would type it."""
+    program = Path(sys.argv[0]).name if sys.argv else ""
+    if program in ("bench", "__main__.py"):
+        return " ".join(["bench", *map(shlex.quote, sys.argv[1:])])
+    return "bench.tables.regenerate()"
+
+
 def _regenerate_table(
-    book: RunBook, number: str, seeds: int, folder: Path, suffix: str
+    book: RunBook, number: str, seeds: int, folder: Path, suffix: str, started: float
 ) -> tuple[Path, list[RowResult]]:
     table = TABLES[number]
     results = collect(book, table, seeds)
@@ -40,7 +50,8 @@ def _regenerate_table(
     csv_path = folder / f"{stem}{suffix}.csv"
     md_path = folder / f"{stem}{suffix}.md"
     frame.to_csv(csv_path, index=False)
-    md_path.write_text(render_markdown(table, results, frame, book, seeds), encoding="utf-8")
+    made = made_line(results, book, _command_text(), time.monotonic() - started)
+    md_path.write_text(render_markdown(table, results, frame, book, seeds, made), encoding="utf-8")
     return md_path, results
 
 
@@ -75,6 +86,7 @@ def regenerate(
     so does the rendering (`table_threads`). `train=False`: train nothing, only look runs up
     (`bench.harness.find_run`); a row without a FINISHED run renders as missing.
     """
+    started = time.monotonic()
     numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
     unknown = [n for n in numbers if n not in TABLES]
     if unknown:
@@ -96,7 +108,7 @@ def regenerate(
     suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
     last = folder
     for number in numbers:
-        last, results = _regenerate_table(book, number, seeds, folder, suffix)
+        last, results = _regenerate_table(book, number, seeds, folder, suffix, started)
         if on_table is not None:
             on_table(last, results)
     if "1" in numbers:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+import statistics
 from datetime import datetime, timezone
 from typing import Any
 
@@ -69,6 +70,7 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile
         "seeds": len(result.finished),
         "training": result.training(),
         **_identity(result),
+        **_seed_columns(result),
     }
     for column in table.columns:
         ours = result.values.get(column.name, _NAN)
@@ -103,6 +105,37 @@ def _identity(result: RowResult) -> dict[str, Any]:
     counts = ["" if a.threads is None else str(a.threads) for a in result.attempts]
     record["threads"] = counts[0] if len(set(counts)) == 1 else ";".join(counts)
     return record
+
+
+def _newton_rmse(result: RowResult) -> list[float]:
+    """The FINISHED seeds' test RMSE in newtons (`test_rmse_newton`), in seed order; empty
+    when a run has none (a table read per medium, or runs logged before it existed)."""
+    values = [a.run.data.metrics.get("test_rmse_newton") for a in result.finished]
+    return [] if not values or None in values else values
+
+
+def _stops(result: RowResult) -> list[tuple[int | None, str]]:
+    """Per FINISHED seed, in seed order: epochs trained and what ended training (`rule`:
+    the stopping rule, `budget`: the epoch budget), from the run's metric and tag."""
+    stops = []
+    for attempt in result.finished:
+        epochs = attempt.run.data.metrics.get("epochs_trained")
+        how = attempt.run.data.tags.get("bench.stopped_by", "budget")
+        stops.append((None if epochs is None else int(epochs), how))
+    return stops
+
+
+def _seed_columns(result: RowResult) -> dict[str, Any]:
+    """CSV columns of the narrow table: RMSE in newtons (mean and sample std over seeds),
+    and per seed (";"-joined) the epochs trained and how training ended."""
+    newton = _newton_rmse(result)
+    stops = _stops(result)
+    return {
+        "rmse_newton": statistics.fmean(newton) if newton else _NAN,
+        "rmse_newton_std": statistics.stdev(newton) if len(newton) > 1 else _NAN,
+        "epochs_per_seed": ";".join("" if e is None else str(e) for e, _ in stops),
+        "stopped_by_per_seed": ";".join(how for _, how in stops),
+    }
 
 
 def table_frame(table: Table, results: list[RowResult], profile: Profile) -> pd.DataFrame:
@@ -181,7 +214,8 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "
-        f"{tag('bench.threads')} (part of each run's configuration)",
+        f"{tag('bench.threads')} (part of each run's configuration); host CPU "
+        f"{tag('bench.timing_cpu')}",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
@@ -305,6 +339,62 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
     return lines
 
 
+def _summary_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -> list[str]:
+    """The answer at a glance: per row R2 and RMSE (mean ± std), the paper's R2, how each
+    seed's training ended and the inference time; every other number follows it."""
+    names = {column.name: column for column in table.columns}
+    r2 = names.get("r2")
+    newton = all(_newton_rmse(r) for r in results if r.finished) and any(
+        r.finished for r in results
+    )
+    rmse_name, rmse_head = ("rmse_newton", "RMSE (N)") if newton else ("rmse", "RMSE")
+    show_rmse = newton or "rmse" in names
+    paper_r2 = r2 is not None and r2.in_paper
+    timing = "infer_s" in names
+    head = ["Row", table.label_header]
+    head += [f"{r2.header}"] if r2 is not None else []
+    head += [rmse_head] if show_rmse else []
+    head += ["R2 paper"] if paper_r2 else []
+    head += ["Epochs per seed (how it stopped)"]
+    head += ["Inference (ms/sample, batch 32)"] if timing else []
+    lines = [_markdown_row(head), "|" + "---|" * len(head)]
+    for result, (_, record) in zip(results, frame.iterrows()):
+        cells = [result.row.key, result.row.label]
+        if r2 is not None:
+            cells.append(_cell(record["r2"], ".3f", record.get("r2_std")))
+        if show_rmse:
+            cells.append(_cell(record[rmse_name], ".3f", record.get(f"{rmse_name}_std")))
+        if paper_r2:
+            cells.append(_cell(record["r2_paper"], ".3f"))
+        stops = _stops(result)
+        shown = ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
+        cells.append(shown if stops else (result.status + (f": {result.reason}"
+                                                            if result.reason else "")))  # fmt: skip
+        if timing:
+            cell = _cell(record["infer_s"] * 1000, ".2f")
+            cells.append(cell + (LOADED_MARK if _loaded(result) and cell != "—" else ""))
+        lines.append(_markdown_row(cells))
+    return lines
+
+
+def _separation_line(results: list[RowResult], seeds: int) -> list[str]:
+    """One sentence: which neighbouring rows (in mean R2 order) the seeds cannot separate,
+    i.e. whose order holds in fewer than all of their common seeds."""
+    pairs = order_agreement(results) if seeds > 1 else []
+    if not pairs:
+        return []
+    close = [f"({u}) from ({d}) ({h} of {n})" for u, d, h, n in pairs if h < n]
+    if not close:
+        return [f"Every neighbouring pair of rows, in mean R2 order, keeps its order in all "
+                f"{seeds} seeds.", ""]  # fmt: skip
+    return [f"The seeds cannot separate {_join(close)}: in R2 order, each pair keeps its "
+            f"order in fewer than {seeds} of {seeds} seeds.", ""]  # fmt: skip
+
+
+def _join(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " or " + items[-1]
+
+
 def _order_lines(results: list[RowResult], seeds: int) -> list[str]:
     """For each pair of neighbouring rows in R2 order, in how many seeds the order holds."""
     pairs = order_agreement(results) if seeds > 1 else []
@@ -335,7 +425,8 @@ def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
             lines.append(_markdown_row([result.row.key, configuration, *dashes, state]))
         for attempt in result.attempts:
             if attempt.run is not None:
-                state = "FINISHED, reused" if attempt.reused else "FINISHED, trained now"
+                now = not attempt.reused or attempt.trained_since(book.started_ms)
+                state = "FINISHED, trained now" if now else "FINISHED, reused"
             else:
                 state = f"{'missing' if attempt.missing else 'failed'}: {attempt.error}"
             configuration = f"`{result.row.describe(book.profile)}`"
@@ -347,12 +438,34 @@ def _runs_table(results: list[RowResult], book: RunBook) -> list[str]:
             "code and data, training nothing."]  # fmt: skip
 
 
+def made_line(results: list[RowResult], book: RunBook, command: str, wall_s: float) -> str:
+    """The `made` line of `render_markdown`: the command, its wall time so far, and how many
+    of the table's runs it trained (started after it began) or reused."""
+    attempts = {a.shown_id: a for r in results for a in r.finished}
+    trained = sum(a.trained_since(book.started_ms) for a in attempts.values())
+    return (f"`{command}`, {wall_s / 60:.1f} min wall time from its start to this file, "
+            f"which trained {trained} of the table's {len(attempts)} runs and reused the rest")  # fmt: skip
+
+
 def render_markdown(
-    table: Table, results: list[RowResult], frame: pd.DataFrame, book: RunBook, seeds: int
+    table: Table,
+    results: list[RowResult],
+    frame: pd.DataFrame,
+    book: RunBook,
+    seeds: int,
+    made: str | None = None,
 ) -> str:
-    """The Markdown of a regenerated table: what the numbers are, the table, the run ids."""
+    """The Markdown of a regenerated table: what the numbers are, the answer at a glance,
+    every number, the run ids. `made`: a header line saying which command wrote it and in
+    how long."""
     lines = _header(table, results, book, seeds)
-    lines += ["", *_values_table(table, results, frame), ""]
+    lines += [f"- Made by: {made}"] if made else []
+    lines += ["", *_summary_table(table, results, frame), ""]
+    lines += _separation_line(results, seeds)
+    lines += ["## All numbers", "", "Ours (mean ± sample std over seeds), the paper's and the "
+              "difference per column; `" + f"{table.file_stem or f'table{table.number}'}"
+              ".csv` keeps them unrounded.", ""]  # fmt: skip
+    lines += [*_values_table(table, results, frame), ""]
     lines += _order_lines(results, seeds)
     lines += _runs_table(results, book)
     return "\n".join(lines) + "\n"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,6 +40,10 @@ class Attempt:
     def tag(self, name: str) -> str:
         """A tag of the run ("" without a run): `bench.config_hash`, `bench.data_hash`..."""
         return "" if self.run is None else self.run.data.tags.get(name, "")
+
+    def trained_since(self, started_ms: float) -> bool:
+        """Whether its run started at or after `started_ms` (a regeneration's start)."""
+        return self.run is not None and self.run.info.start_time >= started_ms
 
     @property
     def shown_id(self) -> str | None:
@@ -126,6 +131,9 @@ class RunBook:
         self.threads = threads
         # False: only look runs up (`find_run`), never train; a row without one is missing.
         self.train = train
+        # When this regeneration began (ms since the epoch, as MLflow's start times): a run
+        # that started later was trained by it, in this process or as one of its jobs.
+        self.started_ms = time.time() * 1000
         self._attempts: dict[tuple, Attempt] = {}
         self._configs: dict[str, Any] = {}  # resolved configurations, by their arguments
         self._hashes: dict[tuple, tuple[str, str, str]] = {}
