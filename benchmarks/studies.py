@@ -23,6 +23,7 @@ import argparse
 import itertools
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -50,11 +51,50 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
         _train_side_by_side(profile, [arguments[k] for k in missing],
                             [configs[k] for k in missing], count)  # fmt: skip
         parallel.time_alone(configs, None)
+    import mlflow
+
+    client = mlflow.MlflowClient()
     results = []
     for config in configs:
         outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
-        results.append({"run_id": outcome.run_id, **outcome.metrics})
+        run = client.get_run(outcome.run_id)
+        results.append({"run_id": outcome.run_id, "tags": run.data.tags, "params": run.data.params,
+                        "start_ms": run.info.start_time, **run.data.metrics,
+                        **outcome.metrics})  # fmt: skip
     return results
+
+
+def identity(profile: str, runs: list[dict]) -> list[str]:
+    """Header lines naming what the study's runs are: profile, data, split, code, host."""
+    p = PROFILES[profile]
+
+    def tag(name: str) -> str:
+        values = sorted({r["tags"].get(name, "") for r in runs} - {""})
+        return values[0] if len(values) == 1 else ("mixed: " + ", ".join(values) if values
+                                                    else "unknown")  # fmt: skip
+
+    return [f"- Profile `{profile}`: image {p.image_size}, width {p.width}, batch "
+            f"{p.batch_size}, target stride {p.target_stride}, budget {p.epochs} epochs, "
+            f"patience {p.patience} (min_delta {p.min_delta}), threads {p.threads}",
+            f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')}); split "
+            f"{tag('bench.split')} (hash {tag('bench.split_hash')})",
+            f"- Runs' code commit {tag('bench.git_commit')}, fingerprint "
+            f"{tag('bench.code_version')}; report written at {git_commit()}; host CPU "
+            f"{tag('bench.timing_cpu')}; torch {tag('bench.torch_version')}",
+            "- Tracking: MLflow experiment `visforce-" + profile + "` (`bench runs export` "
+            "carries the runs)"]  # fmt: skip
+
+
+def runs_section(runs: list[dict], label) -> list[str]:
+    """Every run of a study: what it is, its configuration hash and run id, how it ended."""
+    lines = ["## Runs", "", "| Run | Seed | Test R2 | Epochs | Stopped by | Configuration hash "
+             "| MLflow run id |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in runs:
+        lines.append(f"| {label(r)} | {r['tags'].get('bench.seed', '?')} | {r['test_r2']:.4f} | "
+                     f"{r.get('epochs_trained', float('nan')):.0f} | "
+                     f"{r['tags'].get('bench.stopped_by', 'budget')} | "
+                     f"{r['tags'].get('bench.config_hash', '?')} | {r['run_id']} |")  # fmt: skip
+    return lines
 
 
 def _train_side_by_side(profile: str, arguments: list[dict], configs: list, count: int) -> None:
@@ -114,7 +154,9 @@ def precision(profile: str, seeds: int, jobs: int | None = None) -> list[str]:
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     wanted = [(m, s, {"amp": a}) for m in PRECISION_MODELS for a in ("off", "bf16")
               for s in range(seeds)]  # fmt: skip
-    found = iter(train_all(profile, wanted, jobs))
+    every = train_all(profile, wanted, jobs)
+    found = iter(every)
+    lines[2:2] = [*identity(profile, every), ""]
     r2 = {}
     for model in PRECISION_MODELS:
         runs = {amp: [next(found) for _ in range(seeds)] for amp in ("off", "bf16")}
@@ -129,7 +171,10 @@ def precision(profile: str, seeds: int, jobs: int | None = None) -> list[str]:
     keep = keeps_bf16(r2)
     lines += ["", f"Rule: keep bf16 only if it is within one fp32 seed-std for all three: "
               f"**{'keep bf16' if keep else 'train in fp32'}** (the profile now uses "
-              f"`amp={PROFILES[profile].amp}`)."]  # fmt: skip
+              f"`amp={PROFILES[profile].amp}`).", ""]  # fmt: skip
+    lines += runs_section(
+        every, lambda r: f"{r['tags'].get('bench.model')} amp={r['params']['amp']}"
+    )
     return lines
 
 
@@ -153,7 +198,10 @@ def fidelity(profile: str, factor: int, jobs: int | None = None) -> list[str]:
                      f"{rank_short.index(m) + 1} | {long[m]['test_r2']:.4f} | "
                      f"{long[m]['epochs_trained']:.0f} | {rank_long.index(m) + 1} | "
                      f"{short[m]['run_id'][:8]}, {long[m]['run_id'][:8]} |")  # fmt: skip
-    lines += ["", f"Kendall's tau between the two rankings: **{tau:+.3f}** (1: same order)."]
+    lines += ["", f"Kendall's tau between the two rankings: **{tau:+.3f}** (1: same order).", ""]
+    lines += runs_section([*short.values(), *long.values()],
+                          lambda r: f"{r['tags'].get('bench.model')} epochs={r['params']['epochs']}")  # fmt: skip
+    lines[2:2] = [*identity(profile, [*short.values(), *long.values()]), ""]
     return lines
 
 
@@ -168,10 +216,15 @@ def main() -> None:
                         "one-thread profile; 1: one run after another in this process)")  # fmt: skip
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
+    started = time.monotonic()
     if args.study == "precision":
         lines = precision(args.profile, args.seeds, args.jobs)
     else:
         lines = fidelity(args.profile, args.factor, args.jobs)
+    command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])
+    lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
+                 "time (training the runs it found missing, then timing them alone).")  # fmt: skip
+    lines.insert(3, "")
     path = Path(args.out) / args.profile / f"{args.study}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
