@@ -193,11 +193,11 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     Setting("rotation_deg", "float", Constraint("number", 0), "augmentation rotation range",
             default=0.15),
     Setting("shift", "float", _FRACTION, "augmentation shift range", default=0.125),
-    # bf16 autocast with channels_last: 2-3x faster training on a CPU with AMX (the heavy
-    # per-frame baselines most); recorded with every run like any other setting.
+    # Autocast precision, recorded with every run like any other setting. bf16 is 2-3x
+    # faster than fp32 on a CPU with AMX or AVX512-BF16, and 5-30x slower on one without
+    # (AVX2 only): every profile trains in fp32 (results/quick/precision.md).
     Setting("amp", "str", Constraint("choice", choices=AMP_MODES), "autocast precision of "
-            "training, evaluation and timing: off | bf16 | fp16", default="off",
-            profiles={"quick": "bf16"}),
+            "training, evaluation and timing: off | bf16 | fp16", default="off", profiles={}),
     Setting("channels_last", "bool", Constraint("bool"), "channels_last(_3d) memory format",
             default=False, profiles={"quick": True}),
     # The stopping rule: stop when validation loss has not improved by more than `min_delta`

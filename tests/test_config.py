@@ -147,7 +147,7 @@ def test_profiles_take_their_values_from_the_table(monkeypatch):
     smoke, quick, paper = PROFILES["smoke"], PROFILES["quick"], PROFILES["paper"]
     assert (smoke.image_size, quick.image_size, paper.image_size) == (32, 32, 112)
     assert (smoke.epochs, quick.epochs, paper.epochs) == (2, 12, 200)
-    assert (smoke.amp, quick.amp, paper.amp) == ("off", "bf16", "off")  # off: the default
+    assert (smoke.amp, quick.amp, paper.amp) == ("off", "off", "off")  # fp32 everywhere
     assert (smoke.seeds, quick.seeds, paper.seeds) == (1, 3, 1)
     assert (smoke.threads, quick.threads, paper.threads) == (1, 1, None)
     assert paper.synth == "paper" and quick.patience == 3 and quick.min_delta == 1e-4
