@@ -151,10 +151,11 @@ def _uint8_batches(config, count: int, generator) -> list[dict]:
 
 
 def measure_step(
-    config, *, label: str | None = None, repeats: int = 3, warmup: int = 1
+    config, *, label: str | None = None, repeats: int = 3, warmup: int = 1, bare_only: bool = False
 ) -> StepCost:
     """Seconds per training step (bare and through the recipe) and per evaluation batch of
-    `config` (a resolved `RunConfig`), on random data of its shape, under its runtime."""
+    `config` (a resolved `RunConfig`), on random data of its shape, under its runtime.
+    `bare_only`: the bare step alone, on one batch (recipe and evaluation are NaN)."""
     import torch
     import torch.nn as nn
 
@@ -168,7 +169,7 @@ def measure_step(
     optimizer = build_optimizer(config, model)
     generator = torch.Generator().manual_seed(0)
     stats = ImageStats(mean=(0.45, 0.45, 0.45), std=(0.25, 0.25, 0.25))
-    batches = _uint8_batches(config, max(repeats, 2), generator)
+    batches = _uint8_batches(config, 1 if bare_only else max(repeats, 2), generator)
     ready = [(runtime.inputs(standardize(b["clip"], stats)), b["target"]) for b in batches]
     loss_fn = nn.MSELoss()
     model.train()
@@ -193,6 +194,9 @@ def measure_step(
 
     per = len(batches)
     train_s = _median_seconds(bare, repeats, warmup) / per
+    if bare_only:
+        return StepCost(label or config.model, config.model, train_s, float("nan"),
+                        float("nan"), config.batch_size)  # fmt: skip
     recipe_s = _median_seconds(recipe, repeats, warmup) / per
     eval_s = _median_seconds(evaluate, repeats, warmup) / per
     return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,

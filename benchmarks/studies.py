@@ -1,11 +1,14 @@
 """Two studies that say how far the reduced quick profile can be believed.
 
-    python benchmarks/studies.py precision [--profile quick] [--seeds 3]
+    python benchmarks/studies.py precision [--profile quick] [--seeds 3] [--models a,b]
     python benchmarks/studies.py fidelity  [--profile quick] [--factor 4]
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
-  the seeds; the profile keeps bf16 only if, for all three, bf16's mean test R2 is within one
-  fp32 seed-std of fp32's mean. Writes `results/<profile>/precision.md`.
+  the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
+  faster where the CPU has native bf16: AMX, AVX512-BF16); a model's bf16 runs are trained
+  where one is predicted under --max-run-min. The profile keeps bf16 only if it is faster for
+  every model and, for all of them, bf16's mean test R2 is within one fp32 seed-std of fp32's
+  mean. Writes `results/<profile>/precision.md`.
 fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified at the profile's budget and at
   `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
   the two rankings. Writes `results/<profile>/fidelity.md`.
@@ -146,32 +149,83 @@ def keeps_bf16(r2: dict[str, tuple[list[float], list[float]]]) -> bool:
     return all(within_one_std(fp32, bf16) for fp32, bf16 in r2.values())
 
 
-def precision(profile: str, seeds: int, jobs: int | None = None) -> list[str]:
-    lines = [f"# Precision: bf16 autocast against fp32 ({profile} profile, seeds 0-{seeds - 1})",
-             "", f"Code commit {git_commit()}. Test R2, mean ± sample std over seeds; seconds "
-             "of training per run (mean).", "",
-             "| Model | fp32 R2 | bf16 R2 | bf16 - fp32 | within one fp32 std | fp32 s | bf16 s | runs |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    wanted = [(m, s, {"amp": a}) for m in PRECISION_MODELS for a in ("off", "bf16")
-              for s in range(seeds)]  # fmt: skip
+def step_speed(profile: str, models: tuple[str, ...]) -> dict[str, dict[str, float]]:
+    """Seconds of one bare training step per model and precision ({model: {amp: s}}), at the
+    profile's settings, measured alone on this CPU before anything is trained."""
+    from bench.cost import measure_step
+
+    speed: dict[str, dict[str, float]] = {}
+    for model in models:
+        for amp in ("off", "bf16"):
+            config = harness.resolve_config(model, profile=profile, seed=0, sets={"amp": amp})
+            step = measure_step(config, repeats=1, warmup=1, bare_only=True)
+            speed.setdefault(model, {})[amp] = step.train_step_seconds
+            print(f"{model} amp={amp}: {step.train_step_seconds:.3f} s a training step", flush=True)
+    return speed
+
+
+def run_minutes(profile: str, model: str, step_s: float) -> float:
+    """A run's training minutes at its epoch budget, from its step: step x batches x epochs."""
+    from bench.train import prepare_data
+
+    config = harness.resolve_config(model, profile=profile, seed=0, sets={})
+    train = len(prepare_data(config, progress=False).split.train)
+    return step_s * -(-train // config.batch_size) * config.epochs / 60
+
+
+def precision(profile: str, seeds: int, jobs: int | None = None,
+              models: tuple[str, ...] = PRECISION_MODELS, max_run_min: float = 60.0) -> list[str]:  # fmt: skip
+    """bf16 against fp32: each precision's training step measured on this CPU, then the runs
+    (a model's bf16 runs only where one is predicted under `max_run_min` minutes), the rule."""
+    speed = step_speed(profile, models)
+    cost = {m: run_minutes(profile, m, speed[m]["bf16"]) for m in models}
+    affordable = [m for m in models if cost[m] <= max_run_min]
+    wanted = [(m, s, {"amp": a}) for m in models for a in ("off", "bf16")
+              for s in range(seeds) if a == "off" or m in affordable]  # fmt: skip
     every = train_all(profile, wanted, jobs)
     found = iter(every)
-    lines[2:2] = [*identity(profile, every), ""]
+    lines = [f"# Precision: bf16 autocast against fp32 ({profile} profile, seeds 0-{seeds - 1})",
+             "", *identity(profile, every), "",
+             "## Speed on this CPU", "",
+             f"One bare training step (forward, MSE, backward, Adam; batch "
+             f"{PROFILES[profile].batch_size}, one thread), measured alone before training; "
+             f"a bf16 run predicted above {max_run_min:g} minutes at the budget is not trained.",
+             "", "| Model | fp32 step (s) | bf16 step (s) | bf16 / fp32 | bf16 run at the budget "
+             "(min, predicted) |", "|---|---|---|---|---|"]  # fmt: skip
+    for m in models:
+        ratio = speed[m]["bf16"] / speed[m]["off"]
+        lines.append(f"| {m} | {speed[m]['off']:.3f} | {speed[m]['bf16']:.3f} | {ratio:.2f} | "
+                     f"{cost[m]:.1f}{'' if m in affordable else ' (not trained)'} |")  # fmt: skip
+    faster = all(speed[m]["bf16"] < speed[m]["off"] for m in models)
+    lines += ["", f"bf16 faster than fp32 for every model: **{'yes' if faster else 'no'}**.", "",
+              "## Accuracy", "", "Test R2, mean ± sample std over seeds; seconds of training "
+              "per run (mean).", "",
+              "| Model | fp32 R2 | bf16 R2 | bf16 - fp32 | within one fp32 std | fp32 s | bf16 s |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
     r2 = {}
-    for model in PRECISION_MODELS:
-        runs = {amp: [next(found) for _ in range(seeds)] for amp in ("off", "bf16")}
-        r2[model] = tuple([r["test_r2"] for r in runs[a]] for a in ("off", "bf16"))
-        (m32, s32), (m16, _) = (_mean_std(values) for values in r2[model])
-        close = within_one_std(*r2[model])
+    for model in models:
+        amps = ("off", "bf16") if model in affordable else ("off",)
+        runs = {amp: [next(found) for _ in range(seeds)] for amp in amps}
         seconds = {a: statistics.fmean(r["train_minutes"] * 60 for r in runs[a]) for a in runs}
-        ids = ", ".join(r["run_id"][:8] for a in runs for r in runs[a])
+        m32, s32 = _mean_std([r["test_r2"] for r in runs["off"]])
+        if model not in affordable:
+            lines.append(f"| {model} | {m32:.4f} ± {s32:.4f} | not trained | — | — | "
+                         f"{seconds['off']:.0f} | — |")  # fmt: skip
+            continue
+        r2[model] = tuple([r["test_r2"] for r in runs[a]] for a in ("off", "bf16"))
+        m16, _ = _mean_std(r2[model][1])
+        close = within_one_std(*r2[model])
         lines.append(f"| {model} | {m32:.4f} ± {s32:.4f} | {m16:.4f} | {m16 - m32:+.4f} | "
                      f"{'yes' if close else 'no'} | {seconds['off']:.0f} | {seconds['bf16']:.0f} "
-                     f"| {ids} |")  # fmt: skip
-    keep = keeps_bf16(r2)
-    lines += ["", f"Rule: keep bf16 only if it is within one fp32 seed-std for all three: "
-              f"**{'keep bf16' if keep else 'train in fp32'}** (the profile now uses "
-              f"`amp={PROFILES[profile].amp}`).", ""]  # fmt: skip
+                     "|")  # fmt: skip
+    keep = faster and len(r2) == len(models) and keeps_bf16(r2)
+    why = ("bf16 is slower than fp32 on this CPU" if not faster else
+           "a model's bf16 runs were not trained" if len(r2) < len(models) else
+           "the accuracy rule")  # fmt: skip
+    lines += ["", "Rule: bf16 exists for speed, so it is kept only if it is faster than fp32 for "
+              f"every model here and its mean test R2 is within one fp32 seed-std for all "
+              f"{len(models)}: **{'keep bf16' if keep else 'train in fp32'}** ({why}; the "
+              f"profile now uses `amp={PROFILES[profile].amp}`).", ""]  # fmt: skip
     lines += runs_section(
         every, lambda r: f"{r['tags'].get('bench.model')} amp={r['params']['amp']}"
     )
@@ -211,6 +265,11 @@ def main() -> None:
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--factor", type=int, default=4)
+    parser.add_argument("--models", default=",".join(PRECISION_MODELS),
+                        help="precision: comma-separated models (default: %(default)s)")  # fmt: skip
+    parser.add_argument("--max-run-min", type=float, default=60.0,
+                        help="precision: a model's bf16 runs are trained only if one is "
+                        "predicted under this many minutes (default: %(default)s)")  # fmt: skip
     parser.add_argument("--jobs", type=int, default=None,
                         help="local jobs side by side (default: one per usable core for a "
                         "one-thread profile; 1: one run after another in this process)")  # fmt: skip
@@ -218,7 +277,8 @@ def main() -> None:
     args = parser.parse_args()
     started = time.monotonic()
     if args.study == "precision":
-        lines = precision(args.profile, args.seeds, args.jobs)
+        models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+        lines = precision(args.profile, args.seeds, args.jobs, models, args.max_run_min)
     else:
         lines = fidelity(args.profile, args.factor, args.jobs)
     command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])

@@ -102,7 +102,16 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
         assert m16 == f"{statistics.fmean(bf16):.4f}"
         assert diff == f"{statistics.fmean(bf16) - statistics.fmean(fp32):+.4f}"
         assert within == ("yes" if studies.within_one_std(fp32, bf16) else "no")
-    verdict = "keep bf16" if studies.keeps_bf16(r2) else "train in fp32"
+    # The speed of each precision on this CPU, measured before training, decides first.
+    faster = re.search(r"bf16 faster than fp32 for every model: \*\*(yes|no)\*\*",
+                       smoke_studies.precision).group(1) == "yes"  # fmt: skip
+    speed = re.findall(r"^\| (\w+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$",
+                       smoke_studies.precision, flags=re.M)  # fmt: skip
+    assert [row[0] for row in speed] == list(studies.PRECISION_MODELS)
+    for _, fp32_s, bf16_s, ratio, _ in speed:
+        assert float(ratio) == pytest.approx(float(bf16_s) / float(fp32_s), abs=0.01)
+    assert faster == all(float(b) < float(f) for _, f, b, _, _ in speed)
+    verdict = "keep bf16" if faster and studies.keeps_bf16(r2) else "train in fp32"
     assert f"**{verdict}** (the profile now uses `amp=off`)" in smoke_studies.precision
 
 
