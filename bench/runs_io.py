@@ -3,8 +3,8 @@
 A committed table (`results/<profile>/tableN.csv`) names its runs (`run_ids`). `export_runs`
 writes each of them to `results/<profile>/runs/<run id>/`:
 
-- `run.json`: experiment, run name, status, start and end times, params, tags, the list of
-  exported artifacts;
+- `run.json`: experiment, run name, status, start and end times, params, tags (without this
+  machine's paths and process ids, `MACHINE_TAGS`), the list of exported artifacts;
 - `metrics.csv`: every metric's whole history (`key,value,step,timestamp`);
 - `artifacts/`: `config.json`, `predictions.csv`, `trace.csv` and the split manifest (when
   small); never weights, logged models or figures, which can be regenerated or retrained;
@@ -42,6 +42,10 @@ SMALL_ARTIFACTS = ("config.json", "predictions.csv", "trace.csv")
 MAX_SPLIT_BYTES = 4 * 2**20
 #: Not carried over: it refers to logged models, which are not exported.
 DROPPED_TAGS = frozenset({"mlflow.log-model.history", "mlflow.runName"})
+#: Not exported: this machine's paths (the checkpoint, the launching script) and the liveness
+#: of the process that trained the run, which mean nothing once it has ended elsewhere.
+MACHINE_TAGS = frozenset({"bench.checkpoint", "bench.pid", "bench.pid_started",
+                          "bench.heartbeat", "mlflow.source.name"})  # fmt: skip
 ENDED = ("FINISHED", "FAILED", "KILLED")
 METRIC_COLUMNS = ("key", "value", "step", "timestamp")
 INDEX_COLUMNS = ("run_id", "experiment", "model", "config_hash", "seed", "status", "threads")
@@ -149,7 +153,7 @@ def _export_run(client, original: str, run, folder: Path) -> dict:
     artifacts = folder / "artifacts"
     artifacts.mkdir(parents=True)
     exported = _download_small_artifacts(client, run.info.run_id, artifacts)
-    tags = {k: v for k, v in run.data.tags.items() if k not in DROPPED_TAGS}
+    tags = {k: v for k, v in run.data.tags.items() if k not in DROPPED_TAGS | MACHINE_TAGS}
     experiment = client.get_experiment(run.info.experiment_id).name
     meta = {
         "format": FORMAT,
