@@ -19,14 +19,16 @@ TAG_PREFIX = "bench."
 
 
 def git_commit() -> str:
-    """The code's git commit, with "-dirty" when tracked files differ from it; "unknown" outside git."""
+    """The code's git commit, with "-dirty" when tracked files other than the regenerated
+    results (`results/`, which a table regeneration itself rewrites) differ from it;
+    "unknown" outside git."""
     root = Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
             cwd=root,
             capture_output=True,
             text=True,

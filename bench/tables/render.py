@@ -443,8 +443,10 @@ def made_line(results: list[RowResult], book: RunBook, command: str, wall_s: flo
     of the table's runs it trained (started after it began) or reused."""
     attempts = {a.shown_id: a for r in results for a in r.finished}
     trained = sum(a.trained_since(book.started_ms) for a in attempts.values())
+    reused = len(attempts) - trained
     return (f"`{command}`, {wall_s / 60:.1f} min wall time from its start to this file, "
-            f"which trained {trained} of the table's {len(attempts)} runs and reused the rest")  # fmt: skip
+            f"which trained {trained} of the table's {len(attempts)} runs and reused "
+            f"{reused or 'none'}")  # fmt: skip
 
 
 def render_markdown(
