@@ -102,6 +102,9 @@ def _add_runs_parser(subparsers) -> None:
     e.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     e.add_argument("--results", default="results", help="tables folder (default results)")
     e.add_argument("--out", default=None, help="default <results>/<profile>/runs")
+    e.add_argument("--tables", default=None, metavar="STEMS",
+                   help="only these tables' runs, comma-separated file stems (e.g. "
+                   "table1,table1_grouped; default: every table CSV of the folder)")  # fmt: skip
     e.set_defaults(func=_cmd_runs)
     i = actions.add_parser(
         "import",

@@ -75,11 +75,18 @@ class ExportedRun:
 # --------------------------------------------------------------------------- export
 
 
-def table_run_ids(folder: Path) -> dict[str, Path]:
-    """Every run id named by the table CSVs (`run_ids` column) of `folder`, in order, with
-    the first CSV naming it."""
+def table_run_ids(folder: Path, tables: list[str] | None = None) -> dict[str, Path]:
+    """Every run id named by the table CSVs (`run_ids` column) of `folder` -- only those
+    whose file stem `tables` names, when given (e.g. `table1`, `table1_grouped`) -- in
+    order, with the first CSV naming it."""
     found: dict[str, Path] = {}
-    for path in sorted(Path(folder).glob("*.csv")):
+    paths = sorted(Path(folder).glob("*.csv"))
+    if tables is not None:
+        unknown = sorted(set(tables) - {p.stem for p in paths})
+        if unknown:
+            raise ValueError(f"--tables: no {', '.join(f'{t}.csv' for t in unknown)} in {folder}")
+        paths = [p for p in paths if p.stem in tables]
+    for path in paths:
         try:
             with path.open(newline="", encoding="utf-8") as handle:
                 rows = list(csv.DictReader(handle))
@@ -110,19 +117,23 @@ def stored_run(client, run_id: str):
 
 
 def export_runs(
-    profile: str = "quick", results: Path = Path("results"), out: Path | None = None
+    profile: str = "quick",
+    results: Path = Path("results"),
+    out: Path | None = None,
+    tables: list[str] | None = None,
 ) -> Path:
-    """Write every run the table CSVs of `results/<profile>/` name to `out` (default
-    `results/<profile>/runs/`), one folder per run and `index.csv`; returns `out`. Folders
-    of runs the tables no longer name are removed. Raises ValueError naming a run the store
-    does not hold (and the table naming it), before anything is written."""
+    """Write every run the table CSVs of `results/<profile>/` name (those of `tables` only,
+    when given: file stems such as `table1`) to `out` (default `results/<profile>/runs/`),
+    one folder per run and `index.csv`; returns `out`. Folders of runs the exported tables
+    no longer name are removed. Raises ValueError naming a run the store does not hold (and
+    the table naming it), before anything is written."""
     import mlflow
     from mlflow.tracking import MlflowClient
 
     from bench.tracking import open_store
 
     folder = Path(results) / profile
-    named = table_run_ids(folder)
+    named = table_run_ids(folder, tables)
     if not named:
         raise ValueError(f"{folder}: no table CSV names a run (a `run_ids` column)")
     open_store()
@@ -394,8 +405,9 @@ def command(args) -> int:
 
     try:
         if args.runs_action == "export":
+            tables = None if args.tables is None else [t for t in args.tables.split(",") if t]
             out = export_runs(args.profile, Path(args.results),
-                              None if args.out is None else Path(args.out))  # fmt: skip
+                              None if args.out is None else Path(args.out), tables)  # fmt: skip
             runs = len(read_export(out))
             print(f"exported {runs} run(s) to {out} (index {out / 'index.csv'})")
         else:
