@@ -61,9 +61,9 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
     for config in configs:
         outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
         run = client.get_run(outcome.run_id)
-        results.append({"run_id": outcome.run_id, "tags": run.data.tags, "params": run.data.params,
-                        "start_ms": run.info.start_time, **run.data.metrics,
-                        **outcome.metrics})  # fmt: skip
+        # Metrics first: a metric may share a name with a key here ("params": the count).
+        results.append({**run.data.metrics, **outcome.metrics, "run_id": outcome.run_id,
+                        "tags": run.data.tags, "params": run.data.params})  # fmt: skip
     return results
 
 
