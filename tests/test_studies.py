@@ -46,6 +46,7 @@ def test_precision_rule_by_hand():
 # --------------------------------------------------------------------------- smoke scale
 
 SMOKE_EPOCHS = 2  # the smoke profile's budget, without a stopping rule
+PRECISION_MODELS = ("resnet50",)  # the study's models at smoke scale
 PRECISION_ROW = re.compile(
     r"^\| (\w+) \| (-?[\d.]+) ± ([\d.]+) \| (-?[\d.]+) \| ([+-][\d.]+) \| (yes|no) \|"
 )
@@ -57,7 +58,10 @@ def smoke_studies(module_store):
     least each accepts that still has a std and a longer budget), one store for both."""
     out = module_store / "results"
     # precision side by side (the default: one job per core), fidelity in this process.
-    for argv in (["precision", "--seeds", "2"], ["fidelity", "--factor", "2", "--jobs", "1"]):
+    # resnet50 alone for precision: on a CPU without native bf16 a bf16 step of the 3-D
+    # models costs 5-30x its fp32 step, minutes per smoke run.
+    precision = ["precision", "--seeds", "2", "--models", ",".join(PRECISION_MODELS)]
+    for argv in (precision, ["fidelity", "--factor", "2", "--jobs", "1"]):
         command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
         done = subprocess.run(command, cwd=module_store, env={**os.environ, "OMP_NUM_THREADS": "1"},
                               capture_output=True, text=True, timeout=1800)  # fmt: skip
@@ -82,15 +86,15 @@ def _r2(runs, model: str, **params: str) -> list[float]:
 @pytest.mark.slow
 def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     assert {r.info.status for r in smoke_studies.runs} == {"FINISHED"}
-    # 3 models x 2 precisions x 2 seeds, then fidelity's 4 long runs and its 2 budget runs
-    # that precision has not trained (tdl_simplified's and resnet50's fp32 seed 0 are reused).
-    assert len(smoke_studies.runs) == 12 + 4 + 2
+    # resnet50 x 2 precisions x 2 seeds, then fidelity's 4 long runs and its 3 budget runs
+    # that precision has not trained (resnet50's fp32 seed 0 is reused).
+    assert len(smoke_studies.runs) == 2 * 2 + 4 + 3
     rows = {}
     for line in smoke_studies.precision.splitlines():
         found = PRECISION_ROW.match(line)
         if found:
             rows[found.group(1)] = found.groups()[1:]
-    assert list(rows) == list(studies.PRECISION_MODELS)
+    assert list(rows) == list(PRECISION_MODELS)
     r2 = {}
     for model, (m32, s32, m16, diff, within) in rows.items():
         epochs = str(SMOKE_EPOCHS)
@@ -107,12 +111,14 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
                        smoke_studies.precision).group(1) == "yes"  # fmt: skip
     speed = re.findall(r"^\| (\w+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$",
                        smoke_studies.precision, flags=re.M)  # fmt: skip
-    assert [row[0] for row in speed] == list(studies.PRECISION_MODELS)
+    assert [row[0] for row in speed] == list(PRECISION_MODELS)
     for _, fp32_s, bf16_s, ratio, _ in speed:
-        assert float(ratio) == pytest.approx(float(bf16_s) / float(fp32_s), abs=0.01)
+        # The steps are shown to the millisecond: their ratio agrees to within that rounding.
+        assert float(ratio) == pytest.approx(float(bf16_s) / float(fp32_s), rel=0.05)
     assert faster == all(float(b) < float(f) for _, f, b, _, _ in speed)
     verdict = "keep bf16" if faster and studies.keeps_bf16(r2) else "train in fp32"
-    assert f"**{verdict}** (the profile now uses `amp=off`)" in smoke_studies.precision
+    why = "bf16 is slower than fp32 on this CPU" if not faster else "the accuracy rule"
+    assert f"**{verdict}** ({why}; the profile now uses `amp=off`)" in smoke_studies.precision
 
 
 @pytest.mark.slow
