@@ -52,8 +52,8 @@ def test_skipped_rows_exit_0_and_render_as_skipped(store, capsys):
     assert frame["status"].tolist() == ["skipped", "skipped"]
     assert frame.loc["l350", "error"] == NO_350 and frame.loc["l550", "error"] == ALL_550
     text = (store / "out" / "smoke" / "lights.md").read_text()
-    assert f"| skipped: {NO_350} |" in text  # the values table and the runs table
-    assert text.count(f"skipped: {ALL_550}") == 2
+    assert f"| skipped: {NO_350} |" in text  # the answer, the values table, the runs table
+    assert text.count(f"skipped: {ALL_550}") == 3
 
 
 def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
