@@ -327,12 +327,43 @@ def register(subparsers) -> None:
     frames = p.add_mutually_exclusive_group(required=True)
     frames.add_argument("--video", type=Path, help="a video file (anything OpenCV opens)")
     frames.add_argument("--data", type=Path, help="a dataset folder (the dataset layout)")
+    frames.add_argument("--camera", type=int, metavar="INDEX",
+                        help="--stream: an OpenCV camera index (0 is the first camera)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("trace.csv"),
                    help="trace CSV (default trace.csv here); the PNG goes beside it")  # fmt: skip
     p.add_argument("--batch-size", type=int, default=32, help="clips per forward pass")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--allow-gaps", action="store_true",
                    help="--data: accept frames without labels (and labels without frames)")  # fmt: skip
+    p.add_argument("--engine", choices=("torch", "onnxruntime"), default="torch",
+                   help="torch: the run's pyfunc model in eager PyTorch; onnxruntime: the "
+                   "run's exported ONNX model (`bench export RUN --format onnx`), or "
+                   "--model-uri FILE.onnx")  # fmt: skip
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads of the engine (default: the library's own)")  # fmt: skip
+    live = p.add_argument_group(
+        "streaming", "one force per frame as frames arrive (bench.stream): --video or --camera"
+    )
+    live.add_argument("--stream", action="store_true",
+                      help="read frames one by one, emit each frame's force as soon as its "
+                      "window is full, report the latency")  # fmt: skip
+    live.add_argument("--realtime", action="store_true",
+                      help="--video: release frames at the video's frame rate, as a camera")  # fmt: skip
+    live.add_argument("--fps", type=float, default=None,
+                      help="--realtime: the rate to pace at (default: the video's own)")  # fmt: skip
+    live.add_argument("--every", type=int, default=1, metavar="K",
+                      help="compute every K-th frame only (the others are 'skipped')")  # fmt: skip
+    live.add_argument("--full-window", action="store_true",
+                      help="run the whole window per frame even where the model has an "
+                      "incremental path (frame encoder + temporal head)")  # fmt: skip
+    live.add_argument("--queue", type=int, default=64,
+                      help="frames waiting between capture and model before the oldest is "
+                      "lost (default 64)")  # fmt: skip
+    live.add_argument("--stall-timeout", type=float, default=5.0, metavar="S",
+                      help="give up when no frame arrives for S seconds (default 5)")  # fmt: skip
+    live.add_argument("--log", action="store_true",
+                      help="record the stream as an MLflow run (experiment visforce-stream): "
+                      "latency percentiles, frame counts, the CSV")  # fmt: skip
     p.set_defaults(func=_cmd_predict)
 
 
@@ -355,16 +386,51 @@ def _cmd_register(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_engine(args: argparse.Namespace):
+    """The model `--run` / `--model-uri` names, on `--engine`: a `LoadedModel` (torch), or
+    an exported model (`bench.export`: an ONNX Runtime session, or a .pt2 program) with the
+    same `window`, `image_size` and `predict(clips)`."""
+    if args.threads is not None:
+        if args.threads < 1:
+            raise UsageError(f"--threads: expected a positive integer, got {args.threads}")
+    exported = args.model_uri is not None and Path(args.model_uri).suffix in (".onnx", ".pt2")
+    if exported:
+        from bench.export import load_exported
+
+        if args.engine == "onnxruntime" and Path(args.model_uri).suffix != ".onnx":
+            raise UsageError(f"--engine onnxruntime: --model-uri {args.model_uri} is not .onnx")
+        if args.threads is not None:
+            _torch_threads(args.threads)
+        return load_exported(Path(args.model_uri), threads=args.threads, argument="--model-uri")
+    if args.engine == "onnxruntime":
+        if args.run is None:
+            raise UsageError("--engine onnxruntime: takes --run RUN_ID (its exported ONNX "
+                             "model) or --model-uri FILE.onnx")  # fmt: skip
+        from bench.export import onnx_for_run
+
+        return onnx_for_run(args.run, threads=args.threads, argument="--run")
+    if args.threads is not None:
+        _torch_threads(args.threads)
+    if args.run is not None:
+        return load_model(logged_model_uri(args.run, argument="--run"), args.device,
+                          argument="--run")  # fmt: skip
+    return load_model(args.model_uri, args.device, argument="--model-uri")
+
+
+def _torch_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def _cmd_predict(args: argparse.Namespace) -> int:
     """`bench predict`: load, trace, write, report speed (and accuracy with labels)."""
+    if args.stream or args.camera is not None:
+        return _cmd_stream(args)
     try:
         if args.batch_size < 1:
             raise UsageError(f"--batch-size: expected a positive integer, got {args.batch_size}")
-        if args.run is not None:
-            model = load_model(logged_model_uri(args.run, argument="--run"), args.device,
-                               argument="--run")  # fmt: skip
-        else:
-            model = load_model(args.model_uri, args.device, argument="--model-uri")
+        model = load_engine(args)
         start = time.perf_counter()
         if args.video is not None:
             trace = video_trace(model, args.video, args.batch_size)
@@ -409,4 +475,155 @@ def _report_accuracy(trace: pd.DataFrame) -> None:
           f"({len(trace)} frames)")  # fmt: skip
 
 
-__all__ = ["UsageError", "dataset_trace", "logged_model_uri", "slide", "video_trace"]
+# --------------------------------------------------------------------------- streaming
+
+
+def stream_source(args: argparse.Namespace, image_size: int):
+    """The `bench.stream.Source` of `--video` (paced with `--realtime`) or `--camera`."""
+    import cv2
+
+    from bench.stream import Source
+
+    if args.data is not None:
+        raise UsageError("--stream: reads --video or --camera, not --data (a dataset has no "
+                         "capture clock; `bench predict --data` traces it whole)")  # fmt: skip
+    if args.camera is not None:
+        if args.realtime:
+            raise UsageError("--realtime: paces a --video; a camera keeps its own rate")
+        capture = cv2.VideoCapture(args.camera)
+        if not capture.isOpened():
+            raise UsageError(f"--camera {args.camera}: cannot be opened (no such camera, or "
+                             "it is in use)")  # fmt: skip
+        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or float("nan")
+
+        def frames():
+            try:
+                while True:
+                    ok, bgr = capture.read()
+                    if not ok:
+                        return
+                    yield to_model_frame(bgr, image_size)
+            finally:
+                capture.release()
+
+        return Source(frames(), paced=True, name=f"--camera {args.camera}", fps=fps)
+    frames, fps = open_video(args.video, image_size)
+    rate = None
+    if args.realtime:
+        rate = args.fps if args.fps is not None else fps
+        if not rate or not np.isfinite(rate) or rate <= 0:
+            raise UsageError(f"--realtime: {args.video} has no frame rate; give one with --fps")
+    elif args.fps is not None:
+        raise UsageError("--fps: paces a --video with --realtime")
+    return Source(frames, paced=args.realtime, name=f"--video {args.video}", fps=fps,
+                  realtime_fps=rate)  # fmt: skip
+
+
+def stream_predictor(model, *, full_window: bool):
+    """`IncrementalForce` where the model is a torch force model whose network has an
+    encoder/head split (`bench.incremental`) and `--full-window` is not given, else the
+    whole window per force (`WindowPredictor`). Returns (predictor, path name)."""
+    from bench.incremental import IncrementalForce, incremental_parts
+    from bench.stream import WindowPredictor
+
+    force_model = None
+    if isinstance(model, LoadedModel):
+        unwrap = getattr(model.pyfunc, "unwrap_python_model", None)
+        force_model = unwrap() if unwrap is not None else None
+    if force_model is not None and not full_window:
+        parts = incremental_parts(force_model.network)
+        if parts is not None:
+            return IncrementalForce(force_model, parts), f"incremental ({parts.source})"
+    predict = force_model.predict_newtons if force_model is not None else model.predict
+    return WindowPredictor(predict, model.window), "full window"
+
+
+def _cmd_stream(args: argparse.Namespace) -> int:
+    """`bench predict --stream`: one force per frame as it arrives, with its latency."""
+    from bench.stream import StreamError, run_stream
+
+    try:
+        if not args.stream:
+            raise UsageError("--camera: needs --stream (a camera has no end to trace)")
+        if args.every < 1:
+            raise UsageError(f"--every: expected a positive integer, got {args.every}")
+        if args.queue < 1:
+            raise UsageError(f"--queue: expected a positive integer, got {args.queue}")
+        if not args.stall_timeout > 0:
+            raise UsageError(f"--stall-timeout: expected seconds > 0, got {args.stall_timeout}")
+        model = load_engine(args)
+        source = stream_source(args, model.image_size)
+        predictor, path = stream_predictor(model, full_window=args.full_window)
+        try:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.open("w").close()
+        except OSError as err:
+            raise UsageError(
+                f"--out {args.out}: cannot be written ({err.strerror or err})"
+            ) from err
+        every = f", every {args.every} frames" if args.every > 1 else ""
+        pace = f", paced at {source.realtime_fps:.1f} fps" if source.realtime_fps else ""
+        print(f"streaming {source.name} through {model.uri} ({args.engine}, {path}, window "
+              f"{model.window}{every}{pace})")  # fmt: skip
+        try:
+            report = run_stream(source, predictor, out=args.out, every=args.every,
+                                queue_size=args.queue, stall_timeout=args.stall_timeout,
+                                live=sys.stderr.isatty())  # fmt: skip
+        except StreamError as err:
+            raise UsageError(f"{err}; {args.out} holds every frame emitted before") from err
+    except (UsageError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyError as err:  # a model of a plug-in that is not loaded in this process
+        print(f"error: {err.args[0]} (load a model of your own with --model-file or its "
+              "entry point)", file=sys.stderr)  # fmt: skip
+        return 2
+    summary = report.summary()
+    print(_stream_summary(summary))
+    print(f"wrote {args.out}")
+    if args.log:
+        run_id = _log_stream(args, model, source, path, summary)
+        print(f"logged the stream as MLflow run {run_id} (experiment {STREAM_EXPERIMENT})")
+    return 0
+
+
+#: The MLflow experiment `bench predict --stream --log` records its streams in.
+STREAM_EXPERIMENT = "visforce-stream"
+
+
+def _stream_summary(summary: dict[str, float]) -> str:
+    return (
+        f"latency p50 {summary['latency_p50_ms']:.1f} ms, p95 {summary['latency_p95_ms']:.1f} "
+        f"ms, p99 {summary['latency_p99_ms']:.1f} ms (max {summary['latency_max_ms']:.1f}); "
+        f"{summary['frames_read']:.0f} frames read, {summary['frames_computed']:.0f} computed, "
+        f"{summary['frames_dropped']:.0f} dropped, {summary['frames_lost']:.0f} lost, "
+        f"{summary['frames_skipped']:.0f} skipped; sustained {summary['sustained_fps']:.1f} "
+        "forces/s"
+    )
+
+
+def _log_stream(args, model, source, path: str, summary: dict[str, float]) -> str:
+    """One MLflow run in STREAM_EXPERIMENT: the stream's settings, its figures, its CSV."""
+    import mlflow
+
+    from bench.tracking import open_store
+
+    open_store()
+    mlflow.set_experiment(STREAM_EXPERIMENT)
+    with mlflow.start_run(run_name=f"stream {source.name}") as run:
+        mlflow.log_params({
+            "model_uri": model.uri, "source": source.name, "engine": args.engine,
+            "path": path, "window": model.window, "image_size": model.image_size,
+            "every": args.every, "realtime": args.realtime,
+            "pace_fps": source.realtime_fps or "", "queue": args.queue,
+            "threads": args.threads or "default",
+        })  # fmt: skip
+        if args.run is not None:
+            mlflow.set_tag("bench.source_run", args.run)
+        mlflow.log_metrics({k: v for k, v in summary.items() if np.isfinite(v)})
+        mlflow.log_artifact(str(args.out))
+        return run.info.run_id
+
+
+__all__ = ["UsageError", "dataset_trace", "load_engine", "logged_model_uri", "slide",
+           "stream_predictor", "stream_source", "video_trace"]  # fmt: skip
