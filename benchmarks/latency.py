@@ -1,0 +1,298 @@
+"""Per-frame latency of every model on this CPU, engine by engine: can it run live?
+
+    python benchmarks/latency.py                      # every model, quick and paper size
+    python benchmarks/latency.py --models tdl_simplified resnet50_lstm --sizes paper
+    python benchmarks/latency.py --out results/latency.md
+
+For each model at the quick profile's size (32 px, width 0.125) and at the paper's (112 px,
+width 1.0), window 32, batch 1, each engine is timed in one process, one after another with
+nothing else running, on 1 and on 2 threads:
+
+- eager fp32: the run's `ForceModel` path (uint8 clip -> standardise -> network in
+  channels_last -> newtons), as `bench predict --stream` runs it;
+- eager bf16: the same under bf16 autocast, only where the CPU has native bf16 (AVX512-BF16
+  or AMX; elsewhere bf16 is emulated and slower, `results/quick/precision.md`);
+- onnxruntime: the model exported by `bench.export` (the same preprocessing in the graph),
+  on ONNX Runtime's CPU provider with every graph optimisation (BatchNorm folded into the
+  convolutions among them);
+- incremental: where the model encodes each frame on its own (`bench.incremental`), one new
+  frame encoded and the temporal head run per force, eager fp32.
+
+Each cell: 3 warm-up calls, then calls until `--budget-s` seconds or 200 calls (at least
+`--min-calls`), each a new frame's force; p50 and p99 in ms per frame. "Sustains" is the
+highest camera rate at which 99 % of frames are done before the next one arrives,
+1000 / p99, with every frame computed. The weights are untrained (seeded): the time of a
+forward pass does not depend on them. The FLOPs per clip (`bench.timing.count_gflops`)
+against the machine's measured fp32 GFLOP/s (a 2048 x 2048 matmul) give the lowest time any
+engine could reach.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.data.normalize import ForceScaler, ImageStats  # noqa: E402
+from bench.export import OnnxForceModel, export_model  # noqa: E402
+from bench.force_model import ForceModel  # noqa: E402
+from bench.incremental import IncrementalForce, incremental_parts  # noqa: E402
+from bench.registry import create_model, list_models  # noqa: E402
+from bench.runtime import Runtime  # noqa: E402
+from bench.timing import count_gflops  # noqa: E402
+
+SIZES = {"quick": (32, 0.125), "paper": (112, 1.0)}
+WINDOW = 32
+CAMERA_FPS = 120.0  # the real dataset's camera
+
+
+def host_cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def native_bf16() -> bool:
+    """AVX512-BF16 or AMX-BF16 in the CPU flags: bf16 arithmetic in hardware."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def measured_gflops(threads: int) -> float:
+    torch.set_num_threads(threads)
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    for _ in range(2):
+        a @ b
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < 1.0:
+        a @ b
+        calls += 1
+    return 2 * 2048**3 * calls / (time.perf_counter() - start) / 1e9
+
+
+def force_model(name: str, size: int, width: float, amp: str) -> ForceModel:
+    torch.manual_seed(0)
+    model = ForceModel()
+    model.window, model.image_size = WINDOW, size
+    model.runtime = Runtime.create("cpu", amp, True)
+    model.scaler = ForceScaler(0.0, 10.0)
+    model.stats = ImageStats.from_dict({"mean": [120.0] * 3, "std": [60.0] * 3})
+    network = create_model(name, window=WINDOW, image_size=size, width=width)
+    model.network = model.runtime.model(network).eval()
+    return model
+
+
+def time_calls(step, budget_s: float, min_calls: int) -> np.ndarray:
+    for _ in range(3):
+        step()
+    times = []
+    start = time.perf_counter()
+    while len(times) < 200 and (len(times) < min_calls or time.perf_counter() - start < budget_s):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    return np.array(times) * 1e3
+
+
+def frames_stream(size: int):
+    rng = np.random.default_rng(0)
+    pool = rng.integers(0, 256, (64, size, size, 3), dtype=np.uint8)
+    i = 0
+
+    def next_frame():
+        nonlocal i
+        i += 1
+        return pool[i % len(pool)]
+
+    return next_frame
+
+
+def window_step(predict, size: int):
+    """A full-window force per call: a ring of WINDOW frames, one new frame each call."""
+    next_frame = frames_stream(size)
+    ring = [next_frame() for _ in range(WINDOW)]
+
+    def step():
+        ring.append(next_frame())
+        del ring[0]
+        clip = np.ascontiguousarray(np.stack(ring).transpose(3, 0, 1, 2)[None])
+        predict(clip)
+
+    return step
+
+
+def incremental_step(model: ForceModel, parts, size: int):
+    next_frame = frames_stream(size)
+    stream = IncrementalForce(model, parts)
+    while not stream.ready:
+        stream.push(next_frame())
+    stream.force()
+
+    def step():
+        stream.push(next_frame())
+        stream.force()
+
+    return step
+
+
+def measure_model(name, size_name, threads_list, budget_s, min_calls, bf16, tmp):
+    size, width = SIZES[size_name]
+    rows = []
+    fp32 = force_model(name, size, width, "off")
+    gflops = count_gflops(fp32.network.float(), (1, 3, WINDOW, size, size))
+    engines = [("eager fp32", lambda: window_step(fp32.predict_newtons, size))]
+    if bf16:
+        model16 = force_model(name, size, width, "bf16")
+        engines.append(("eager bf16", lambda: window_step(model16.predict_newtons, size)))
+    onnx_path = Path(tmp) / f"{name}-{size_name}.onnx"
+    started = time.perf_counter()
+    export_model(fp32, "onnx", onnx_path)
+    export_s = time.perf_counter() - started
+    parts = incremental_parts(fp32.network)
+    for threads in threads_list:
+        torch.set_num_threads(threads)
+        cells = list(engines)
+        session = OnnxForceModel(onnx_path, threads=threads)
+        cells.append(("onnxruntime", lambda s=session: window_step(s.predict, size)))
+        if parts is not None:
+            cells.append(("incremental", lambda: incremental_step(fp32, parts, size)))
+        for engine, make in cells:
+            ms = time_calls(make(), budget_s, min_calls)
+            p50, p99 = float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+            rows.append({
+                "model": name, "size": size_name, "engine": engine, "threads": threads,
+                "p50_ms": p50, "p99_ms": p99, "calls": len(ms), "sustains_fps": 1e3 / p99,
+                "gflops": gflops, "export_s": export_s,
+            })  # fmt: skip
+            print(f"{name:20s} {size_name:5s} {engine:12s} {threads}t  p50 {p50:8.2f} ms  "
+                  f"p99 {p99:8.2f} ms  ({len(ms)} calls)", flush=True)  # fmt: skip
+        del session
+    return rows
+
+
+def render(rows, args, machine, wall_min) -> str:
+    import torch as _torch
+
+    try:
+        import onnxruntime
+
+        ort_version = onnxruntime.__version__
+    except ImportError:  # pragma: no cover - a dependency of the project
+        ort_version = "?"
+    command = " ".join(["python benchmarks/latency.py", *args.argv])
+    lines = [
+        "# Per-frame latency: which model runs live on this CPU",
+        "",
+        f"- Machine: {machine['cpu']}, {os.cpu_count()} cores; native bf16: "
+        f"{'yes' if machine['bf16'] else 'no (eager bf16 not timed: emulated, slower)'}.",
+        f"- Measured fp32 matmul (2048 x 2048): {machine['gflops'][1]:.1f} GFLOP/s on 1 thread, "
+        f"{machine['gflops'][2]:.1f} on 2.",
+        f"- torch {_torch.__version__}, onnxruntime {ort_version}; batch 1, window {WINDOW}, "
+        "untrained (seeded) weights; each cell timed alone in one process.",
+        f"- Made by: `{command}`.",
+        f"- Wall time: {wall_min:.1f} min.",
+        "",
+        "p50 / p99 are milliseconds per frame (one new frame's force); *sustains* is 1000 / "
+        "p99: the highest camera rate at which 99 % of frames are done before the next one, "
+        "every frame computed. *floor* is the FLOPs per clip over the measured matmul rate, "
+        "the least time a full-window engine could take on these cores. The real dataset's "
+        f"camera runs at {CAMERA_FPS:.0f} fps: p99 under {1e3 / CAMERA_FPS:.2f} ms.",
+        "",
+    ]
+    for size_name in [s for s in SIZES if any(r["size"] == s for r in rows)]:
+        size, width = SIZES[size_name]
+        lines += [f"## {size_name} size ({size} px, width {width})", ""]
+        lines.append("| model | GFLOPs / clip | engine | p50 ms (1 t) | p99 ms (1 t) | "
+                     "p50 ms (2 t) | p99 ms (2 t) | sustains fps (2 t) | floor ms (2 t) |")  # fmt: skip
+        lines.append("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+        subset = [r for r in rows if r["size"] == size_name]
+        for name in dict.fromkeys(r["model"] for r in subset):
+            for engine in dict.fromkeys(r["engine"] for r in subset if r["model"] == name):
+                by = {r["threads"]: r for r in subset if r["model"] == name
+                      and r["engine"] == engine}  # fmt: skip
+                one, two = by.get(1), by.get(2)
+                gflops = (one or two)["gflops"]
+                floor = gflops / machine["gflops"][2] * 1e3 if engine != "incremental" else None
+
+                def cell(r, key):
+                    return f"{r[key]:.2f}" if r else "-"
+
+                sustains = f"{two['sustains_fps']:.1f}" if two else "-"
+                shown_floor = f"{floor:.2f}" if floor is not None else "-"
+                lines.append(
+                    f"| {name} | {gflops:.3f} | {engine} | {cell(one, 'p50_ms')} | "
+                    f"{cell(one, 'p99_ms')} | {cell(two, 'p50_ms')} | {cell(two, 'p99_ms')} | "
+                    f"{sustains} | {shown_floor} |"
+                )
+        lines.append("")
+    best = {}
+    for r in rows:
+        key = (r["model"], r["size"])
+        if key not in best or r["p99_ms"] < best[key]["p99_ms"]:
+            best[key] = r
+    lines += ["## Best engine per model", "",
+              "| model | size | best engine | threads | p99 ms | sustains fps | 120 fps? |",
+              "|---|---|---|---:|---:|---:|---|"]  # fmt: skip
+    for (name, size_name), r in best.items():
+        ok = "yes" if r["p99_ms"] < 1e3 / CAMERA_FPS else "no"
+        lines.append(f"| {name} | {size_name} | {r['engine']} | {r['threads']} | "
+                     f"{r['p99_ms']:.2f} | {r['sustains_fps']:.1f} | {ok} |")  # fmt: skip
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--models", nargs="+", default=None, help="default: every model")
+    parser.add_argument("--sizes", nargs="+", choices=tuple(SIZES), default=list(SIZES))
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--budget-s", type=float, default=1.5, help="seconds per cell")
+    parser.add_argument("--min-calls", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=None, help="write the Markdown report")
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    models = args.models or [m for m in list_models() if not m.startswith("_")]
+    started = time.perf_counter()
+    machine = {
+        "cpu": host_cpu(),
+        "bf16": native_bf16(),
+        "gflops": {t: measured_gflops(t) for t in (1, 2)},
+    }
+    print(f"{machine['cpu']}: {machine['gflops'][1]:.1f} GFLOP/s on 1 thread, "
+          f"{machine['gflops'][2]:.1f} on 2; native bf16: {machine['bf16']}")  # fmt: skip
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for size_name in args.sizes:
+            for name in models:
+                rows += measure_model(name, size_name, args.threads, args.budget_s,
+                                      args.min_calls, machine["bf16"], tmp)  # fmt: skip
+    report = render(rows, args, machine, (time.perf_counter() - started) / 60)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(report)
+        print(f"wrote {args.out}")
+    else:
+        print(report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
