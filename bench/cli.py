@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "bench.run_commands",  # bench run, bench runs [export|import], bench ui
     "bench.tables",  # bench table N
     "bench.predict",  # bench register, bench predict
+    "bench.export",  # bench export (ONNX / torch.export files of a run's model)
     "bench.server",  # bench server (shared MLflow tracking server)
 )
 

@@ -14,8 +14,11 @@ as the run's test step did (`bench.train.predict` and `_prepare`):
 The harness logs it with every run under the name `force_model` (`log_force_model`); the run's
 `model/` artifact is left as it was. The pickled model holds no weights: they travel as the
 artifact `weights` and the settings as `spec` (force_model.json), both read in
-`load_context`. The Python code itself is not bundled: loading needs the `bench`, `tdl` and
-`baselines` packages (this project) importable, as in the project's environment.
+`load_context`. The model is self-contained: the project's packages it imports (`bench`,
+`tdl`, `baselines`, without bytecode) travel with it as MLflow `code_paths`, and its
+requirements pin the third-party packages they import, so `mlflow models serve
+--env-manager virtualenv` or `mlflow models build-docker` can build an environment from the
+model alone. (A plug-in model's own file is not bundled: load it beside the model.)
 """
 
 from __future__ import annotations
@@ -34,8 +37,11 @@ import torch
 #: Name of the logged model of a run (its own artifact location, beside the run's `model/`).
 MODEL_NAME = "force_model"
 SPEC_FILE = "force_model.json"
-#: What a loading environment needs besides the project itself (mlflow is added by MLflow).
-_REQUIREMENTS = ("torch", "torchvision", "numpy")
+#: What the bundled packages import when a model loads and predicts (mlflow is added by
+#: MLflow itself); `tests/test_serving.py` loads a model in an environment holding only these.
+_REQUIREMENTS = ("torch", "torchvision", "numpy", "pandas")
+#: The project's packages a loading environment imports, bundled with the model.
+_PACKAGES = ("bench", "tdl", "baselines")
 
 
 def force_spec(config, description: dict) -> dict:
@@ -140,6 +146,21 @@ def example_clip(data, window: int, image_size: int) -> np.ndarray:
     return np.ascontiguousarray(clip.transpose(3, 0, 1, 2)[None])
 
 
+def bundle_code(folder: Path) -> list[str]:
+    """Copies of the project's packages under `folder` (source only: no __pycache__), the
+    `code_paths` of a logged force model; MLflow puts them on sys.path when it loads one."""
+    import importlib
+    import shutil
+
+    paths = []
+    for name in _PACKAGES:
+        source = Path(importlib.import_module(name).__file__).resolve().parent
+        target = Path(folder) / name
+        shutil.copytree(source, target, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        paths.append(str(target))
+    return paths
+
+
 def pip_requirements() -> list[str]:
     """The installed versions of what the model imports, pinned without local tags (e.g.
     torch 2.4.1+cu121 -> torch==2.4.1), so MLflow infers nothing (no subprocess, no network)."""
@@ -186,6 +207,7 @@ def log_force_model(config, data, trained, description: dict, weights: str | Pat
             signature=force_signature(config.window, config.image_size),
             input_example=example_clip(data, config.window, config.image_size),
             pip_requirements=pip_requirements(),
+            code_paths=bundle_code(Path(tmp) / "code"),
             model_config={"device": "auto"},
             metadata={
                 "bench.model": config.model,
@@ -199,4 +221,4 @@ def log_force_model(config, data, trained, description: dict, weights: str | Pat
     return info.model_uri
 
 
-__all__ = ["MODEL_NAME", "ForceModel", "force_signature", "log_force_model"]
+__all__ = ["MODEL_NAME", "ForceModel", "bundle_code", "force_signature", "log_force_model"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+from pathlib import Path
 
 import cv2
 import mlflow
@@ -65,6 +66,15 @@ def test_run_logs_a_registrable_force_model_with_a_signature(smoke):
     (force,) = info.signature.outputs.inputs
     assert force.type == np.dtype(np.float64) and force.shape == (-1,)
     assert info.saved_input_example_info["type"] == "ndarray"
+    # Self-contained: the project's packages travel with the model, without bytecode, and
+    # its requirements name what they import.
+    local = Path(mlflow.artifacts.download_artifacts(f"models:/{logged.model_id}"))
+    for package in ("bench", "tdl", "baselines"):
+        assert (local / "code" / package / "__init__.py").is_file(), package
+    assert (local / "code" / "bench" / "force_model.py").is_file()
+    assert not list((local / "code").rglob("__pycache__"))
+    required = {line.split("==")[0] for line in (local / "requirements.txt").read_text().split()}
+    assert {"mlflow", "torch", "torchvision", "numpy", "pandas"} <= required
     # The run's own artifacts are unchanged: model/state_dict.pt is still there.
     assert [a.path for a in client.list_artifacts(smoke["run_id"], "model")] == [
         "model/state_dict.pt"
@@ -140,3 +150,77 @@ def test_arguments_that_cannot_be_honoured_exit_2_naming_them(smoke, tmp_path, c
         assert main([*argv, "--out", str(tmp_path / "t.csv")] if argv[0] == "predict"
                     else argv) == 2, argv  # fmt: skip
         assert named in capsys.readouterr().err, argv
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+def test_stream_of_a_video_equals_its_batch_trace(smoke, tmp_path, capsys):
+    video = tmp_path / "clip.mp4"
+    _write_video(video, 40)
+    batch, stream = tmp_path / "batch.csv", tmp_path / "stream.csv"
+    run = smoke["run_id"]
+    assert main(["predict", "--run", run, "--video", str(video), "--out", str(batch)]) == 0
+    code = main(["predict", "--stream", "--run", run, "--video", str(video), "--out", str(stream)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    rows, trace = pd.read_csv(stream), pd.read_csv(batch)
+    assert rows["frame"].tolist() == trace["frame"].tolist() == list(range(31, 40))
+    assert (rows["status"] == "computed").all()  # not paced: every frame computed
+    np.testing.assert_allclose(rows["force"], trace["force"], rtol=1e-6, atol=1e-9)
+    assert "full window" in printed  # TDL has no per-frame split
+
+
+def test_stream_in_realtime_emits_or_drops_every_frame_and_logs_its_latency(
+    smoke, tmp_path, capsys
+):
+    video, out = tmp_path / "clip.mp4", tmp_path / "live.csv"
+    _write_video(video, 60)  # 2 s at 30 fps
+    argv = ["predict", "--stream", "--realtime", "--run", smoke["run_id"], "--video",
+            str(video), "--out", str(out), "--log"]  # fmt: skip
+    code = main(argv)
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    rows = pd.read_csv(out)
+    assert rows["frame"].tolist() == list(range(31, 60))
+    assert set(rows["status"]) <= {"computed", "dropped"}
+    computed = rows[rows["status"] == "computed"]
+    assert len(computed) >= 1 and np.isfinite(computed["force"]).all()
+    assert (computed["latency_ms"] >= 0).all()
+    # paced at 30 fps: frame i is released ~i/30 s after the first
+    assert rows["capture_s"].diff().iloc[1:].mean() == pytest.approx(1 / 30, rel=0.2)
+    assert "p50" in printed and "p99" in printed and "paced at 30.0 fps" in printed
+    logged = MlflowClient().search_runs(
+        [mlflow.get_experiment_by_name("visforce-stream").experiment_id]
+    )[0]
+    assert logged.data.tags["bench.source_run"] == smoke["run_id"]
+    assert logged.data.metrics["frames_computed"] == len(computed)
+    assert logged.data.metrics["latency_p50_ms"] == pytest.approx(
+        computed["latency_ms"].median(), rel=1e-3
+    )
+    assert logged.data.params["engine"] == "torch"
+
+
+def test_stream_arguments_that_cannot_be_honoured_exit_2_naming_them(smoke, tmp_path, capsys):
+    short, video = tmp_path / "short.mp4", tmp_path / "ok.mp4"
+    _write_video(short, 10)
+    _write_video(video, 40)
+    run = smoke["run_id"]
+    cases = [
+        (["--stream", "--camera", "99"], "--camera 99: cannot be opened"),
+        (["--camera", "0"], "--camera: needs --stream"),
+        (["--stream", "--video", str(short)], "window of 32"),
+        (["--stream", "--video", str(video), "--every", "0"], "--every"),
+        (["--stream", "--video", str(video), "--queue", "0"], "--queue"),
+        (["--stream", "--data", str(smoke["dataset"])], "--stream: reads --video or --camera"),
+        (["--stream", "--video", str(video), "--fps", "10"], "--fps"),
+        (["--stream", "--video", str(video), "--threads", "0"], "--threads"),
+        (["--stream", "--video", str(video), "--engine", "onnxruntime"], "bench export"),
+    ]
+    for extra, named in cases:
+        out = tmp_path / "s.csv"
+        assert main(["predict", "--run", run, *extra, "--out", str(out)]) == 2, extra
+        assert named in capsys.readouterr().err, extra
+    # the short video: the CSV exists, complete (header only: no frame was emitted)
+    main(["predict", "--stream", "--run", run, "--video", str(short), "--out", str(out)])
+    assert out.read_text().strip() == "frame,capture_s,emit_s,latency_ms,force,status"

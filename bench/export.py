@@ -1,0 +1,565 @@
+"""`bench export`: a run's force model as one ONNX or torch.export (.pt2) file, checked.
+
+The run's logged pyfunc model (`force_model`, see `bench.force_model`) needs this project,
+MLflow and the run's settings to load. An exported file needs neither: `ExportedForce` puts
+the whole path from pixels to newtons into one plain module, and the exporter traces it:
+
+    uint8 clips (B, 3, T, S, S)
+      -> float32 -> minus the run's per-channel image mean, times 1/std (`standardize`)
+      -> the network (eval mode, fp32, contiguous memory; no autocast, no channels_last)
+      -> fmin + y * (fmax - fmin) (the inverse of `ForceScaler`) -> float32 newtons (B,).
+
+The batch is dynamic (1..4096 clips); window and resolution are fixed by the run. `bench
+export RUN_ID --format onnx|pt2` downloads the run's logged model, exports it, runs the file
+and the eager `ForceModel` on the run's first test clips (rebuilt from the run's config:
+dataset, split, the frames of each window decoded as the frame cache decodes them; the
+model's logged input example when the dataset is gone or has changed) and, when the largest
+difference is within the tolerance, logs the file to the run as `export/force_model.onnx`
+(or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.export.<fmt>`
+and `bench.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
+
+`OnnxForceModel` and `ExportedProgramModel` load such files as engines with the interface of
+`bench.predict.LoadedModel` (`uri`, `window`, `image_size`, `predict(clips)` in newtons, float64);
+`load_exported` picks one by the file's suffix and `onnx_for_run` loads a run's ONNX export.
+
+Mistakes (an unknown or unfinished run, a run without a logged model or without an export,
+a network the exporter cannot trace, a file that does not load, a difference beyond the
+tolerance) raise `bench.predict.UsageError` naming the argument; the command prints
+`error: ...` and exits with status 2, having logged nothing. Heavy imports (torch, MLflow,
+onnxruntime) happen inside the functions, so `bench --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import functools
+import shutil
+import sys
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bench.predict import UsageError
+
+#: Export formats and the suffix of their files.
+FORMATS = {"onnx": ".onnx", "pt2": ".pt2"}
+#: Where a run keeps its exported files (`export/force_model.onnx`, `export/force_model.pt2`).
+EXPORT_DIR = "export"
+EXPORT_STEM = "force_model"
+#: The dynamic batch dimension of every exported file.
+MAX_BATCH = 4096
+#: Clips per forward pass while the export is checked.
+CHECK_BATCH = 16
+
+
+def artifact_path(fmt: str) -> str:
+    """The run-relative path of an export of format `fmt` (`export/force_model.onnx`)."""
+    return f"{EXPORT_DIR}/{EXPORT_STEM}{FORMATS[fmt]}"
+
+
+# --------------------------------------------------------------------------- the module
+
+
+@functools.cache
+def _exported_force_class():
+    """`ExportedForce`, defined once on first use, so that importing this module imports no
+    torch (`from bench.export import ExportedForce` finds it through `__getattr__`)."""
+    import torch
+
+    class ExportedForce(torch.nn.Module):
+        """The network of a loaded `ForceModel` between its standardisation and its inverse
+        force min-max: uint8 clips (B, 3, T, S, S) -> float32 forces (B,) in newtons.
+
+        The network is a copy in eval mode with fp32 weights in contiguous memory, whatever
+        the run's precision and memory format; the image mean and 1/std (computed in float32
+        as `standardize` computes it) are buffers, the force range is two constants.
+        """
+
+        def __init__(self, force_model) -> None:
+            import copy
+
+            super().__init__()
+            network = copy.deepcopy(force_model.network).to("cpu").float().eval()
+            for tensor in [*network.parameters(), *network.buffers()]:
+                tensor.data = tensor.data.contiguous()
+            self.network = network
+            stats = force_model.stats
+            mean = torch.tensor(stats.mean, dtype=torch.float32).view(1, 3, 1, 1, 1)
+            inv_std = 1.0 / torch.tensor(stats.std, dtype=torch.float32)
+            self.register_buffer("image_mean", mean)
+            self.register_buffer("image_inv_std", inv_std.view(1, 3, 1, 1, 1))
+            self.fmin = float(force_model.scaler.fmin)
+            self.span = float(force_model.scaler.fmax) - float(force_model.scaler.fmin)
+            self.window, self.image_size = force_model.window, force_model.image_size
+
+        def forward(self, clips: torch.Tensor) -> torch.Tensor:
+            x = (clips.to(torch.float32) - self.image_mean) * self.image_inv_std
+            y = self.network(x).to(torch.float32).reshape(-1)
+            return self.fmin + y * self.span
+
+    return ExportedForce
+
+
+def __getattr__(name: str):
+    """`ExportedForce`, built on first access."""
+    if name == "ExportedForce":
+        return _exported_force_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def exported_force(force_model):
+    """`ExportedForce(force_model)` in eval mode."""
+    return _exported_force_class()(force_model).eval()
+
+
+# --------------------------------------------------------------------------- exporting
+
+
+def export_model(force_model, fmt: str, path: Path) -> Path:
+    """Write `force_model` (a loaded `bench.force_model.ForceModel`) to `path` as `fmt`
+    (onnx | pt2) with a dynamic batch; returns `path`. A network the exporter cannot trace
+    is a UsageError naming `--format` and the exporter's first line."""
+    import torch
+
+    if fmt not in FORMATS:
+        raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    module = exported_force(force_model)
+    # Two clips: a batch of one would be specialised to 1 by the tracer.
+    example = torch.zeros((2, 3, module.window, module.image_size, module.image_size),
+                          dtype=torch.uint8)  # fmt: skip
+    batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
+    path = Path(path)
+    try:
+        with _known_exporter_warnings_off():
+            _export(module, example, batch, fmt, path)
+    except Exception as err:  # the exporters raise many kinds; the message is what matters
+        model = getattr(force_model, "spec", {}).get("model", "?")
+        raise UsageError(
+            f"--format {fmt}: the network of model {model} cannot be exported: {_first_line(err)}"
+        ) from err
+    return path
+
+
+def _first_line(err: BaseException) -> str:
+    """`Type: the first line of the message` (the exporters' messages run to pages)."""
+    lines = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {lines[0]}" if lines else type(err).__name__
+
+
+def _export(module, example, batch, fmt: str, path: Path) -> None:
+    """`module` traced on `example` with a dynamic batch, written to `path` as `fmt`."""
+    import torch
+
+    if fmt == "onnx":
+        torch.onnx.export(
+            module,
+            (example,),
+            str(path),
+            dynamo=True,
+            dynamic_shapes=({0: batch},),
+            input_names=["clips"],
+            output_names=["force"],
+            external_data=False,  # one file: the weights inside the graph
+            verbose=False,
+        )
+    else:
+        program = torch.export.export(module, (example,), dynamic_shapes=({0: batch},))
+        torch.export.save(program, str(path))
+
+
+@contextlib.contextmanager
+def _known_exporter_warnings_off():
+    """Two warnings torch's tracer gives for every LSTM, about torch itself, not the model:
+    its LSTM decomposition's `_check_is_size` (a FutureWarning) and the LSTM's
+    `_flat_weights` list, refreshed when the tracer swaps in its parameters."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="_check_is_size will be removed",
+                                category=FutureWarning)  # fmt: skip
+        warnings.filterwarnings("ignore", message=r"The tensor attributes .*_flat_weights",
+                                category=UserWarning)  # fmt: skip
+        yield
+
+
+# --------------------------------------------------------------------------- engines
+
+
+def _check_threads(threads: int | None) -> int | None:
+    if threads is not None and (isinstance(threads, bool) or int(threads) < 1):
+        raise UsageError(f"--threads: expected a positive integer, got {threads!r}")
+    return None if threads is None else int(threads)
+
+
+def _check_clips(clips, window: int, image_size: int) -> np.ndarray:
+    """`clips` as a C-contiguous, writable uint8 array (B, 3, window, S, S), else a
+    ValueError (the message of `ForceModel`'s own check)."""
+    array = np.asarray(clips)
+    expected = (3, window, image_size, image_size)
+    if array.ndim != 5 or array.shape[1:] != expected or array.dtype != np.uint8:
+        raise ValueError(
+            f"clips: expected uint8 of shape (B, {', '.join(map(str, expected))}), got "
+            f"{array.dtype} {array.shape}"
+        )
+    array = np.ascontiguousarray(array)
+    return array if array.flags.writeable else array.copy()  # torch wraps no read-only buffer
+
+
+class OnnxForceModel:
+    """An ONNX export on onnxruntime's CPU provider, all graph optimisations on; `threads`
+    sets the session's intra-op thread count (None: onnxruntime's default). Window and
+    resolution are the static dimensions of the graph's input `clips`."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        threads: int | None = None,
+        uri: str | None = None,
+        argument: str = "--model-file",
+    ) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        threads = _check_threads(threads)
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(
+                str(path), sess_options=options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as err:  # onnxruntime's own exception types are not public API
+            raise UsageError(f"{argument} {path}: not an ONNX model onnxruntime loads "
+                             f"({_first_line(err)})") from err  # fmt: skip
+        (clips,) = self.session.get_inputs()
+        shape = clips.shape
+        if (
+            clips.type != "tensor(uint8)"
+            or len(shape) != 5
+            or not all(isinstance(d, int) for d in shape[1:])
+            or shape[1] != 3
+            or shape[3] != shape[4]
+        ):
+            raise UsageError(
+                f"{argument} {path}: not an exported force model (expected one input of uint8 "
+                f"clips (batch, 3, T, S, S), got {clips.type} {shape})"
+            )
+        self.input_name = clips.name
+        self.uri = uri or str(path)
+        self.window, self.image_size = int(shape[2]), int(shape[3])
+
+    def predict(self, clips: np.ndarray) -> np.ndarray:
+        """Forces in newtons (float64, one per clip) of uint8 clips (B, 3, T, S, S)."""
+        batch = _check_clips(clips, self.window, self.image_size)
+        (force,) = self.session.run(None, {self.input_name: batch})
+        return np.asarray(force, dtype=np.float64).reshape(-1)
+
+
+class ExportedProgramModel:
+    """A torch.export file (.pt2) as a module, run under `torch.inference_mode()`; `threads`
+    sets torch's intra-op thread count (process-wide). Window and resolution are the static
+    dimensions of the program's input."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        threads: int | None = None,
+        uri: str | None = None,
+        argument: str = "--model-file",
+    ) -> None:
+        import torch
+
+        threads = _check_threads(threads)
+        if threads is not None:
+            torch.set_num_threads(threads)
+        try:
+            program = torch.export.load(str(path))
+        except Exception as err:  # a zip that is not a program, a newer format, ...
+            raise UsageError(f"{argument} {path}: not a torch.export program torch loads "
+                             f"({_first_line(err)})") from err  # fmt: skip
+        names = set(program.graph_signature.user_inputs)
+        inputs = [n for n in program.graph.nodes if n.op == "placeholder" and n.name in names]
+        shape = tuple(inputs[0].meta["val"].shape) if len(inputs) == 1 else ()
+        static = [d for d in shape[1:] if isinstance(d, int)]
+        if len(shape) != 5 or len(static) != 4 or shape[1] != 3 or shape[3] != shape[4]:
+            raise UsageError(
+                f"{argument} {path}: not an exported force model (expected one input of uint8 "
+                f"clips (batch, 3, T, S, S), got {shape or 'none'})"
+            )
+        self.module = program.module()
+        self.uri = uri or str(path)
+        self.window, self.image_size = int(shape[2]), int(shape[3])
+
+    def predict(self, clips: np.ndarray) -> np.ndarray:
+        """Forces in newtons (float64, one per clip) of uint8 clips (B, 3, T, S, S)."""
+        import torch
+
+        batch = _check_clips(clips, self.window, self.image_size)
+        with torch.inference_mode():
+            force = self.module(torch.from_numpy(batch))
+        return force.detach().to(torch.float64).numpy().reshape(-1)
+
+
+def load_exported(
+    path: str | Path, *, threads: int | None = None, argument: str = "--model-file"
+) -> OnnxForceModel | ExportedProgramModel:
+    """An exported file as an engine, by its suffix (.onnx or .pt2); a missing file or
+    another suffix is a UsageError naming `argument`."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{argument} {path}: no such file")
+    if path.suffix == FORMATS["onnx"]:
+        return OnnxForceModel(path, threads=threads, argument=argument)
+    if path.suffix == FORMATS["pt2"]:
+        return ExportedProgramModel(path, threads=threads, argument=argument)
+    raise UsageError(
+        f"{argument} {path}: expected an exported force model ending in "
+        f"{' or '.join(FORMATS.values())}"
+    )
+
+
+# --------------------------------------------------------------------------- a run's export
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What `export_run` made: `path`, the copy asked for (None without one); the format;
+    the largest |exported - eager| in newtons over `n_clips` clips, `checked_on` saying which
+    ("64 test clips" or "the input example"); and the file's run-relative `artifact_path`."""
+
+    path: Path | None
+    fmt: str
+    max_abs_diff_n: float
+    n_clips: int
+    artifact_path: str
+    checked_on: str
+
+
+def export_run(
+    run_id: str,
+    fmt: str,
+    *,
+    max_clips: int = 64,
+    tolerance: float = 1e-4,
+    out: Path | None = None,
+) -> ExportResult:
+    """Export run `run_id`'s force model as `fmt`, check it on the run's first `max_clips`
+    test clips against the eager model, and log it to the run (`artifact_path(fmt)`, the
+    metric and the two tags); with `out`, also copy the file there. A difference beyond
+    `tolerance` newtons is a UsageError naming `--format`, and nothing is logged."""
+    from mlflow.tracking import MlflowClient
+
+    from bench.predict import logged_model_uri
+
+    if fmt not in FORMATS:
+        raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    if isinstance(max_clips, bool) or not isinstance(max_clips, int) or max_clips < 1:
+        raise UsageError(f"--max-clips: expected a positive integer, got {max_clips!r}")
+    uri = logged_model_uri(run_id, argument="RUN_ID", purpose="to export")
+    with tempfile.TemporaryDirectory(prefix="bench-export-") as tmp:
+        force_model, model_dir = _download_force_model(uri, Path(tmp) / "model", run_id)
+        clips, checked_on = _check_inputs(force_model, model_dir, max_clips)
+        path = export_model(force_model, fmt, Path(tmp) / f"{EXPORT_STEM}{FORMATS[fmt]}")
+        engine = load_exported(path, argument="--format")
+        diff = _max_abs_diff(force_model, engine, clips)
+        if not diff <= tolerance:  # NaN too
+            amp = force_model.spec.get("amp", "off")
+            why = (f"; the run's network ran under {amp} autocast, the export computes in fp32"
+                   if amp != "off" else "")  # fmt: skip
+            raise UsageError(
+                f"--format {fmt}: the exported model differs from the run's model by up to "
+                f"{diff:.3g} N on {checked_on}, more than the tolerance of {tolerance:g} N{why}; "
+                "nothing was logged"
+            )
+        copy = _copy_out(path, out) if out is not None else None
+        client = MlflowClient()
+        name = artifact_path(fmt)
+        client.log_artifact(run_id, str(path), artifact_path=EXPORT_DIR)
+        client.log_metric(run_id, f"export_{fmt}_max_abs_diff_n", float(diff))
+        client.set_tag(run_id, f"bench.export.{fmt}", name)
+        client.set_tag(run_id, f"bench.export.{fmt}.checked_on", checked_on)
+    return ExportResult(copy, fmt, float(diff), len(clips), name, checked_on)
+
+
+def _download_force_model(uri: str, dst: Path, run_id: str):
+    """(the logged model of `uri` as a `ForceModel` on the CPU, its downloaded folder)."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+    from mlflow.models import Model
+
+    from bench.force_model import ForceModel, _no_artifact_progress_bars
+
+    dst.mkdir(parents=True, exist_ok=True)
+    try:
+        with _no_artifact_progress_bars():
+            model_dir = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri,
+                                                                 dst_path=str(dst)))  # fmt: skip
+        artifacts = Model.load(str(model_dir)).flavors["python_function"]["artifacts"]
+        spec, weights = (model_dir / artifacts[k]["path"] for k in ("spec", "weights"))
+    except (MlflowException, OSError, KeyError, TypeError) as err:
+        raise UsageError(f"RUN_ID {run_id!r}: its model {uri} cannot be read ({err})") from err
+    try:
+        return ForceModel().load(spec, weights, device="cpu"), model_dir
+    except KeyError as err:  # a model of a plug-in that is not loaded in this process
+        raise UsageError(f"RUN_ID {run_id!r}: {err.args[0]} (load a model of your own with "
+                         "--model-file or its entry point)") from err  # fmt: skip
+
+
+def _check_inputs(force_model, model_dir: Path, max_clips: int) -> tuple[np.ndarray, str]:
+    """(clips, what they are): the run's first `max_clips` test clips, or the model's input
+    example when the run's dataset cannot be read or is no longer the one it trained on."""
+    from mlflow.models import Model
+
+    clips = _test_clips(force_model.spec.get("run", {}), force_model.window,
+                        force_model.image_size, max_clips)  # fmt: skip
+    if clips is not None:
+        return clips, f"{len(clips)} test clips"
+    example = Model.load(str(model_dir)).load_input_example(str(model_dir))
+    if example is None:
+        raise UsageError("RUN_ID: the run's dataset is not at hand and its model has no "
+                         "input example: nothing to check the export on")  # fmt: skip
+    return _check_clips(example, force_model.window, force_model.image_size), "the input example"
+
+
+def _test_clips(description: dict, window: int, image_size: int, max_clips: int):
+    """The first `max_clips` test clips of the run `description` (its config.json) describes,
+    uint8 (n, 3, T, S, S), each frame decoded as the frame cache decodes it; None when the
+    dataset is missing, unreadable or not the content the run trained on."""
+    from bench.config import RunConfig
+    from bench.data.cache import decode_frame
+    from bench.train import prepare_data
+
+    known = {f.name for f in dataclasses.fields(RunConfig)}
+    try:
+        stored = description["config"]
+        config = RunConfig(**{k: v for k, v in stored.items() if k in known})
+        data = prepare_data(config, progress=False)
+    except (KeyError, TypeError, ValueError, OSError):  # DatasetError is a ValueError
+        return None
+    if data.content_hash != description.get("data", {}).get("content_hash"):
+        return None
+    targets = np.asarray(data.split.test, dtype=np.int64)[:max_clips]
+    if len(targets) == 0:
+        return None
+    paths = data.frames["path"].to_numpy()
+    decoded: dict[int, np.ndarray] = {}
+    clips = np.empty((len(targets), 3, window, image_size, image_size), dtype=np.uint8)
+    for i, target in enumerate(targets):
+        for j, row in enumerate(range(int(target) - window + 1, int(target) + 1)):
+            if row not in decoded:
+                image = decode_frame(str(paths[row]), image_size)
+                if image is None:
+                    return None
+                decoded[row] = image
+            clips[i, :, j] = decoded[row].transpose(2, 0, 1)
+    return clips
+
+
+def _max_abs_diff(force_model, engine, clips: np.ndarray) -> float:
+    """max |engine - eager| in newtons over `clips`: a batch of one first (the smallest
+    batch the file takes), the rest in batches of CHECK_BATCH; at least two batch sizes."""
+    batches = [clips[:1]] + [clips[i : i + CHECK_BATCH] for i in range(1, len(clips), CHECK_BATCH)]
+    if len(clips) == 1:
+        batches.append(np.concatenate([clips, clips]))
+    worst = 0.0
+    for batch in batches:
+        eager = force_model.predict_newtons(batch)
+        exported = engine.predict(batch)
+        if exported.shape != eager.shape or not np.isfinite([*exported, *eager]).all():
+            return float("nan")  # fails every tolerance
+        worst = max(worst, float(np.max(np.abs(exported - eager))))
+    return worst
+
+
+def _copy_out(path: Path, out: Path) -> Path:
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, out)
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot be written ({err.strerror or err})") from err
+    return out
+
+
+def onnx_for_run(
+    run_id: str, *, threads: int | None = None, argument: str = "--run"
+) -> OnnxForceModel:
+    """The ONNX export of run `run_id` (`export/force_model.onnx`) on onnxruntime; an
+    unknown run or a run without one is a UsageError naming `argument`."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    from bench.force_model import _no_artifact_progress_bars
+    from bench.tracking import open_store
+
+    store = open_store()
+    client = MlflowClient()
+    try:
+        client.get_run(run_id)
+    except MlflowException as err:
+        raise UsageError(f"{argument} {run_id!r}: no such MLflow run in {store}") from err
+    name = artifact_path("onnx")
+    if name not in {a.path for a in client.list_artifacts(run_id, EXPORT_DIR)}:
+        raise UsageError(
+            f"{argument} {run_id}: the run has no exported ONNX model; make one with "
+            f"`bench export {run_id} --format onnx`"
+        )
+    with tempfile.TemporaryDirectory(prefix="bench-onnx-") as tmp, _no_artifact_progress_bars():
+        local = client.download_artifacts(run_id, name, tmp)
+        # The session reads the whole file (weights inside) as it starts.
+        return OnnxForceModel(local, threads=threads, uri=f"runs:/{run_id}/{name}",
+                              argument=argument)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def register(subparsers) -> None:
+    e = subparsers.add_parser(
+        "export",
+        help="a run's force model as an ONNX or torch.export file, checked and logged",
+        description="Export the force model a `bench run` logged as one file (uint8 clips in, "
+        "newtons out; dynamic batch), check it against the run's model on the run's first "
+        "test clips and log it to the run as export/force_model.onnx (or .pt2), with the "
+        "largest difference as a metric.",
+    )
+    e.add_argument("run_id", metavar="RUN_ID", help="the MLflow run that logged the model")
+    e.add_argument("--format", required=True, choices=tuple(FORMATS), dest="fmt",
+                   help="onnx (onnxruntime) or pt2 (torch.export.load)")  # fmt: skip
+    e.add_argument("--max-clips", type=int, default=64, metavar="N",
+                   help="test clips the export is checked on (default 64)")  # fmt: skip
+    e.add_argument("--out", type=Path, metavar="FILE", help="also write a copy of the file here")
+    e.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    """`bench export RUN_ID --format F`: export, check, log, say what was checked."""
+    try:
+        result = export_run(args.run_id, args.fmt, max_clips=args.max_clips, out=args.out)
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"exported run {args.run_id} as {result.fmt}: runs:/{args.run_id}/"
+          f"{result.artifact_path}")  # fmt: skip
+    print(f"max |exported - run's model| = {result.max_abs_diff_n:.3g} N on {result.checked_on}")
+    if result.path is not None:
+        print(f"wrote {result.path}")
+    return 0
+
+
+__all__ = [
+    "FORMATS",
+    "ExportResult",
+    "ExportedForce",  # noqa: F822 (built on first access, see __getattr__)
+    "ExportedProgramModel",
+    "OnnxForceModel",
+    "artifact_path",
+    "export_model",
+    "export_run",
+    "load_exported",
+    "onnx_for_run",
+]

@@ -1,0 +1,183 @@
+"""`bench export` on a smoke run: the ONNX and torch.export files predict the forces of the
+run's pyfunc model on its real test clips, are logged to the run with the checked
+difference, and the mistakes exit 2 naming the argument."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+
+import mlflow
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.cli import main
+from bench.export import (
+    ExportedProgramModel,
+    OnnxForceModel,
+    export_run,
+    load_exported,
+    onnx_for_run,
+)
+from bench.predict import UsageError, logged_model_uri
+from bench.train import decode_frames, prepare_data
+
+pytestmark = pytest.mark.slow
+
+#: A shorter window than the profile's 32: the exporters unroll the LSTM over the window,
+#: so this keeps the module's exports at a few seconds each.
+WINDOW = 8
+TOLERANCE = 1e-4
+
+
+@pytest.fixture(scope="module")
+def smoke(module_store):
+    """One smoke run of resnet50_lstm, exported once as ONNX by the command."""
+    config = harness.resolve_config("resnet50_lstm", profile="smoke", window=WINDOW)
+    outcome = harness.run(config, progress=False)
+    assert outcome.status == "FINISHED"
+    client = MlflowClient()
+    before = client.get_run(outcome.run_id).data
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["export", outcome.run_id, "--format", "onnx"])
+    data = prepare_data(config, progress=False)
+    cache = decode_frames(config, data, progress=False)
+    targets = np.asarray(data.split.test[:3], dtype=np.int64)
+    clips = np.stack([cache[t - WINDOW + 1 : t + 1].transpose(3, 0, 1, 2) for t in targets])
+    pyfunc = mlflow.pyfunc.load_model(logged_model_uri(outcome.run_id),
+                                      model_config={"device": "cpu"})  # fmt: skip
+    return {
+        "config": config,
+        "run_id": outcome.run_id,
+        "before": before,
+        "export": (code, out.getvalue(), err.getvalue()),
+        "n_test": len(data.split.test),
+        "clips": np.ascontiguousarray(clips),
+        "expected": np.asarray(pyfunc.predict(np.ascontiguousarray(clips)), dtype=np.float64),
+    }
+
+
+def _assert_matches_the_run(engine, smoke) -> None:
+    """`engine` gives the pyfunc model's forces on the same clips, one at a time and as a
+    batch of three."""
+    clips, expected = smoke["clips"], smoke["expected"]
+    assert clips.shape == (3, 3, WINDOW, 32, 32) and np.isfinite(expected).all()
+    assert (engine.window, engine.image_size) == (WINDOW, 32)
+    one_by_one = np.concatenate([engine.predict(clips[i : i + 1]) for i in range(3)])
+    batched = engine.predict(clips)
+    assert batched.dtype == np.float64 and batched.shape == (3,)
+    np.testing.assert_allclose(one_by_one, expected, rtol=0, atol=TOLERANCE)
+    np.testing.assert_allclose(batched, expected, rtol=0, atol=TOLERANCE)
+    with pytest.raises(ValueError, match="expected uint8"):
+        engine.predict(clips.astype(np.float32))
+
+
+def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smoke):
+    code, printed, errors = smoke["export"]
+    assert code == 0, errors
+    run_id, n_clips = smoke["run_id"], min(64, smoke["n_test"])
+    assert n_clips >= 10
+    client = MlflowClient()
+    artifacts = [a.path for a in client.list_artifacts(run_id, "export")]
+    assert "export/force_model.onnx" in artifacts
+    data = client.get_run(run_id).data
+    diff = data.metrics["export_onnx_max_abs_diff_n"]
+    assert 0 <= diff <= TOLERANCE
+    assert data.tags["bench.export.onnx"] == "export/force_model.onnx"
+    assert data.tags["bench.export.onnx.checked_on"] == f"{n_clips} test clips"
+    assert f"runs:/{run_id}/export/force_model.onnx" in printed
+    assert f"on {n_clips} test clips" in printed and f"{diff:.3g} N" in printed
+    # Nothing the run had before changed: its params, and its tags apart from the new ones.
+    before = smoke["before"]
+    assert data.params == before.params
+    assert before.tags.items() <= data.tags.items()
+    assert {k for k in data.tags if k not in before.tags} == {
+        "bench.export.onnx",
+        "bench.export.onnx.checked_on",
+    }
+
+
+def test_onnx_of_the_run_predicts_the_runs_forces(smoke):
+    engine = onnx_for_run(smoke["run_id"], threads=1)
+    assert isinstance(engine, OnnxForceModel)
+    assert engine.uri == f"runs:/{smoke['run_id']}/export/force_model.onnx"
+    _assert_matches_the_run(engine, smoke)
+
+
+def test_export_pt2_writes_a_copy_that_predicts_the_runs_forces(smoke, tmp_path, capsys):
+    out = tmp_path / "copies" / "model.pt2"
+    code = main(["export", smoke["run_id"], "--format", "pt2", "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert f"wrote {out}" in printed.out
+    engine = load_exported(out)
+    assert isinstance(engine, ExportedProgramModel)
+    _assert_matches_the_run(engine, smoke)
+    client = MlflowClient()
+    assert "export/force_model.pt2" in [
+        a.path for a in client.list_artifacts(smoke["run_id"], "export")
+    ]
+    data = client.get_run(smoke["run_id"]).data
+    assert 0 <= data.metrics["export_pt2_max_abs_diff_n"] <= TOLERANCE
+    assert data.tags["bench.export.pt2"] == "export/force_model.pt2"
+
+
+def test_a_difference_beyond_the_tolerance_logs_nothing(smoke, monkeypatch):
+    import bench.export
+
+    run_id = smoke["run_id"]
+    client = MlflowClient()
+    history = len(client.get_metric_history(run_id, "export_pt2_max_abs_diff_n"))
+    listed = [a.path for a in client.list_artifacts(run_id, "export")]
+    monkeypatch.setattr(bench.export, "_max_abs_diff", lambda *args: 0.25)
+    with pytest.raises(UsageError, match=r"--format pt2: .* up to 0\.25 N on 2 test clips"):
+        export_run(run_id, "pt2", max_clips=2)
+    assert len(client.get_metric_history(run_id, "export_pt2_max_abs_diff_n")) == history
+    assert [a.path for a in client.list_artifacts(run_id, "export")] == listed
+
+
+def test_a_network_the_exporter_cannot_trace_names_the_format(smoke, monkeypatch, capsys):
+    import bench.export
+
+    def refuse(*args):
+        raise RuntimeError("data-dependent control flow\n(pages of the tracer's own text)")
+
+    monkeypatch.setattr(bench.export, "_export", refuse)
+    listed = [a.path for a in MlflowClient().list_artifacts(smoke["run_id"], "export")]
+    assert main(["export", smoke["run_id"], "--format", "onnx", "--max-clips", "1"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: --format onnx: the network of model resnet50_lstm cannot be exported: "
+        "RuntimeError: data-dependent control flow"
+    )
+    assert [a.path for a in MlflowClient().list_artifacts(smoke["run_id"], "export")] == listed
+
+
+def test_mistakes_exit_2_naming_the_argument(smoke, tmp_path, capsys):
+    assert main(["export", "0" * 32, "--format", "onnx"]) == 2
+    assert "RUN_ID" in capsys.readouterr().err
+    assert main(["export", smoke["run_id"], "--format", "onnx", "--max-clips", "0"]) == 2
+    assert "--max-clips" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:
+        main(["export", smoke["run_id"], "--format", "tflite"])
+    assert exited.value.code == 2
+    assert "--format" in capsys.readouterr().err
+    experiment = MlflowClient().get_run(smoke["run_id"]).info.experiment_id
+    with mlflow.start_run(experiment_id=experiment):
+        bare = mlflow.active_run().info.run_id  # a run with neither a model nor an export
+    with pytest.raises(UsageError, match=f"--run {bare}: the run has no exported ONNX") as err:
+        onnx_for_run(bare)
+    assert f"`bench export {bare} --format onnx`" in str(err.value)
+    assert main(["export", bare, "--format", "onnx"]) == 2
+    assert "no logged 'force_model'" in capsys.readouterr().err
+    for name in ("model.txt", "model.onnx"):
+        (tmp_path / name).write_text("not a model")
+    for name, named in (("model.txt", "expected an exported force model"),
+                        ("none.onnx", "no such file"),
+                        ("model.onnx", "not an ONNX model")):  # fmt: skip
+        path = tmp_path / name
+        with pytest.raises(UsageError, match=re.escape(f"--model-file {path}: {named}")):
+            load_exported(path)
