@@ -1,0 +1,105 @@
+"""A logged force model serves from its own files: in a fresh virtualenv that holds only the
+model's requirements.txt (no `bench`, no project on the path), `mlflow models serve
+--env-manager local` answers `/invocations` with the forces the project's own
+`pyfunc.load_model(...).predict` gives (slow: the virtualenv installs torch)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import harness
+from bench.force_model import MODEL_NAME, example_clip
+from bench.train import prepare_data
+
+pytestmark = pytest.mark.slow
+
+SERVE_WAIT = 240  # seconds for the server to answer /ping
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _post(url: str, payload: dict) -> dict:
+    request = urllib.request.Request(url, data=json.dumps(payload).encode(),
+                                     headers={"Content-Type": "application/json"})  # fmt: skip
+    with urllib.request.urlopen(request, timeout=120) as response:
+        return json.loads(response.read())
+
+
+def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(store, tmp_path):
+    config = harness.resolve_config("tdl_simplified", profile="smoke")
+    outcome = harness.run(config, progress=False)
+    assert outcome.status == "FINISHED"
+    run = MlflowClient().get_run(outcome.run_id)
+    (output,) = run.outputs.model_outputs
+    model_id = MlflowClient().get_logged_model(output.model_id).model_id
+    assert MlflowClient().get_logged_model(model_id).name == MODEL_NAME
+    local = Path(mlflow.artifacts.download_artifacts(f"models:/{model_id}",
+                                                     dst_path=str(tmp_path / "model")))  # fmt: skip
+    # Three different real clips, and the forces the project's own loader gives them.
+    data = prepare_data(config, progress=False)
+    first = example_clip(data, config.window, config.image_size)
+    rng = np.random.default_rng(0)
+    clips = np.concatenate([first, first[:, :, ::-1].copy(),
+                            rng.integers(0, 256, first.shape, dtype=np.uint8)])  # fmt: skip
+    expected = mlflow.pyfunc.load_model(str(local)).predict(clips)
+
+    # A virtualenv of the model's requirements alone, outside the project.
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    env_dir = outside / "env"
+    subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True)
+    python, mlflow_cli = env_dir / "bin" / "python", env_dir / "bin" / "mlflow"
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    clean["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"  # activated
+    subprocess.run([str(python), "-m", "pip", "install", "-q", "-r",
+                    str(local / "requirements.txt")], check=True, cwd=outside, env=clean)  # fmt: skip
+    probe = subprocess.run([str(python), "-c", "import bench"], cwd=outside, env=clean,
+                           capture_output=True, text=True)  # fmt: skip
+    assert probe.returncode != 0 and "No module named 'bench'" in probe.stderr
+
+    port = _free_port()
+    log = (outside / "serve.log").open("w")
+    server = subprocess.Popen(
+        [str(mlflow_cli), "models", "serve", "-m", str(local), "--env-manager", "local",
+         "--host", "127.0.0.1", "-p", str(port)],
+        cwd=outside, env=clean, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + SERVE_WAIT
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=5):
+                    break
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                if server.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(
+                        f"the server did not answer:\n{(outside / 'serve.log').read_text()}"
+                    )
+                time.sleep(1.0)
+        answer = _post(f"http://127.0.0.1:{port}/invocations", {"inputs": clips.tolist()})
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=60)
+        log.close()
+    served = np.asarray(answer["predictions"], dtype=np.float64).reshape(-1)
+    assert served.shape == (3,)
+    np.testing.assert_allclose(served, expected, rtol=0, atol=1e-9)
+    assert len(set(np.round(expected, 6))) == 3  # three clips, three different forces
