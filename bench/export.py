@@ -383,7 +383,52 @@ def export_run(
         client.log_metric(run_id, f"export_{fmt}_max_abs_diff_n", float(diff))
         client.set_tag(run_id, f"bench.export.{fmt}", name)
         client.set_tag(run_id, f"bench.export.{fmt}.checked_on", checked_on)
+        if fmt == "onnx":
+            model_uri = log_onnx_model(run_id, path, clips[:1], force_model)
+            client.set_tag(run_id, "bench.export.onnx.model", model_uri)
     return ExportResult(copy, fmt, float(diff), len(clips), name, checked_on)
+
+
+#: Name of the logged ONNX model of a run (beside its pyfunc `force_model`).
+ONNX_MODEL_NAME = "force_model_onnx"
+
+
+def onnx_signature(window: int, image_size: int):
+    """uint8 clips (-1, 3, window, S, S) -> float32 forces (-1,) in newtons: the exported
+    graph's own types (the pyfunc model's output is float64)."""
+    from mlflow.models import ModelSignature
+    from mlflow.types import Schema, TensorSpec
+
+    clips = TensorSpec(np.dtype(np.uint8), (-1, 3, window, image_size, image_size), "clips")
+    force = TensorSpec(np.dtype(np.float32), (-1,), "force")
+    return ModelSignature(inputs=Schema([clips]), outputs=Schema([force]))
+
+
+def log_onnx_model(run_id: str, path: Path, example: np.ndarray, force_model) -> str:
+    """The ONNX file as an MLflow model of its own (the onnx flavor, served by ONNX Runtime
+    with no project code), linked to run `run_id` in the run's experiment; its URI."""
+    import mlflow
+    import mlflow.onnx
+    import onnx
+    from mlflow.models import Model
+
+    experiment_id = mlflow.MlflowClient().get_run(run_id).info.experiment_id
+    mlflow.set_experiment(experiment_id=experiment_id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        info = Model.log(
+            name=ONNX_MODEL_NAME,
+            flavor=mlflow.onnx,
+            run_id=run_id,
+            onnx_model=onnx.load(str(path)),
+            signature=onnx_signature(force_model.window, force_model.image_size),
+            input_example=np.ascontiguousarray(example),
+            metadata={
+                "bench.model": force_model.spec.get("model"),
+                "output": "force in newtons (float32)",
+            },  # fmt: skip
+        )
+    return info.model_uri
 
 
 def _download_force_model(uri: str, dst: Path, run_id: str):

@@ -579,6 +579,8 @@ def _cmd_stream(args: argparse.Namespace) -> int:
               "entry point)", file=sys.stderr)  # fmt: skip
         return 2
     summary = report.summary()
+    if report.interrupted:
+        print(f"stopped by Ctrl-C after {report.wall_s:.1f} s")
     print(_stream_summary(summary))
     print(f"wrote {args.out}")
     if args.log:

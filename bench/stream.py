@@ -174,6 +174,7 @@ class StreamReport:
     rows: list[dict] = field(default_factory=list)
     frames_read: int = 0
     wall_s: float = 0.0
+    interrupted: bool = False  # ended by Ctrl-C (the usual end of a camera stream)
 
     def count(self, status: str) -> int:
         return sum(1 for row in self.rows if row["status"] == status)
@@ -307,20 +308,23 @@ def run_stream(
             }, report)  # fmt: skip
 
     try:
-        if source.paced:
-            capture = _Capture(source, queue_size)
-            capture.start()
-            while True:
-                frames, lost, ended = capture.take(stall_timeout)
-                report.frames_read += len(frames) + len(lost)
-                if frames or lost:
-                    resolve(frames, lost)
-                if ended:
-                    break
-        else:
-            for index, image in enumerate(source.frames):
-                report.frames_read += 1
-                resolve([Frame(index, time.perf_counter(), image)], [])
+        try:
+            if source.paced:
+                capture = _Capture(source, queue_size)
+                capture.start()
+                while True:
+                    frames, lost, ended = capture.take(stall_timeout)
+                    report.frames_read += len(frames) + len(lost)
+                    if frames or lost:
+                        resolve(frames, lost)
+                    if ended:
+                        break
+            else:
+                for index, image in enumerate(source.frames):
+                    report.frames_read += 1
+                    resolve([Frame(index, time.perf_counter(), image)], [])
+        except KeyboardInterrupt:  # Ctrl-C ends a camera stream: report what was streamed
+            report.interrupted = True
         report.wall_s = time.perf_counter() - start
         if not first_full:
             raise StreamError(

@@ -98,7 +98,25 @@ def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smo
     assert {k for k in data.tags if k not in before.tags} == {
         "bench.export.onnx",
         "bench.export.onnx.checked_on",
+        "bench.export.onnx.model",
     }
+
+
+def test_the_onnx_export_is_a_logged_model_of_its_own_that_predicts_the_runs_forces(smoke):
+    import mlflow
+
+    uri = MlflowClient().get_run(smoke["run_id"]).data.tags["bench.export.onnx.model"]
+    info = mlflow.models.get_model_info(uri)
+    assert "onnx" in info.flavors and info.run_id == smoke["run_id"]
+    (clips,) = info.signature.inputs.inputs
+    assert clips.type == np.dtype(np.uint8) and clips.shape == (-1, 3, WINDOW, 32, 32)
+    (force,) = info.signature.outputs.inputs
+    assert force.type == np.dtype(np.float32)
+    logged = MlflowClient().get_logged_model(uri.removeprefix("models:/"))
+    assert logged.experiment_id == MlflowClient().get_run(smoke["run_id"]).info.experiment_id
+    out = mlflow.pyfunc.load_model(uri).predict(smoke["clips"])
+    forces = np.asarray(out["force"] if isinstance(out, dict) else out, dtype=np.float64)
+    np.testing.assert_allclose(forces.reshape(-1), smoke["expected"], rtol=0, atol=TOLERANCE)
 
 
 def test_onnx_of_the_run_predicts_the_runs_forces(smoke):
