@@ -126,6 +126,47 @@ def test_onnx_of_the_run_predicts_the_runs_forces(smoke):
     _assert_matches_the_run(engine, smoke)
 
 
+def _write_video(path, n_frames: int, size: int = 48) -> None:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (size, size))
+    assert writer.isOpened()
+    for _ in range(n_frames):
+        writer.write(rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
+    writer.release()
+
+
+def test_predict_on_onnxruntime_gives_the_eager_forces_of_the_same_frames(smoke, tmp_path, capsys):
+    import pandas as pd
+
+    video = tmp_path / "clip.mp4"
+    _write_video(video, 20)
+    run = smoke["run_id"]
+    traces = {}
+    for engine in ("torch", "onnxruntime"):
+        for stream in (False, True):
+            out = tmp_path / f"{engine}-{stream}.csv"
+            argv = ["predict", "--run", run, "--video", str(video), "--engine", engine,
+                    "--out", str(out), *(["--stream", "--full-window"] if stream else [])]  # fmt: skip
+            assert main(argv) == 0, capsys.readouterr().err
+            traces[engine, stream] = pd.read_csv(out)
+    printed = capsys.readouterr().out
+    assert "(onnxruntime, full window" in printed
+    eager = traces["torch", False]
+    assert eager["frame"].tolist() == list(range(WINDOW - 1, 20))
+    for key, trace in traces.items():
+        assert trace["frame"].tolist() == eager["frame"].tolist(), key
+        np.testing.assert_allclose(trace["force"], eager["force"], rtol=0, atol=TOLERANCE)
+    # the incremental path of this CNN + LSTM, through the same command, gives them too
+    out = tmp_path / "incremental.csv"
+    assert (
+        main(["predict", "--run", run, "--video", str(video), "--stream", "--out", str(out)]) == 0
+    )
+    assert "incremental (CNNLSTMRegressor)" in capsys.readouterr().out
+    np.testing.assert_allclose(pd.read_csv(out)["force"], eager["force"], rtol=0, atol=1e-5)
+
+
 def test_export_pt2_writes_a_copy_that_predicts_the_runs_forces(smoke, tmp_path, capsys):
     out = tmp_path / "copies" / "model.pt2"
     code = main(["export", smoke["run_id"], "--format", "pt2", "--out", str(out)])
