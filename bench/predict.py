@@ -144,19 +144,28 @@ def open_video(path: Path, image_size: int) -> tuple[Iterator[np.ndarray], float
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         raise UsageError(f"--video {path}: cannot be opened as a video")
+    return read_frames(capture, image_size), capture_fps(capture)
+
+
+def read_frames(capture, image_size: int) -> Iterator[np.ndarray]:
+    """The frames of an opened `cv2.VideoCapture` as the cache would hold them, until it
+    gives no more; the capture is released at the end."""
+    try:
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                return
+            yield to_model_frame(bgr, image_size)
+    finally:
+        capture.release()
+
+
+def capture_fps(capture) -> float:
+    """The frame rate an opened `cv2.VideoCapture` reports, or NaN when it reports none."""
+    import cv2
+
     fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
-
-    def frames() -> Iterator[np.ndarray]:
-        try:
-            while True:
-                ok, bgr = capture.read()
-                if not ok:
-                    return
-                yield to_model_frame(bgr, image_size)
-        finally:
-            capture.release()
-
-    return frames(), fps if fps > 0 else float("nan")
+    return fps if fps > 0 else float("nan")
 
 
 def dataset_segments(path: Path, *, allow_gaps: bool) -> tuple[pd.DataFrame, list[np.ndarray]]:
@@ -494,19 +503,8 @@ def stream_source(args: argparse.Namespace, image_size: int):
         if not capture.isOpened():
             raise UsageError(f"--camera {args.camera}: cannot be opened (no such camera, or "
                              "it is in use)")  # fmt: skip
-        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or float("nan")
-
-        def frames():
-            try:
-                while True:
-                    ok, bgr = capture.read()
-                    if not ok:
-                        return
-                    yield to_model_frame(bgr, image_size)
-            finally:
-                capture.release()
-
-        return Source(frames(), paced=True, name=f"--camera {args.camera}", fps=fps)
+        return Source(read_frames(capture, image_size), paced=True,
+                      name=f"--camera {args.camera}", fps=capture_fps(capture))  # fmt: skip
     frames, fps = open_video(args.video, image_size)
     rate = None
     if args.realtime:
