@@ -18,8 +18,9 @@ nothing else running, on 1 and on 2 threads:
 - incremental: where the model encodes each frame on its own (`bench.incremental`), one new
   frame encoded and the temporal head run per force, eager fp32.
 
-Each cell: 3 warm-up calls, then calls until `--budget-s` seconds or 200 calls (at least
-`--min-calls`), each a new frame's force; p50 and p99 in ms per frame. "Sustains" is the
+Each cell: 3 warm-up calls (1 for a call over half a second), then calls until `--budget-s`
+seconds or 200 calls (at least `--min-calls`, 3 for a call over a second), each a new
+frame's force; p50 and p99 in ms per frame. "Sustains" is the
 highest camera rate at which 99 % of frames are done before the next one arrives,
 1000 / p99, with every frame computed. The weights are untrained (seeded): the time of a
 forward pass does not depend on them. The FLOPs per clip (`bench.timing.count_gflops`)
@@ -101,8 +102,16 @@ def force_model(name: str, size: int, width: float, amp: str) -> ForceModel:
 
 
 def time_calls(step, budget_s: float, min_calls: int) -> np.ndarray:
-    for _ in range(3):
+    """Milliseconds of each timed call: after warm-up (3 calls, 1 when a call takes over
+    half a second), until `budget_s` or 200 calls, at least `min_calls` (3 for calls over a
+    second: the p99 of a slow model is then its slowest call)."""
+    started = time.perf_counter()
+    step()
+    first = time.perf_counter() - started
+    for _ in range(2 if first < 0.5 else 0):
         step()
+    if first > 1.0:
+        min_calls = min(min_calls, 3)
     times = []
     start = time.perf_counter()
     while len(times) < 200 and (len(times) < min_calls or time.perf_counter() - start < budget_s):
@@ -181,6 +190,11 @@ def measure_model(name, size_name, threads_list, budget_s, min_calls, bf16, tmp)
                 "model": name, "size": size_name, "engine": engine, "threads": threads,
                 "p50_ms": p50, "p99_ms": p99, "calls": len(ms), "sustains_fps": 1e3 / p99,
                 "gflops": gflops, "export_s": export_s,
+                # one force's FLOPs: the clip; incremental, a CNN+LSTM encodes one frame of
+                # its window per force (the LSTM head is left out), a last-frame CNN's clip
+                # is already one frame
+                "force_gflops": gflops / WINDOW
+                if engine == "incremental" and parts.context > 1 else gflops,
             })  # fmt: skip
             print(f"{name:20s} {size_name:5s} {engine:12s} {threads}t  p50 {p50:8.2f} ms  "
                   f"p99 {p99:8.2f} ms  ({len(ms)} calls)", flush=True)  # fmt: skip
@@ -256,7 +270,38 @@ def render(rows, args, machine, wall_min) -> str:
         lines.append(f"| {name} | {size_name} | {r['engine']} | {r['threads']} | "
                      f"{r['p99_ms']:.2f} | {r['sustains_fps']:.1f} | {ok} |")  # fmt: skip
     lines.append("")
+    lines += verdict(best, machine)
     return "\n".join(lines)
+
+
+def verdict(best: dict, machine: dict) -> list[str]:
+    """What stands between each model's best engine and the camera's rate, in numbers:
+    the FLOPs of one force against what the cores compute per second."""
+    budget_ms = 1e3 / CAMERA_FPS
+    peak = max(machine["gflops"].values())
+    lines = [f"## Can {CAMERA_FPS:.0f} fps be reached here?", ""]
+    reached = [f"{n} ({s})" for (n, s), r in best.items() if r["p99_ms"] < budget_ms]
+    lines.append(f"Reached (p99 under {budget_ms:.2f} ms, best engine): "
+                 f"{', '.join(reached) if reached else 'none'}.")  # fmt: skip
+    lines.append("")
+    for (name, size_name), r in best.items():
+        if r["p99_ms"] < budget_ms:
+            continue
+        # the FLOPs one force costs: the whole clip, or one frame's encoding for incremental
+        per_force = r["force_gflops"]
+        needed = per_force / (budget_ms / 1e3)
+        lines.append(
+            f"- {name} ({size_name}): best {r['engine']} on {r['threads']} thread(s), p99 "
+            f"{r['p99_ms']:.2f} ms = {r['sustains_fps']:.0f} fps. One force costs "
+            f"{per_force:.3g} GFLOP"
+            f"; {budget_ms:.2f} ms per force needs {needed:.0f} GFLOP/s, against "
+            f"{peak:.0f} measured (matmul) here: "
+            + ("out of reach of these cores at any efficiency." if needed > peak else
+               f"within the cores' peak, so the gap ({r['p99_ms'] / budget_ms:.1f}x) is "
+               "overhead and efficiency, not arithmetic.")
+        )  # fmt: skip
+    lines.append("")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
