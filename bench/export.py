@@ -417,10 +417,12 @@ def log_onnx_model(run_id: str, path: Path, example: np.ndarray, force_model) ->
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         info = Model.log(
+            artifact_path=None,  # MLflow 3 names a model by `name`
             name=ONNX_MODEL_NAME,
             flavor=mlflow.onnx,
             run_id=run_id,
             onnx_model=onnx.load(str(path)),
+            onnx_execution_providers=["CPUExecutionProvider"],  # the graph was checked there
             signature=onnx_signature(force_model.window, force_model.image_size),
             input_example=np.ascontiguousarray(example),
             metadata={
