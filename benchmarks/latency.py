@@ -51,7 +51,7 @@ from bench.force_model import ForceModel  # noqa: E402
 from bench.incremental import IncrementalForce, incremental_parts  # noqa: E402
 from bench.registry import create_model, list_models  # noqa: E402
 from bench.runtime import Runtime  # noqa: E402
-from bench.timing import count_gflops  # noqa: E402
+from bench.timing import count_gflops, model_summary  # noqa: E402
 
 SIZES = {"quick": (32, 0.125), "paper": (112, 1.0)}
 WINDOW = 32
@@ -202,7 +202,7 @@ def measure_model(name, size_name, threads_list, budget_s, min_calls, bf16, tmp)
     return rows
 
 
-def render(rows, args, machine, wall_min) -> str:
+def render(rows, args, machine, wall_min, untimed=()) -> str:
     import torch as _torch
 
     try:
@@ -271,6 +271,17 @@ def render(rows, args, machine, wall_min) -> str:
                      f"{r['p99_ms']:.2f} | {r['sustains_fps']:.1f} | {ok} |")  # fmt: skip
     lines.append("")
     lines += verdict(best, machine)
+    if untimed:
+        budget_s = 1 / CAMERA_FPS
+        peak = max(machine["gflops"].values())
+        lines += ["## Not timed (`--untimed-over`): the FLOPs alone rule the camera's rate out",
+                  "", "| model | size | GFLOPs / clip | floor ms (2 t) | GFLOP/s for "
+                  f"{CAMERA_FPS:.0f} fps |", "|---|---|---:|---:|---:|"]  # fmt: skip
+        for name, size_name, gflops in untimed:
+            lines.append(f"| {name} | {size_name} | {gflops:.1f} | "
+                         f"{gflops / machine['gflops'][2] * 1e3:.0f} | "
+                         f"{gflops / budget_s:,.0f} (measured peak {peak:.0f}) |")  # fmt: skip
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -312,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget-s", type=float, default=1.5, help="seconds per cell")
     parser.add_argument("--min-calls", type=int, default=5)
     parser.add_argument("--out", type=Path, default=None, help="write the Markdown report")
+    parser.add_argument("--untimed-over", type=float, default=None, metavar="GFLOPS",
+                        help="list models over GFLOPS per clip with their FLOP floor only, "
+                        "untimed (their arithmetic alone rules out the camera's rate)")  # fmt: skip
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     models = args.models or [m for m in list_models() if not m.startswith("_")]
@@ -323,13 +337,19 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"{machine['cpu']}: {machine['gflops'][1]:.1f} GFLOP/s on 1 thread, "
           f"{machine['gflops'][2]:.1f} on 2; native bf16: {machine['bf16']}")  # fmt: skip
-    rows = []
+    rows, untimed = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for size_name in args.sizes:
             for name in models:
+                size, width = SIZES[size_name]
+                gflops = model_summary(name, window=WINDOW, image_size=size, width=width)["gflops"]
+                if args.untimed_over is not None and gflops > args.untimed_over:
+                    untimed.append((name, size_name, gflops))
+                    print(f"{name:20s} {size_name:5s} untimed: {gflops:.1f} GFLOPs per clip")
+                    continue
                 rows += measure_model(name, size_name, args.threads, args.budget_s,
                                       args.min_calls, machine["bf16"], tmp)  # fmt: skip
-    report = render(rows, args, machine, (time.perf_counter() - started) / 60)
+    report = render(rows, args, machine, (time.perf_counter() - started) / 60, untimed)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(report)
