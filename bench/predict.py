@@ -350,6 +350,12 @@ def register(subparsers) -> None:
                    "--model-uri FILE.onnx")  # fmt: skip
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads of the engine (default: the library's own)")  # fmt: skip
+    _add_stream_arguments(p)
+    p.set_defaults(func=_cmd_predict)
+
+
+def _add_stream_arguments(p) -> None:
+    """`bench predict`'s streaming options (`bench.stream`)."""
     live = p.add_argument_group(
         "streaming", "one force per frame as frames arrive (bench.stream): --video or --camera"
     )
@@ -373,7 +379,6 @@ def register(subparsers) -> None:
     live.add_argument("--log", action="store_true",
                       help="record the stream as an MLflow run (experiment visforce-stream): "
                       "latency percentiles, frame counts, the CSV")  # fmt: skip
-    p.set_defaults(func=_cmd_predict)
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
