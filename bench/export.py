@@ -411,10 +411,13 @@ def log_onnx_model(run_id: str, path: Path, example: np.ndarray, force_model) ->
     import mlflow.onnx
     import onnx
     from mlflow.models import Model
+    from mlflow.tracking import fluent
 
     experiment_id = mlflow.MlflowClient().get_run(run_id).info.experiment_id
-    mlflow.set_experiment(experiment_id=experiment_id)
-    with warnings.catch_warnings():
+    previous = fluent._active_experiment_id  # the caller's active experiment, put back below
+    fluent._active_experiment_id = experiment_id  # the model belongs to the run's experiment
+    with warnings.catch_warnings(), contextlib.ExitStack() as restore:
+        restore.callback(setattr, fluent, "_active_experiment_id", previous)
         warnings.simplefilter("ignore")
         info = Model.log(
             artifact_path=None,  # MLflow 3 names a model by `name`

@@ -614,8 +614,10 @@ def _log_stream(args, model, source, path: str, summary: dict[str, float]) -> st
     from bench.tracking import open_store
 
     open_store()
-    mlflow.set_experiment(STREAM_EXPERIMENT)
-    with mlflow.start_run(run_name=f"stream {source.name}") as run:
+    client = mlflow.MlflowClient()
+    known = client.get_experiment_by_name(STREAM_EXPERIMENT)
+    experiment_id = known.experiment_id if known else client.create_experiment(STREAM_EXPERIMENT)
+    with mlflow.start_run(experiment_id=experiment_id, run_name=f"stream {source.name}") as run:
         mlflow.log_params({
             "model_uri": model.uri, "source": source.name, "engine": args.engine,
             "path": path, "window": model.window, "image_size": model.image_size,
