@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 
@@ -123,5 +124,23 @@ def main(argv: list[str] | None = None) -> int:
         return 143 if terminated else 130
 
 
+def entry() -> None:
+    """The `bench` command (and `python -m bench`): `main`, then its exit status.
+
+    A command stopped by Ctrl-C, SIGTERM or SIGHUP has recorded everything by the time
+    `main` returns (the run ended KILLED, its checkpoint and resume command written, any
+    server stopped), so it leaves at once, streams flushed, without interpreter teardown:
+    a library thread (torch, arrow) torn down mid-flight at exit could otherwise turn an
+    orderly 143 or 130 into an abort.
+    """
+    code = main()
+    if code in (130, 143):
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
