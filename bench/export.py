@@ -411,19 +411,23 @@ def log_onnx_model(run_id: str, path: Path, example: np.ndarray, force_model) ->
     import mlflow.onnx
     import onnx
     from mlflow.models import Model
-    from mlflow.tracking import fluent
 
-    experiment_id = mlflow.MlflowClient().get_run(run_id).info.experiment_id
-    previous = fluent._active_experiment_id  # the caller's active experiment, put back below
-    fluent._active_experiment_id = experiment_id  # the model belongs to the run's experiment
-    with warnings.catch_warnings(), contextlib.ExitStack() as restore:
-        restore.callback(setattr, fluent, "_active_experiment_id", previous)
+    run = mlflow.MlflowClient().get_run(run_id)
+    # Created here, in the run's experiment, rather than by `Model.log`, which would file it
+    # under the process's active experiment (and `set_experiment` would change that for the
+    # caller).
+    logged = mlflow.initialize_logged_model(
+        name=ONNX_MODEL_NAME, source_run_id=run_id, experiment_id=run.info.experiment_id,
+        params={key: str(value) for key, value in run.data.params.items()},
+    )  # fmt: skip
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         info = Model.log(
             artifact_path=None,  # MLflow 3 names a model by `name`
             name=ONNX_MODEL_NAME,
             flavor=mlflow.onnx,
             run_id=run_id,
+            model_id=logged.model_id,
             onnx_model=onnx.load(str(path)),
             onnx_execution_providers=["CPUExecutionProvider"],  # the graph was checked there
             signature=onnx_signature(force_model.window, force_model.image_size),

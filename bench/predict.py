@@ -611,13 +611,10 @@ def _log_stream(args, model, source, path: str, summary: dict[str, float]) -> st
     """One MLflow run in STREAM_EXPERIMENT: the stream's settings, its figures, its CSV."""
     import mlflow
 
-    from bench.tracking import open_store
+    from bench.tracking import experiment_id
 
-    open_store()
-    client = mlflow.MlflowClient()
-    known = client.get_experiment_by_name(STREAM_EXPERIMENT)
-    experiment_id = known.experiment_id if known else client.create_experiment(STREAM_EXPERIMENT)
-    with mlflow.start_run(experiment_id=experiment_id, run_name=f"stream {source.name}") as run:
+    with mlflow.start_run(experiment_id=experiment_id(STREAM_EXPERIMENT),
+                          run_name=f"stream {source.name}") as run:  # fmt: skip
         mlflow.log_params({
             "model_uri": model.uri, "source": source.name, "engine": args.engine,
             "path": path, "window": model.window, "image_size": model.image_size,
