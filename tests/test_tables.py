@@ -478,6 +478,14 @@ def test_table3_reads_each_medium_and_checks_predictions(fake, store):
         assert frame.loc[medium, "r2"] == logged[f"test_r2_{medium}"]
     assert frame.loc["papercup", "rmse_paper"] == 0.0381
     assert list(frame.columns).count("infer_s") == 0  # Table 3 has no inference column
+    # The narrow table's RMSE is the medium's (normalised), never the run's whole test fold
+    # in newtons: that one number would repeat on all four rows.
+    assert frame["rmse_newton"].isna().all()
+    first = (store / "results" / "smoke" / "table3.md").read_text().split("## All numbers")[0]
+    assert "RMSE (N)" not in first
+    for medium in OBJECTS:
+        cells = f"| {logged[f'test_r2_{medium}']:.3f} | {logged[f'test_rmse_{medium}']:.3f} |"
+        assert cells in first, (medium, first)
 
     # A logged per-medium metric that disagrees with predictions.csv is not shown.
     from mlflow.tracking import MlflowClient
@@ -690,6 +698,11 @@ def test_holdout_and_grouped_tables_on_smoke(fake, store):
     assert {c.split for c in fake.trainings[before:]} >= {"condition:object=sponge"}
     text = held.read_text()
     assert "A table of ours" in text and "| tdl_simplified-objectsponge |" in text
+    # Every row holds out its own condition: the header says so, not the default split.
+    assert (
+        "- Split: per row (each row's `split=`, in its configuration) (protocol tag mixed" in text
+    )
+    assert "- Split: grouped (protocol tag grouped" in md.read_text()
 
 
 def test_the_first_table_is_the_answer_at_a_glance(fake, store):

@@ -107,9 +107,22 @@ def _identity(result: RowResult) -> dict[str, Any]:
     return record
 
 
+def _split_line(split: str, results: list[RowResult]) -> str:
+    """The header's split: the regeneration's, or "per row" where rows carry their own
+    (the hold-out table: each row's `split=` is in its configuration)."""
+    own = [r.row.split is not None for r in results]
+    if not any(own):
+        return split
+    if all(own):
+        return "per row (each row's `split=`, in its configuration)"
+    return f"per row (each row's `split=`, in its configuration; {split} where none)"
+
+
 def _newton_rmse(result: RowResult) -> list[float]:
     """The FINISHED seeds' test RMSE in newtons (`test_rmse_newton`), in seed order; empty
     when a run has none (a table read per medium, or runs logged before it existed)."""
+    if result.row.medium is not None:  # the run's whole test fold is not this medium's
+        return []
     values = [a.run.data.metrics.get("test_rmse_newton") for a in result.finished]
     return [] if not values or None in values else values
 
@@ -209,7 +222,8 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
             else f"its budget of {profile.epochs} epochs is spent (no stopping rule)"
         ),
         f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
-        f"- Split: {book.split} (protocol tag {tag('bench.split')}, split hash "
+        f"- Split: {_split_line(book.split, results)} (protocol tag {tag('bench.split')}, "
+        f"split hash "
         f"{tag('bench.split_hash')})",
         f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
