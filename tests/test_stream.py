@@ -141,7 +141,14 @@ def test_a_stalled_source_stops_with_a_complete_csv(tmp_path):
         run_stream(source, WindowPredictor(_last_frame_mean, 4), out=out, stall_timeout=0.3)
     rows = _read(out)
     assert [int(r["frame"]) for r in rows] == list(range(3, 10))
-    assert all(r["status"] == "computed" and r["force"] != "" for r in rows)
+    # Which frames before the stall are computed and which dropped depends on how the
+    # threads are scheduled (keep-newest drops those that arrive while the model is busy).
+    # The newest one before the stall is always computed: nothing newer arrives for 1.5 s.
+    assert {r["status"] for r in rows} <= {"computed", "dropped"}
+    assert rows[-1]["status"] == "computed"
+    computed = [r for r in rows if r["status"] == "computed"]
+    assert all(float(r["force"]) == int(r["frame"]) for r in computed)
+    assert all(r["force"] == "" for r in rows if r["status"] == "dropped")
 
 
 def test_a_stream_that_ends_before_its_first_window_names_the_source(tmp_path):
