@@ -40,7 +40,8 @@ FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
 
 
 def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | None) -> list[dict]:
-    """The FINISHED run of each (model, seed, sets) of `wanted`, as {"run_id", metrics...}.
+    """The FINISHED run of each (model, seed, sets) of `wanted`, as {"run_id", metrics...}
+    (an imported run: its original id).
 
     Configurations without one are trained first: `jobs` (default: one per usable core for
     a one-thread profile) local submitit jobs at a time, longest first, or in this process
@@ -62,7 +63,9 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
         outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
-        results.append({**run.data.metrics, **outcome.metrics, "run_id": outcome.run_id,
+        # An imported run is named by its original id, as the tables name it.
+        shown = run.data.tags.get("bench.source_run_id") or outcome.run_id
+        results.append({**run.data.metrics, **outcome.metrics, "run_id": shown,
                         "tags": run.data.tags, "params": run.data.params})  # fmt: skip
     return results
 
