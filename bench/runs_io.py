@@ -72,6 +72,12 @@ class ExportedRun:
         return self.meta["run_id"]
 
 
+def original_id(run) -> str:
+    """The id a report names `run` by: an imported run's original id (`SOURCE_TAG`), else
+    its own, so a report names the same run in every store it is rendered from."""
+    return run.data.tags.get(SOURCE_TAG) or run.info.run_id
+
+
 # --------------------------------------------------------------------------- export
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from bench import harness
 from bench.config import PROFILES
+from bench.runs_io import original_id
 from bench.tables import parallel
 from bench.tracking import git_commit
 
@@ -63,9 +64,7 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
         outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
-        # An imported run is named by its original id, as the tables name it.
-        shown = run.data.tags.get("bench.source_run_id") or outcome.run_id
-        results.append({**run.data.metrics, **outcome.metrics, "run_id": shown,
+        results.append({**run.data.metrics, **outcome.metrics, "run_id": original_id(run),
                         "tags": run.data.tags, "params": run.data.params})  # fmt: skip
     return results
 

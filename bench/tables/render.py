@@ -223,8 +223,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         ),
         f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
         f"- Split: {_split_line(book.split, results)} (protocol tag {tag('bench.split')}, "
-        f"split hash "
-        f"{tag('bench.split_hash')})",
+        f"split hash {tag('bench.split_hash')})",
         f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "

@@ -17,6 +17,7 @@ from typing import Any
 import pandas as pd
 
 from bench.config import PROFILES
+from bench.runs_io import original_id
 from bench.tables.declarations import Row, Table
 
 # `bench.harness` is imported in the functions that call it: it loads torch and the recipe,
@@ -47,9 +48,9 @@ class Attempt:
 
     @property
     def shown_id(self) -> str | None:
-        """The run id a table names: an imported run's original id (`bench.source_run_id`),
-        so a table names the same run in every store it is rendered from."""
-        return self.tag("bench.source_run_id") or self.run_id
+        """The run id a table names (`bench.runs_io.original_id`); without a run, the id
+        the harness gave (or None)."""
+        return self.run_id if self.run is None else original_id(self.run)
 
 
 @dataclass
