@@ -332,18 +332,32 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
         f"- resume: `{resume_command(config, run_id)}`",
     ]))  # fmt: skip
     client = mlflow.MlflowClient()
-    experiment = client.get_experiment(exp_id)
-    if "mlflow.note.content" not in experiment.tags:
-        # Plain text: the experiments list shows it unrendered.
-        client.set_experiment_tag(exp_id, "mlflow.note.content", (
-            f"visforce-bench runs, created for the {profile.name} profile "
-            f"({description}). One run per configuration (model and its arguments, "
-            "window, split, seed, settings), each with its test metrics, timings, "
-            "loss_curve.png (Figure 3), trace.png (Figure 4) and best weights. Tables are "
-            f"built from its FINISHED runs: bench table N --profile {profile.name}."
-        ))  # fmt: skip
-    if "mlflow.experimentKind" not in experiment.tags:  # the UI's classic training view
-        client.set_experiment_tag(exp_id, "mlflow.experimentKind", "custom_model_development")
+    # Plain text: the experiments list shows it unrendered.
+    _tag_experiment_once(client, exp_id, "mlflow.note.content", (
+        f"visforce-bench runs, created for the {profile.name} profile "
+        f"({description}). One run per configuration (model and its arguments, "
+        "window, split, seed, settings), each with its test metrics, timings, "
+        "loss_curve.png (Figure 3), trace.png (Figure 4) and best weights. Tables are "
+        f"built from its FINISHED runs: bench table N --profile {profile.name}."
+    ))  # fmt: skip
+    # The UI's classic training view.
+    _tag_experiment_once(client, exp_id, "mlflow.experimentKind", "custom_model_development")
+
+
+def _tag_experiment_once(client, exp_id: str, key: str, value: str) -> None:
+    """Set the experiment's tag `key` unless it has one. Runs that start at once in a new
+    experiment all find it untagged; on a shared store (PostgreSQL) all but the first then
+    fail with a duplicate key. A loser finds the winner's tag and leaves it; an error that
+    leaves the tag unset is raised."""
+    from mlflow.exceptions import MlflowException
+
+    if key in client.get_experiment(exp_id).tags:
+        return
+    try:
+        client.set_experiment_tag(exp_id, key, value)
+    except MlflowException:
+        if key not in client.get_experiment(exp_id).tags:
+            raise
 
 
 def _tags(config: RunConfig, data: PreparedData, runtime, chash: str, code: str, run_id: str):

@@ -150,3 +150,38 @@ def test_dataset_input_survives_a_racing_run(monkeypatch):
     monkeypatch.setattr(mlflow, "log_input", always)
     harness._log_dataset_input("dataset", "random", "c0ffee", attempts=3)
     assert tags["bench.dataset_input_error"] == "RuntimeError: store down"
+
+
+class _RacedClient:
+    """An MLflow client whose experiment another process tags between our read and our
+    write, as four runs starting at once in a new experiment do on PostgreSQL."""
+
+    def __init__(self, winner: dict[str, str] | None):
+        self.tags: dict[str, str] = {}
+        self.winner, self.writes = winner, []
+
+    def get_experiment(self, exp_id):
+        return type("Experiment", (), {"tags": dict(self.tags)})()
+
+    def set_experiment_tag(self, exp_id, key, value):
+        from mlflow.exceptions import MlflowException
+
+        self.writes.append(key)
+        if self.winner is not None:
+            self.tags.update(self.winner)
+        raise MlflowException('duplicate key value violates unique constraint "experiment_tag_pk"')
+
+
+def test_an_experiment_tag_lost_to_a_racing_run_keeps_the_winners():
+    from mlflow.exceptions import MlflowException
+
+    raced = _RacedClient(winner={"mlflow.note.content": "the other run's"})
+    harness._tag_experiment_once(raced, "1", "mlflow.note.content", "ours")
+    assert raced.tags == {"mlflow.note.content": "the other run's"}
+    assert raced.writes == ["mlflow.note.content"]
+    # Already tagged: nothing is written.
+    harness._tag_experiment_once(raced, "1", "mlflow.note.content", "ours")
+    assert raced.writes == ["mlflow.note.content"]
+    # A failure that leaves the tag unset is not swallowed.
+    with pytest.raises(MlflowException, match="duplicate key"):
+        harness._tag_experiment_once(_RacedClient(winner=None), "1", "mlflow.note.content", "x")
