@@ -332,8 +332,9 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
         f"- resume: `{resume_command(config, run_id)}`",
     ]))  # fmt: skip
     client = mlflow.MlflowClient()
+    tags = client.get_experiment(exp_id).tags
     # Plain text: the experiments list shows it unrendered.
-    _tag_experiment_once(client, exp_id, "mlflow.note.content", (
+    _tag_experiment_once(client, exp_id, tags, "mlflow.note.content", (
         f"visforce-bench runs, created for the {profile.name} profile "
         f"({description}). One run per configuration (model and its arguments, "
         "window, split, seed, settings), each with its test metrics, timings, "
@@ -341,17 +342,19 @@ def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id
         f"built from its FINISHED runs: bench table N --profile {profile.name}."
     ))  # fmt: skip
     # The UI's classic training view.
-    _tag_experiment_once(client, exp_id, "mlflow.experimentKind", "custom_model_development")
+    _tag_experiment_once(client, exp_id, tags, "mlflow.experimentKind",
+                         "custom_model_development")  # fmt: skip
 
 
-def _tag_experiment_once(client, exp_id: str, key: str, value: str) -> None:
-    """Set the experiment's tag `key` unless it has one. Runs that start at once in a new
-    experiment all find it untagged; on a shared store (PostgreSQL) all but the first then
-    fail with a duplicate key. A loser finds the winner's tag and leaves it; an error that
-    leaves the tag unset is raised."""
+def _tag_experiment_once(client, exp_id: str, tags: dict, key: str, value: str) -> None:
+    """Set the experiment's tag `key` unless its `tags` (read once by the caller) have it.
+    Runs that start at once in a new experiment all find it untagged; on a shared store
+    (PostgreSQL) all but the first then fail with a duplicate key. A loser reads the
+    experiment again, finds the winner's tag and leaves it; an error that leaves the tag
+    unset is raised."""
     from mlflow.exceptions import MlflowException
 
-    if key in client.get_experiment(exp_id).tags:
+    if key in tags:
         return
     try:
         client.set_experiment_tag(exp_id, key, value)

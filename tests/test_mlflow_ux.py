@@ -176,12 +176,12 @@ def test_an_experiment_tag_lost_to_a_racing_run_keeps_the_winners():
     from mlflow.exceptions import MlflowException
 
     raced = _RacedClient(winner={"mlflow.note.content": "the other run's"})
-    harness._tag_experiment_once(raced, "1", "mlflow.note.content", "ours")
+    harness._tag_experiment_once(raced, "1", {}, "mlflow.note.content", "ours")
     assert raced.tags == {"mlflow.note.content": "the other run's"}
     assert raced.writes == ["mlflow.note.content"]
     # Already tagged: nothing is written.
-    harness._tag_experiment_once(raced, "1", "mlflow.note.content", "ours")
+    harness._tag_experiment_once(raced, "1", raced.tags, "mlflow.note.content", "ours")
     assert raced.writes == ["mlflow.note.content"]
     # A failure that leaves the tag unset is not swallowed.
     with pytest.raises(MlflowException, match="duplicate key"):
-        harness._tag_experiment_once(_RacedClient(winner=None), "1", "mlflow.note.content", "x")
+        harness._tag_experiment_once(_RacedClient(winner=None), "1", {}, "mlflow.note.content", "x")
