@@ -1,18 +1,44 @@
-"""Developer and user entry points: `nox -s tests`, `nox -s lint`, `nox -s table1` ... `tables`."""
+"""Developer and user entry points: `nox -s tests`, `nox -s fast`, `nox -s lint`,
+`nox -s table1` ... `tables`."""
 
 import os
+import sys
+from pathlib import Path
 
 import nox
 
 nox.options.reuse_existing_virtualenvs = True
 nox.options.sessions = ["tests", "lint"]
 
+#: The tiers (docs/testing.md): the fast tier is every test not marked `slow`, spread over
+#: both cores test by test. Each prints its 30 slowest tests, so a test that has grown slow
+#: shows in every run.
+FAST_TIER = ("-m", "not slow", "-n", "2", "--timeout", "120", "--durations", "30")
+#: The slow tier on both cores, each test file on one worker (its module fixtures and the
+#: shared stores of tests/stores.py are built once), with each test's time bounded.
+SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--timeout", "900",
+             "--durations", "30")  # fmt: skip
+#: The virtualenv of the `tests` session, which `fast` runs in too.
+TESTS_VENV = Path(".nox") / "tests"
+
 
 @nox.session(reuse_venv=True)
 def tests(session: nox.Session) -> None:
-    """Run the test suite (CPU, synthetic data made by the tests)."""
+    """Run the whole test suite as CI does: the fast tier, then the slow tier on 2 cores."""
     session.install("-e", ".[dev]")
-    session.run("pytest", *session.posargs)
+    # With arguments that select tests of one tier only, the other collects none (exit 5).
+    codes = [0, 5] if session.posargs else [0]
+    session.run("pytest", *FAST_TIER, *session.posargs, success_codes=codes)
+    session.run("pytest", *SLOW_TIER, *session.posargs, success_codes=codes)
+
+
+@nox.session(venv_backend="none")
+def fast(session: nox.Session) -> None:
+    """Run the fast tier alone (the tests not marked slow), in the `tests` virtualenv."""
+    python = TESTS_VENV / "bin" / "python"
+    if not python.exists():  # made once, by the session that owns it
+        session.run(sys.executable, "-m", "nox", "-s", "tests", "--install-only", external=True)
+    session.run(str(python), "-m", "pytest", *FAST_TIER, *session.posargs, external=True)
 
 
 @nox.session(reuse_venv=True)

@@ -2,9 +2,16 @@
 
 The session gets one store and one cache (`_isolated_environment`). A test that needs a store
 of its own asks for `store` (or, for a module that trains once and tests many times,
-`module_store`). Tests that register models ask for `toy_model` (a small model file) or
-`registry_guard` (the registry, the plug-in state and the modules they import, put back
-afterwards).
+`module_store`): its cache starts with the smoke dataset, its frames and its split already
+made (`smoke_data`). A test that needs trained smoke runs asks for `smoke_runs` (the shared
+trained store, to read only) or `trained_store` / `module_trained_store` (a copy of it, to
+write); see tests/stores.py and docs/testing.md. Tests that register models ask for
+`toy_model` (a small model file) or `registry_guard` (the registry, the plug-in state and the
+modules they import, put back afterwards).
+
+Tiers (docs/testing.md): a test is `slow` when it took over 5 s in the measured durations, or
+when it asks for a trained store (whose first build trains every smoke table); `nox -s fast`
+runs the rest.
 """
 
 from __future__ import annotations
@@ -14,6 +21,18 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import stores  # tests/stores.py (rootdir-relative: tests/ is on sys.path)
+
+#: Fixtures whose first use trains the smoke tables: a test asking for one is slow.
+TRAINED_FIXTURES = frozenset(
+    {"smoke_template", "smoke_runs", "trained_store", "module_trained_store"}
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if TRAINED_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -27,26 +46,80 @@ def _isolated_environment(tmp_path_factory):
     mp.undo()
 
 
-def _own_store(mp: pytest.MonkeyPatch, root: Path) -> Path:
+def _own_store(mp: pytest.MonkeyPatch, root: Path, template: Path | None = None) -> Path:
     """`root` as cwd (MLflow's default artifact root is relative to it), holding the SQLite
-    tracking store and the caches."""
+    tracking store and the caches; a copy of the store `template` when given."""
+    if template is not None:
+        stores.clone_store(template, root)
     mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
     mp.setenv("VISFORCE_CACHE", str(root / "cache"))
     mp.chdir(root)
     return root
 
 
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory) -> Path:
+    """The shared data store (tests/stores.py): an empty tracking database, and the smoke
+    dataset, its frames and its split in its cache, made once per test run. Copied, never
+    written: `store` copies it."""
+    return stores.build_once(stores.shared_root(tmp_path_factory) / "smoke-data",
+                             stores.build_data_store)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def smoke_template(tmp_path_factory, smoke_data) -> Path:
+    """The shared trained smoke store (tests/stores.py, `TRAINED`), built once per test run.
+    Never changed: tests read it through `smoke_runs` or change a copy of it."""
+    folder = stores.shared_root(tmp_path_factory) / "smoke-runs"
+    return stores.build_once(folder, lambda root: stores.build_trained_store(root, smoke_data))
+
+
 @pytest.fixture
-def store(tmp_path, monkeypatch) -> Path:
-    """The test's own folder as cwd, with its own SQLite tracking store and cache."""
+def smoke_runs(smoke_template, monkeypatch) -> Path:
+    """The shared trained smoke store as the test's cwd, tracking store and cache, to read
+    only: a test that writes a run, a tag or a file into a store asks for `trained_store`.
+    The test fails if the tracking database changed while it ran."""
+    database = smoke_template / "mlflow.db"
+    before = database.read_bytes()
+    _own_store(monkeypatch, smoke_template)
+    yield smoke_template
+    assert database.read_bytes() == before, "a test given smoke_runs to read wrote into it"
+
+
+@pytest.fixture
+def trained_store(smoke_template, tmp_path, monkeypatch) -> Path:
+    """`store`, holding a copy of the trained smoke store: the test's to change."""
+    return _own_store(monkeypatch, stores.clone_store(smoke_template, tmp_path / "store"))
+
+
+@pytest.fixture(scope="module")
+def module_trained_store(smoke_template, tmp_path_factory) -> Path:
+    """`trained_store` shared by the tests of one module."""
+    mp = pytest.MonkeyPatch()
+    yield _own_store(mp, stores.clone_store(smoke_template, tmp_path_factory.mktemp("trained")))
+    mp.undo()
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch, smoke_data) -> Path:
+    """The test's own folder as cwd, with its own SQLite tracking store and cache: a copy of
+    the data store (`smoke_data`), so the smoke dataset, its frames and the database's
+    schema are there already."""
+    return _own_store(monkeypatch, tmp_path, smoke_data)
+
+
+@pytest.fixture
+def new_store(tmp_path, monkeypatch) -> Path:
+    """`store` with nothing made yet: no tracking database, an empty cache. For a test of
+    what the first command on a machine makes."""
     return _own_store(monkeypatch, tmp_path)
 
 
 @pytest.fixture(scope="module")
-def module_store(tmp_path_factory) -> Path:
+def module_store(tmp_path_factory, smoke_data) -> Path:
     """`store` shared by the tests of one module: what one test trains, the next finds."""
     mp = pytest.MonkeyPatch()
-    yield _own_store(mp, tmp_path_factory.mktemp("store"))
+    yield _own_store(mp, tmp_path_factory.mktemp("store"), smoke_data)
     mp.undo()
 
 

@@ -130,6 +130,7 @@ BAD_ROWS = {
 
 @pytest.mark.parametrize("jobs", ["1", "2"], ids=["serial", "parallel"])
 @pytest.mark.parametrize("bad", list(BAD_ROWS))
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_bad_second_toml_row_stops_the_table_before_the_first_trains(
     bad_store, trainings, capsys, bad, jobs
 ):
@@ -241,6 +242,7 @@ def test_resume_of_an_unknown_run_is_one_line(bad_store, capsys):
 # --------------------------------------------------------------------------- bench list
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_list_leaves_out_a_factory_without_the_contract_keywords(model_file, capsys):
     code = main(["--model-file", str(model_file), "list", *TINY])
     assert code == 1  # the listing is incomplete

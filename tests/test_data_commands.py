@@ -34,7 +34,7 @@ def write_condition(root: Path, name: str, forces: dict[int, float], images=None
 
 
 # Every test in its own folder, with its own cache (and store).
-pytestmark = pytest.mark.usefixtures("store")
+pytestmark = pytest.mark.usefixtures("new_store")
 
 
 @pytest.fixture

@@ -52,8 +52,8 @@ def make_condition(
     return folder
 
 
-# Every test in its own folder, with its own cache (and store).
-pytestmark = pytest.mark.usefixtures("store")
+# Every test in its own folder, with its own cache (and store), made as it is used.
+pytestmark = pytest.mark.usefixtures("new_store")
 
 
 # --- condition names -------------------------------------------------------------------

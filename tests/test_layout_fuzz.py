@@ -7,6 +7,7 @@ import math
 import re
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -47,6 +48,7 @@ def check_labels(labels, text_lines: int, path: str = "x/test.txt") -> None:
         assert problem.line is not None and 1 <= problem.line <= text_lines
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 @FUZZ
 @given(LABEL_TEXT)
 def test_parse_labels_never_raises(text):

@@ -57,8 +57,8 @@ def test_builds_and_runs_at_the_papers_size(name):
     assert force.shape == (1,)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", MODELS)
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_one_real_forward_at_the_papers_size(name):
     """The published network (width 1.0), one clip of 32 frames at 112x112, on the CPU."""
     torch.manual_seed(0)

@@ -224,6 +224,7 @@ def _distinct_configurations(number: str) -> int:
     return len({book.key(row, 0) for row in TABLES[number].rows})
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_slurm_executor_gets_partition_gpus_time_limit_and_cpus(
     fake_executor, store, monkeypatch, capsys
 ):
@@ -298,6 +299,7 @@ def test_local_jobs_default_to_cores_over_jobs_threads_for_jobs_and_rendering(
     assert "runs use threads=4 (8 cores // --jobs 2)" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_without_jobs_a_one_thread_profile_submits_one_job_per_core(
     fake_executor, store, monkeypatch, capsys
 ):

@@ -53,6 +53,7 @@ def listed(capsys, *argv: str) -> dict[str, dict]:
 # --- entry points -------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_an_entry_point_plugin_is_listed_with_its_family(store, toy_model, monkeypatch, capsys):
     install_plugin(toy_model, store / "site", "mine = mypkg", monkeypatch)
     rows = listed(capsys)
@@ -78,6 +79,7 @@ def test_an_entry_point_plugin_trains_through_bench_run(store, toy_model, monkey
     assert 0 <= run.data.metrics["test_mse"] < 1
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_broken_entry_point_warns_once_and_built_in_models_still_work(
     store, toy_model, monkeypatch, capsys
 ):
@@ -110,6 +112,7 @@ def test_model_file_options_are_taken_out_of_the_arguments():
             split_model_files(bad)
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_model_file_is_listed_and_exported_to_subprocesses(model_file, capsys):
     rows = listed(capsys, "--model-file", str(model_file))
     assert rows["file_mean"]["family"] == "filetoy"

@@ -26,9 +26,10 @@ REGISTERED = "tdl-smoke-force"
 
 
 @pytest.fixture(scope="module")
-def smoke(module_store):
-    """One smoke run of tdl_simplified in a temporary store, registered as REGISTERED."""
-    root = module_store
+def smoke(module_trained_store):
+    """The smoke run of tdl_simplified (Table 1 (h)) in a copy of the trained smoke store,
+    found there by its configuration, registered as REGISTERED."""
+    root = module_trained_store
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     outcome = harness.run(config, progress=False)
     assert outcome.status == "FINISHED"

@@ -1,9 +1,14 @@
 """Every `bench` command of README.md's ```bash blocks, run as a reader runs it (slow).
 
 The commands are read from the README, so a new example is covered without a line changed
-here. They run in the README's order, each in a process of its own, in one temporary folder
-holding one tracking store and cache (so a run trained by one command is reused by the
-next), and each must exit 0. What a command needs is made first:
+here. They run in the README's order, in one temporary folder holding one tracking store and
+cache (so a run trained by one command is reused by the next), and each must exit 0. The
+folder starts as a copy of the trained smoke store (`trained_store`, tests/stores.py), so a
+table whose runs it holds is rendered, not trained again; what it does not hold is trained
+by the command. Each command runs in this process through `bench.cli.main` (what the
+installed `bench` script calls; the entry point's own exit statuses are tested in
+tests/test_reliability.py), except the serving commands, which run in a process of their own
+so that they can be stopped with a signal. What a command needs is made first:
 
 - the README's other code blocks whose first line names a file (`# my_model.py`);
 - a video (`--video`) or a force log (`--forces`, with the `--time-column` and
@@ -21,6 +26,8 @@ exits 0 and leaves nothing serving.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
 import shlex
@@ -32,6 +39,7 @@ import time
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -144,10 +152,22 @@ class Reader:
         start = [str(script)] if script.exists() else [sys.executable, "-m", "bench"]
         return [*start, *argv[1:]]
 
-    def run(self, argv: list[str]) -> subprocess.CompletedProcess:
+    def run(self, argv: list[str]) -> SimpleNamespace:
+        """`argv` run in this process as the `bench` script runs it: `bench.cli.main` on its
+        arguments, in the reader's folder; its exit status and what it printed."""
+        from bench.cli import main
+
         started = time.monotonic()
-        done = subprocess.run(self.bench(argv), cwd=self.root, env=_env(), capture_output=True,
-                              text=True, timeout=3600)  # fmt: skip
+        out, err = io.StringIO(), io.StringIO()
+        assert Path.cwd().resolve() == self.root.resolve(), (
+            "the reader's folder is the test's cwd (`store`)"
+        )
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(argv[1:])
+            except SystemExit as exit_:  # argparse's own exits
+                code = exit_.code if isinstance(exit_.code, int) else 1
+        done = SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
         self.seconds.append((shlex.join(argv), time.monotonic() - started))
         assert done.returncode == 0, (
             f"{shlex.join(argv)} exited {done.returncode}\n"
@@ -287,7 +307,8 @@ def check_output(argv: list[str], done: subprocess.CompletedProcess, reader: Rea
 
 
 @pytest.mark.slow
-def test_every_bench_command_of_the_readme_runs_as_written(store):
+def test_every_bench_command_of_the_readme_runs_as_written(trained_store, registry_guard):
+    store = trained_store
     reader = Reader(store)
     for name, text in readme_files().items():
         (store / name).write_text(text)

@@ -107,6 +107,7 @@ def test_model_summary_counts_on_meta_as_on_cpu(tdl_only):
 # --- bench list -------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_bench_list_json(tdl_only, capsys):
     assert main(["list", "--json", *TINY_SIZE]) == 0
     rows = json.loads(capsys.readouterr().out)
@@ -121,6 +122,7 @@ def test_bench_list_json(tdl_only, capsys):
     )
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_bench_list_table_at_the_papers_size(tdl_only, capsys):
     assert main(["list"]) == 0
     out = capsys.readouterr().out
@@ -130,6 +132,7 @@ def test_bench_list_table_at_the_papers_size(tdl_only, capsys):
     assert lines["tdl_simplified"][1:] == ["tdl", "8,409,701", "1.985"]
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_bench_list_all_ten_models(capsys):
     assert main(["list", "--json", *TINY_SIZE]) == 0
     rows = json.loads(capsys.readouterr().out)

@@ -151,7 +151,6 @@ def test_identical_configurations_at_once_train_once(store):
     assert sum("(reused)" in out for out, _ in outs) == 1
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
     ("argv", "named"),
     [
@@ -174,7 +173,6 @@ def test_bad_values_exit_2_before_any_run(store, capsys, argv, named):
     assert _runs() == []
 
 
-@pytest.mark.slow
 def test_thread_count_is_part_of_the_configuration(store, monkeypatch):
     one = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 1})
     two = harness.resolve_config("tdl_simplified", profile="smoke", sets={"threads": 2})

@@ -1,8 +1,8 @@
 """`bench runs export|import` and `bench table N --from DIR`: a committed table's runs as
 files, loaded into another store, rendering the same numbers without training.
 
-One real smoke training (Table 3: four rows on the Table 1 (h) run) is made and exported
-once for the module; each test imports the export into a store of its own.
+Table 3 (four rows on the Table 1 (h) run) is rendered from a copy of the trained smoke store
+and exported once for the module; each test imports the export into a store of its own.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ METRIC_COLUMNS = ["rmse", "mae", "mse", "r2", "rmse_diff", "mae_diff", "mse_diff
 
 
 @pytest.fixture(scope="module")
-def exported(module_store):
-    root = module_store
+def exported(module_trained_store):
+    root = module_trained_store  # Table 3's run is there: rendered, not trained
     mp = pytest.MonkeyPatch()
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.

@@ -19,7 +19,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from postgres import free_port, postgres_database_fixture  # noqa: F401  (postgres_database)
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.postgres, pytest.mark.server]
 
 EXPERIMENT = "visforce-smoke"
 SMOKE = ("run", "--model", "tdl_simplified", "--profile", "smoke")

@@ -25,7 +25,7 @@ from bench import harness
 from bench.force_model import MODEL_NAME, example_clip
 from bench.train import prepare_data
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.venv, pytest.mark.server]
 
 SERVE_WAIT = 240  # seconds for the server to answer /ping
 
@@ -43,7 +43,8 @@ def _post(url: str, payload: dict) -> dict:
         return json.loads(response.read())
 
 
-def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(store, tmp_path):
+def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(trained_store, tmp_path):
+    # The Table 1 (h) run of the trained smoke store, found by its configuration.
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     outcome = harness.run(config, progress=False)
     assert outcome.status == "FINISHED"

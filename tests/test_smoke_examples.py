@@ -10,6 +10,7 @@ commands themselves.
 from __future__ import annotations
 
 import pandas as pd
+import pytest
 
 from bench.cli import main
 from bench.tables import TABLES, RunBook
@@ -56,6 +57,7 @@ def test_skipped_rows_exit_0_and_render_as_skipped(store, capsys):
     assert text.count(f"skipped: {ALL_550}") == 3
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
     toml = _rows_file(
         store / "broken.toml",

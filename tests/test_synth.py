@@ -41,7 +41,7 @@ TINY = replace(
 
 
 # Every test in its own folder, with its own cache (and store).
-pytestmark = pytest.mark.usefixtures("store")
+pytestmark = pytest.mark.usefixtures("new_store")
 
 
 def files_of(root: Path) -> dict[str, bytes]:

@@ -1,7 +1,7 @@
 """`bench table N --check`: committed rows against the current code and data, nothing trained.
 
-One real smoke training (Table 3: four rows on the Table 1 (h) run) is made once for the
-module; every test checks its committed CSV, or a copy changed on purpose.
+Table 3 (four rows on the Table 1 (h) run) is rendered once for the module from a copy of the
+trained smoke store; every test checks its committed CSV, or a copy changed on purpose.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ KEYS = ("papercup", "sponge", "stapler", "tube")
 
 
 @pytest.fixture(scope="module")
-def smoke_table(module_store):
-    root = module_store
+def smoke_table(module_trained_store):
+    root = module_trained_store  # Table 3's run is there: rendered, not trained
     mp = pytest.MonkeyPatch()
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.

@@ -334,6 +334,7 @@ def _logged(run_id: str) -> dict[str, float]:
 # --------------------------------------------------------------------------- regeneration
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_table1_csv_equals_the_logged_metrics(fake, store):
     md_path = regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
     folder = store / "results" / "smoke"
@@ -376,6 +377,7 @@ def test_table1_csv_equals_the_logged_metrics(fake, store):
     assert h_line.endswith(f"| {b1} |") and not h_line.endswith("| — |")
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_table1_rows_are_trained_with_their_configuration(fake, store):
     regenerate("1", profile="quick", seeds=1, out_dir=store / "results", progress=False)
     trained = {(c.model, c.window, c.sets) for c in fake.trainings}
@@ -386,6 +388,7 @@ def test_table1_rows_are_trained_with_their_configuration(fake, store):
     assert {c.profile for c in fake.trainings} == {"quick"}
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, store):
     out = store / "results"
     regenerate("1", profile="smoke", out_dir=out, progress=False)
@@ -409,6 +412,7 @@ def test_a_second_regeneration_trains_nothing_and_tables_share_runs(fake, store)
     assert t5.loc["5", "r2"] == t1.loc["h", "r2"]
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_all_writes_every_table_and_both_figures_training_each_configuration_once(fake, store):
     folder = regenerate("all", profile="smoke", out_dir=store / "results", progress=False)
     assert folder == store / "results" / "smoke"
@@ -423,6 +427,7 @@ def test_all_writes_every_table_and_both_figures_training_each_configuration_onc
     assert len(set(fake.trainings)) == 24
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_failing_row_renders_as_failed_and_the_others_render(store, monkeypatch):
     fake = _install(monkeypatch, FakeHarness(store, crash={"vgg19"}))
     regenerate("1", profile="smoke", out_dir=store / "results", progress=False)
@@ -446,6 +451,7 @@ def test_a_row_the_configuration_refuses_stops_the_table_before_any_training(sto
     assert not (store / "results" / "smoke" / "table1.csv").exists()
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_run_that_is_not_finished_is_never_used(fake, store):
     from mlflow.tracking import MlflowClient
 
@@ -498,6 +504,7 @@ def test_table3_reads_each_medium_and_checks_predictions(fake, store):
     assert frame.loc["tube", "status"] == "finished"
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_seeds_give_mean_and_std(fake, store):
     regenerate("5", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
     assert sorted({c.seed for c in fake.trainings}) == [0, 1]
@@ -512,6 +519,7 @@ def test_seeds_give_mean_and_std(fake, store):
     assert "±" in (folder / "table5_seeds2.md").read_text()
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_table4_trains_its_rows_with_scaled_batch_sizes(fake, store):
     regenerate("1", profile="quick", seeds=1, out_dir=store / "results", progress=False)
     before = len(fake.trainings)
@@ -658,6 +666,7 @@ def test_end_to_end_smoke_tables_reuse_runs_and_skip_failed_ones(
     assert set(table("3")["run_ids"]) == {trained[1]}
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, store):
     md_path = regenerate("5", profile="smoke", seeds=2, out_dir=store / "results", progress=False)
     frame = pd.read_csv(md_path.with_suffix(".csv"), dtype={"key": str}).set_index("key")
@@ -679,6 +688,7 @@ def test_smoke_table_over_two_seeds_shows_mean_std_training_and_order(fake, stor
     assert f"- ({upper}) above ({lower}): {holds} of 2 seeds" in text
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_holdout_and_grouped_tables_on_smoke(fake, store):
     out = store / "results"
     # The random-split Table 1 first, then the grouped one reads it for the inflation.
@@ -705,6 +715,7 @@ def test_holdout_and_grouped_tables_on_smoke(fake, store):
     assert "- Split: grouped (protocol tag grouped" in md.read_text()
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_the_first_table_is_the_answer_at_a_glance(fake, store):
     """Table 1 over two seeds: the narrow table per row (R2 and RMSE in newtons, mean ± std,
     the paper's R2, epochs and how each seed stopped, ms per sample), the sentence naming the
