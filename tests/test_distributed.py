@@ -104,6 +104,7 @@ def _bench(*argv: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.torchrun
 def test_two_process_run_is_one_mlflow_run_close_to_a_single_process_run(store):
     common = ["run", "--model", "tdl_simplified", "--profile", "smoke", "--set", "augment=true"]
     single = _bench(*common)
@@ -131,6 +132,7 @@ def test_two_process_run_is_one_mlflow_run_close_to_a_single_process_run(store):
 
 
 @pytest.mark.slow
+@pytest.mark.torchrun
 def test_without_batchnorm_or_dropout_two_processes_match_one(store):
     """VGG19 has no BatchNorm; with dropout 0 nothing differs by rank, so the two-process run
     follows the single-process one up to the order of floating-point sums."""

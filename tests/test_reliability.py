@@ -130,7 +130,7 @@ def test_a_dead_running_run_is_marked_by_the_next_run(store):
 
 
 @pytest.mark.slow
-def test_two_first_runs_on_a_new_store_both_finish(store):
+def test_two_first_runs_on_a_new_store_both_finish(new_store):
     first, second = _bench(*_smoke("--seed", "1")), _bench(*_smoke("--seed", "2"))
     results = [p.communicate(timeout=600) for p in (first, second)]
     for process, (_, err) in zip((first, second), results):
@@ -192,6 +192,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.server
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
 def test_bench_ui_leaves_no_server_behind(store, stop):
     port = _free_port()

@@ -33,13 +33,14 @@ def exported(module_trained_store):
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
     mp.setattr(harness, "code_version", functools.cache(harness.code_version))
-    regenerate("3", profile="smoke", out_dir=root / "results", progress=False)
-    csv_path = root / "results" / "smoke" / "table3.csv"
+    # A results folder of Table 3 alone (the store's own results/ holds Tables 1-5).
+    regenerate("3", profile="smoke", out_dir=root / "table3", progress=False)
+    csv_path = root / "table3" / "smoke" / "table3.csv"
     frame = pd.read_csv(csv_path, dtype={"key": str}).set_index("key")
     run_id = frame.loc["tube", "run_ids"]
-    assert main(["runs", "export", "--profile", "smoke", "--results", str(root / "results")]) == 0
+    assert main(["runs", "export", "--profile", "smoke", "--results", str(root / "table3")]) == 0
     yield SimpleNamespace(root=root, frame=frame, run_id=run_id,
-                          folder=root / "results" / "smoke" / "runs",
+                          folder=root / "table3" / "smoke" / "runs",
                           original=MlflowClient().get_run(run_id))  # fmt: skip
     mp.undo()
 

@@ -30,10 +30,11 @@ def smoke_table(module_trained_store):
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
     mp.setattr(harness, "code_version", functools.cache(harness.code_version))
-    regenerate("3", profile="smoke", out_dir=root / "results", progress=False)
-    csv = root / "results" / "smoke" / "table3.csv"
+    # A results folder of Table 3 alone (the store's own results/ holds Tables 1-5).
+    regenerate("3", profile="smoke", out_dir=root / "table3", progress=False)
+    csv = root / "table3" / "smoke" / "table3.csv"
     frame = pd.read_csv(csv, dtype=str, keep_default_na=False).set_index("key")
-    yield SimpleNamespace(root=root, results=root / "results", csv=csv, frame=frame,
+    yield SimpleNamespace(root=root, results=root / "table3", csv=csv, frame=frame,
                           run_id=frame.loc["tube", "run_ids"])  # fmt: skip
     mp.undo()
 

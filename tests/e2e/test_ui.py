@@ -45,6 +45,8 @@ from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 from bench.cli import main  # noqa: E402
 
+pytestmark = [pytest.mark.browser, pytest.mark.server]
+
 CHROMIUM = os.environ.get("E2E_CHROMIUM", "/usr/bin/chromium")
 CHROMEDRIVER = os.environ.get("E2E_CHROMEDRIVER", "/usr/bin/chromedriver")
 #: Seconds for the server to answer /health, and for one page to show what is checked.
