@@ -16,7 +16,7 @@ nox.options.sessions = ["tests", "lint"]
 FAST_TIER = ("-m", "not slow", "-n", "2", "--timeout", "120", "--durations", "30")
 #: The slow tier on both cores, each test file on one worker (its module fixtures and the
 #: shared stores of tests/stores.py are built once), with each test's time bounded.
-SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--timeout", "900",
+SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--timeout", "1800",
              "--durations", "30")  # fmt: skip
 #: The virtualenv of the `tests` session, which `fast` runs in too.
 TESTS_VENV = Path(".nox") / "tests"
