@@ -82,7 +82,8 @@ def test_a_copy_of_the_trained_store_names_nothing_of_the_template(smoke_templat
         client = MlflowClient()
         (experiment,) = [e for e in client.search_experiments() if e.name == "visforce-smoke"]
         run = client.search_runs([experiment.experiment_id], max_results=1)[0]
-        assert run.info.artifact_uri.startswith(f"file://{copy.resolve()}/")
+        location = run.info.artifact_uri.removeprefix("file://")  # a path, or a file URI
+        assert location.startswith(f"{copy.resolve()}/")
         local = client.download_artifacts(run.info.run_id, "config.json", str(tmp_path))
         assert Path(local).read_text().startswith("{")
 
