@@ -51,10 +51,7 @@ def _own_store(mp: pytest.MonkeyPatch, root: Path, template: Path | None = None)
     tracking store and the caches; a copy of the store `template` when given."""
     if template is not None:
         stores.clone_store(template, root)
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
-    mp.chdir(root)
-    return root
+    return stores.point_at(mp, root)
 
 
 @pytest.fixture(scope="session")

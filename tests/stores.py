@@ -51,16 +51,21 @@ def shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
+def point_at(mp: pytest.MonkeyPatch, root: Path) -> Path:
+    """Through `mp`: cwd `root` (MLflow's default artifact root is relative to it), its
+    `mlflow.db` as the tracking store and `root/cache` as VISFORCE_CACHE."""
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
+    mp.setenv("VISFORCE_CACHE", str(root / "cache"))
+    mp.chdir(root)
+    return root
+
+
 @contextlib.contextmanager
-def pointed_at(root: Path, cache: Path | None = None) -> Iterator[Path]:
-    """For the block: cwd `root`, its `mlflow.db` as the tracking store and `cache` (default
-    `root/cache`) as VISFORCE_CACHE; everything put back afterwards."""
+def pointed_at(root: Path) -> Iterator[Path]:
+    """`point_at` for the block; everything put back afterwards."""
     mp = pytest.MonkeyPatch()
     try:
-        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
-        mp.setenv("VISFORCE_CACHE", str(cache or root / "cache"))
-        mp.chdir(root)
-        yield root
+        yield point_at(mp, root)
     finally:
         mp.undo()
 
