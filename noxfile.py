@@ -15,9 +15,10 @@ nox.options.sessions = ["tests", "lint"]
 #: shows in every run.
 FAST_TIER = ("-m", "not slow", "-n", "2", "--timeout", "120", "--durations", "30")
 #: The slow tier on both cores, each test file on one worker (its module fixtures and the
-#: shared stores of tests/stores.py are built once), with each test's time bounded.
-SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--timeout", "1800",
-             "--durations", "30")  # fmt: skip
+#: shared stores of tests/stores.py are built once), the files in the order tests/conftest.py
+#: collects them (longest first), with each test's time bounded.
+SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--no-loadscope-reorder",
+             "--timeout", "1800", "--durations", "30")  # fmt: skip
 #: The virtualenv of the `tests` session, which `fast` runs in too.
 TESTS_VENV = Path(".nox") / "tests"
 

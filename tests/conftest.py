@@ -29,10 +29,26 @@ TRAINED_FIXTURES = frozenset(
 )
 
 
+#: The slow tier's longest files, longest first (docs/testing.md, "Measured"). Collected in
+#: this order, and scheduled in it by `--dist loadfile --no-loadscope-reorder`, the longest
+#: start first on the two workers and the short ones fill in behind (longest processing
+#: time first). The README test comes first: it builds the trained store, which the
+#: template readers listed after it then find made.
+LONGEST_FIRST = (
+    "test_readme.py", "test_studies.py", "test_reliability.py", "test_server.py",
+    "test_serving.py", "test_distributed.py", "test_parallel_tables.py", "test_tables.py",
+    "test_stopping.py", "test_custom_table.py", "test_export.py", "test_harness.py",
+    "test_plugins.py",
+)  # fmt: skip
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if TRAINED_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    # A stable sort: each file's tests stay together and in their own order.
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -40,8 +40,13 @@ COMPLETE = ".complete"
 NOT_COPIED = ("hashes", "locks", "submitit")
 
 #: What the trained smoke store holds: `bench table` invocations at the smoke profile
-#: (`regenerate` keyword arguments), in order. "all" is Tables 1-5 and Figures 3-4.
-TRAINED: tuple[dict, ...] = ({"table": "all"},)
+#: (`regenerate` keyword arguments), in order. "all" is Tables 1-5 and Figures 3-4; the
+#: grouped Table 1 (which reads the random one) and the hold-out table are the README's.
+TRAINED: tuple[dict, ...] = (
+    {"table": "all"},
+    {"table": "1", "split": "grouped"},
+    {"table": "holdout"},
+)
 
 
 def shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:

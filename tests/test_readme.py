@@ -307,7 +307,6 @@ def check_output(argv: list[str], done: subprocess.CompletedProcess, reader: Rea
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(2400)  # trains the grouped and hold-out tables: 15 min on 2 busy cores
 def test_every_bench_command_of_the_readme_runs_as_written(trained_store, registry_guard):
     store = trained_store
     reader = Reader(store)

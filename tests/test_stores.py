@@ -88,9 +88,7 @@ def test_a_copy_of_the_trained_store_names_nothing_of_the_template(smoke_templat
         assert Path(local).read_text().startswith("{")
 
 
-def test_the_trained_store_holds_a_finished_run_for_every_row_of_tables_1_to_5(
-    smoke_runs, tmp_path
-):
+def test_the_trained_store_holds_a_finished_run_for_every_row_it_renders(smoke_runs, tmp_path):
     from bench.tables import regenerate
 
     # train=False only looks runs up: a row without a FINISHED run would render as missing.
@@ -98,3 +96,13 @@ def test_the_trained_store_holds_a_finished_run_for_every_row_of_tables_1_to_5(
     for number in "12345":
         frame = pd.read_csv(tmp_path / "smoke" / f"table{number}.csv", dtype={"key": str})
         assert (frame["status"] == "finished").all(), (number, frame[["key", "status"]])
+    # The README's grouped Table 1 and hold-out table: every row that can train has a run
+    # (the hold-out's light rows are skipped on smoke data, which has one light).
+    regenerate("1", profile="smoke", split="grouped", out_dir=tmp_path, progress=False,
+               train=False)  # fmt: skip
+    grouped = pd.read_csv(tmp_path / "smoke" / "table1_grouped.csv", dtype={"key": str})
+    assert (grouped["status"] == "finished").all() and len(grouped) == 9
+    regenerate("holdout", profile="smoke", out_dir=tmp_path, progress=False, train=False)
+    held = pd.read_csv(tmp_path / "smoke" / "tableholdout.csv", dtype={"key": str})
+    assert sorted(set(held["status"])) == ["finished", "skipped"]
+    assert (held["status"] == "finished").sum() == 12
