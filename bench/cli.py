@@ -19,13 +19,13 @@ import sys
 # Modules that contribute subcommands, each with `register(subparsers)`; a subcommand sets
 # `func` (called with the parsed args, returns an exit code).
 _COMMAND_MODULES = (
-    "bench.data.commands",  # bench data check|index|synth|import
-    "bench.perf",  # bench list, bench perf models|train, bench time
-    "bench.run_commands",  # bench run, bench runs [export|import], bench ui
+    "bench.commands.data",  # bench data check|index|synth|import
+    "bench.commands.perf",  # bench list, bench perf models|train, bench time
+    "bench.commands.run",  # bench run, bench runs [export|import], bench ui
     "bench.tables",  # bench table N
-    "bench.predict",  # bench register, bench predict
-    "bench.export",  # bench export (ONNX / torch.export files of a run's model)
-    "bench.server",  # bench server (shared MLflow tracking server)
+    "bench.commands.predict",  # bench register, bench predict
+    "bench.commands.export",  # bench export (ONNX / torch.export files of a run's model)
+    "bench.store.server",  # bench server (shared MLflow tracking server)
 )
 
 
@@ -113,7 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench: {err}", file=sys.stderr)
         return 2
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help (0), or a refused argument (2): argparse said why
+        return exit_.code if isinstance(exit_.code, int) else 2
     args.argv = argv  # the command as given (`bench run --nproc N` starts it again)
     try:
         return int(args.func(args) or 0)

@@ -47,7 +47,7 @@ REPORT = REPO / "results" / "reliability.md"
 SMOKE = ["--model", "tdl_simplified", "--profile", "smoke"]
 #: The FINISHED run every cloned store holds before its fault (a seed no fault uses).
 BASELINE = [*SMOKE, "--seed", "7"]
-#: What a FINISHED run must have in its artifacts (`bench.harness`), besides `split/`.
+#: What a FINISHED run must have in its artifacts (`bench.lifecycle.harness`), besides `split/`.
 RUN_ARTIFACTS = ("config.json", "predictions.csv", "trace.csv", "loss_curve.png", "trace.png",
                  "model/state_dict.pt")  # fmt: skip
 #: What its logged force model must have (`bench.force_model`).

@@ -12,10 +12,10 @@ nothing else running, on 1 and on 2 threads:
   channels_last -> newtons), as `bench predict --stream` runs it;
 - eager bf16: the same under bf16 autocast, only where the CPU has native bf16 (AVX512-BF16
   or AMX; elsewhere bf16 is emulated and slower, `results/quick/precision.md`);
-- onnxruntime: the model exported by `bench.export` (the same preprocessing in the graph),
+- onnxruntime: the model exported by `bench.serving.export` (the same preprocessing in the graph),
   on ONNX Runtime's CPU provider with every graph optimisation (BatchNorm folded into the
   convolutions among them);
-- incremental: where the model encodes each frame on its own (`bench.incremental`), one new
+- incremental: where the model encodes each frame on its own (`bench.serving.incremental`), one new
   frame encoded and the temporal head run per force, eager fp32.
 
 Each cell: 3 warm-up calls (1 for a call over half a second), then calls until `--budget-s`
@@ -46,11 +46,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.data.normalize import ForceScaler, ImageStats  # noqa: E402
-from bench.export import OnnxForceModel, export_model  # noqa: E402
 from bench.force_model import ForceModel  # noqa: E402
-from bench.incremental import IncrementalForce, incremental_parts  # noqa: E402
 from bench.registry import create_model, list_models  # noqa: E402
 from bench.runtime import Runtime  # noqa: E402
+from bench.serving.engines import OnnxForceModel  # noqa: E402
+from bench.serving.export import export_model  # noqa: E402
+from bench.serving.incremental import IncrementalForce, incremental_parts  # noqa: E402
 from bench.timing import count_gflops, model_summary  # noqa: E402
 
 SIZES = {"quick": (32, 0.125), "paper": (112, 1.0)}

@@ -8,7 +8,7 @@ and the test R2 of two cheap models, so the chosen profile still separates the m
 `train` runs each candidate's two models side by side (`bench table --rows`, one thread each,
 seed 0) through the harness, so every R2 is a FINISHED MLflow run of the tracking store in use.
 `predict` measures every Table 1 configuration at each candidate's settings through
-`bench.cost` and keeps the prediction in the cache folder; run it with nothing else running.
+`bench.tables.cost` and keeps the prediction in the cache folder; run it with nothing else running.
 `report` reads both back and writes the sweep table.
 """
 
@@ -81,7 +81,7 @@ def train(only: str | None = None) -> None:
 
 def predict(only: str | None = None) -> None:
     """The cost model's Table 1 time for every candidate (3 seeds on JOBS jobs)."""
-    from bench.cost import load_average, plan_tables
+    from bench.tables.cost import load_average, plan_tables
 
     path = _predictions_file()
     found = json.loads(path.read_text()) if path.exists() else {}
@@ -126,7 +126,7 @@ def report(out: Path) -> None:
     )
     lines = ["# Sizing the quick profile", "",
              "Each candidate is the quick profile with the settings named, one thread per run. "
-             f"Predicted: `bench perf train` (bench.cost) for Table 1, {SEEDS} seeds on {JOBS} "
+             f"Predicted: `bench perf train` (bench.tables.cost) for Table 1, {SEEDS} seeds on {JOBS} "
              "one-thread jobs, every run at its epoch budget (an upper bound). Measured: "
              "resnet50 and tdl_simplified trained side by side at seed 0 (test R2, epochs "
              "trained, how they stopped); every number is a FINISHED MLflow run "

@@ -17,7 +17,7 @@ Every number comes from a FINISHED MLflow run (same cache as `bench run` and `be
 each report lists its run ids. A study first resolves all its configurations; those without a
 FINISHED run are trained as the tables train theirs (`bench.tables.parallel`): one local job
 per usable core for a one-thread profile, longest first, `--jobs 1` one after another in this
-process. The inference times are then measured alone (`bench.speed`).
+process. The inference times are then measured alone (`bench.lifecycle.speed`).
 """
 
 from __future__ import annotations
@@ -30,11 +30,11 @@ import sys
 import time
 from pathlib import Path
 
-from bench import harness
 from bench.config import PROFILES
-from bench.runs_io import original_id
+from bench.lifecycle import harness
+from bench.store.runs_io import original_id
+from bench.store.tracking import git_commit
 from bench.tables import parallel
-from bench.tracking import git_commit
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
@@ -104,7 +104,7 @@ def runs_section(runs: list[dict], label) -> list[str]:
 
 def _train_side_by_side(profile: str, arguments: list[dict], configs: list, count: int) -> None:
     from bench.paths import cache_root
-    from bench.tracking import experiment_id, open_store
+    from bench.store.tracking import experiment_id, open_store
 
     options = parallel.ParallelOptions(jobs=count)
     threads = parallel.table_threads(options, None, profile)
@@ -154,7 +154,7 @@ def keeps_bf16(r2: dict[str, tuple[list[float], list[float]]]) -> bool:
 def step_speed(profile: str, models: tuple[str, ...]) -> dict[str, dict[str, float]]:
     """Seconds of one bare training step per model and precision ({model: {amp: s}}), at the
     profile's settings, measured alone on this CPU before anything is trained."""
-    from bench.cost import measure_step
+    from bench.tables.cost import measure_step
 
     speed: dict[str, dict[str, float]] = {}
     for model in models:

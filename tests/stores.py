@@ -149,7 +149,7 @@ def build_data_store(root: Path) -> None:
     makes them."""
     from mlflow.tracking import MlflowClient
 
-    from bench import harness
+    from bench.lifecycle import harness
     from bench.train import decode_frames, prepare_data
 
     with pointed_at(root):

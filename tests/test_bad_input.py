@@ -15,8 +15,9 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from bench import harness, registry
+from bench import registry
 from bench.cli import main
+from bench.lifecycle import harness
 from bench.tables import cli as table_cli
 from bench.tables.declarations import TABLES, Row
 

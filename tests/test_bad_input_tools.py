@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import server
 from bench.cli import main
+from bench.store import server
 
 _LOGS = re.compile(r"^\d{4}/\d\d/\d\d [\d:]+ INFO mlflow")  # MLflow making a new store
 

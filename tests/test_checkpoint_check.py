@@ -1,11 +1,11 @@
-"""`--resume` refuses a checkpoint damaged since its epoch was written (bench.preflight)."""
+"""`--resume` refuses a checkpoint damaged since its epoch was written (bench.lifecycle.preflight)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from bench.preflight import record_checkpoint_digest, verify_checkpoint
+from bench.lifecycle.preflight import record_checkpoint_digest, verify_checkpoint
 
 
 @pytest.fixture

@@ -118,7 +118,7 @@ KEYS = (
     ],
 )  # fmt: skip
 def test_hashes_of_known_configurations_are_pinned(monkeypatch, arguments, expected):
-    from bench.harness import resolve_config
+    from bench.lifecycle.harness import resolve_config
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the paper profile takes the thread count
     monkeypatch.delenv("WORLD_SIZE", raising=False)

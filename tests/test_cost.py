@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bench import cost
 from bench.cli import main
+from bench.tables import cost
 
 
 def _step(train=0.1, recipe=0.125, evaluate=0.05, batch=32) -> cost.StepCost:

@@ -8,8 +8,9 @@ import importlib
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness, registry
+from bench import registry
 from bench.fingerprint import code_files, code_version
+from bench.lifecycle import harness
 
 pytestmark = pytest.mark.slow
 

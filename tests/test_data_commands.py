@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.data import commands
+from bench.commands import data as commands
 
 
 def run(argv: list[str]) -> int:

@@ -13,16 +13,11 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
-from bench.export import (
-    ExportedProgramModel,
-    OnnxForceModel,
-    export_run,
-    load_exported,
-    onnx_for_run,
-)
-from bench.predict import UsageError, logged_model_uri
+from bench.lifecycle import harness
+from bench.serving.engines import ExportedProgramModel, OnnxForceModel, load_exported, onnx_for_run
+from bench.serving.export import export_run
+from bench.serving.models import UsageError, logged_model_uri
 from bench.train import decode_frames, prepare_data
 
 pytestmark = pytest.mark.slow
@@ -87,8 +82,8 @@ def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smo
     data = client.get_run(run_id).data
     diff = data.metrics["export_onnx_max_abs_diff_n"]
     assert 0 <= diff <= TOLERANCE
-    assert data.tags["bench.export.onnx"] == "export/force_model.onnx"
-    assert data.tags["bench.export.onnx.checked_on"] == f"{n_clips} test clips"
+    assert data.tags["bench.serving.export.onnx"] == "export/force_model.onnx"
+    assert data.tags["bench.serving.export.onnx.checked_on"] == f"{n_clips} test clips"
     assert f"runs:/{run_id}/export/force_model.onnx" in printed
     assert f"on {n_clips} test clips" in printed and f"{diff:.3g} N" in printed
     # Nothing the run had before changed: its params, and its tags apart from the new ones.
@@ -96,16 +91,16 @@ def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smo
     assert data.params == before.params
     assert before.tags.items() <= data.tags.items()
     assert {k for k in data.tags if k not in before.tags} == {
-        "bench.export.onnx",
-        "bench.export.onnx.checked_on",
-        "bench.export.onnx.model",
+        "bench.serving.export.onnx",
+        "bench.serving.export.onnx.checked_on",
+        "bench.serving.export.onnx.model",
     }
 
 
 def test_the_onnx_export_is_a_logged_model_of_its_own_that_predicts_the_runs_forces(smoke):
     import mlflow
 
-    uri = MlflowClient().get_run(smoke["run_id"]).data.tags["bench.export.onnx.model"]
+    uri = MlflowClient().get_run(smoke["run_id"]).data.tags["bench.serving.export.onnx.model"]
     info = mlflow.models.get_model_info(uri)
     assert "onnx" in info.flavors and info.run_id == smoke["run_id"]
     (clips,) = info.signature.inputs.inputs
@@ -182,17 +177,17 @@ def test_export_pt2_writes_a_copy_that_predicts_the_runs_forces(smoke, tmp_path,
     ]
     data = client.get_run(smoke["run_id"]).data
     assert 0 <= data.metrics["export_pt2_max_abs_diff_n"] <= TOLERANCE
-    assert data.tags["bench.export.pt2"] == "export/force_model.pt2"
+    assert data.tags["bench.serving.export.pt2"] == "export/force_model.pt2"
 
 
 def test_a_difference_beyond_the_tolerance_logs_nothing(smoke, monkeypatch):
-    import bench.export
+    import bench.serving.export
 
     run_id = smoke["run_id"]
     client = MlflowClient()
     history = len(client.get_metric_history(run_id, "export_pt2_max_abs_diff_n"))
     listed = [a.path for a in client.list_artifacts(run_id, "export")]
-    monkeypatch.setattr(bench.export, "_max_abs_diff", lambda *args: 0.25)
+    monkeypatch.setattr(bench.serving.export, "_max_abs_diff", lambda *args: 0.25)
     with pytest.raises(UsageError, match=r"--format pt2: .* up to 0\.25 N on 2 test clips"):
         export_run(run_id, "pt2", max_clips=2)
     assert len(client.get_metric_history(run_id, "export_pt2_max_abs_diff_n")) == history
@@ -200,12 +195,12 @@ def test_a_difference_beyond_the_tolerance_logs_nothing(smoke, monkeypatch):
 
 
 def test_a_network_the_exporter_cannot_trace_names_the_format(smoke, monkeypatch, capsys):
-    import bench.export
+    import bench.serving.export
 
     def refuse(*args):
         raise RuntimeError("data-dependent control flow\n(pages of the tracer's own text)")
 
-    monkeypatch.setattr(bench.export, "_export", refuse)
+    monkeypatch.setattr(bench.serving.export, "_export", refuse)
     listed = [a.path for a in MlflowClient().list_artifacts(smoke["run_id"], "export")]
     assert main(["export", smoke["run_id"], "--format", "onnx", "--max-clips", "1"]) == 2
     assert capsys.readouterr().err.strip() == (

@@ -31,11 +31,11 @@ COVERED = (
 )
 #: Orchestration and presentation: editing them must not invalidate any run.
 NOT_COVERED = (
-    "bench/harness.py",
-    "bench/tracking.py",
+    "bench/lifecycle/harness.py",
+    "bench/store/tracking.py",
     "bench/cli.py",
     "bench/figures.py",
-    "bench/perf.py",
+    "bench/commands/perf.py",
     "bench/tables/__init__.py",
     "baselines/frame_cnn.py",  # another model's file
 )

@@ -11,9 +11,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
-from bench import harness
 from bench.cli import main
-from bench.perf import model_summary
+from bench.commands.perf import model_summary
+from bench.lifecycle import harness
 
 pytestmark = pytest.mark.slow
 

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
+from bench.commands.data import check_summary, warning_json
 from bench.data import layout
-from bench.data.commands import check_summary, warning_json
 from bench.data.layout import (
     FRAME_COLUMNS,
     DatasetError,

@@ -13,8 +13,9 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness, run_commands
 from bench.cli import main
+from bench.commands import run as run_commands
+from bench.lifecycle import harness
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 
 

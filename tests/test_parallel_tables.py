@@ -17,8 +17,8 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
+from bench.lifecycle import harness
 from bench.tables import TABLES, Column, Row, RunBook, Table, regenerate
 from bench.tables import parallel as par
 from bench.tables.runbook import Attempt

@@ -14,10 +14,10 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
 from bench.data.layout import load_dataset
 from bench.force_model import MODEL_NAME
+from bench.lifecycle import harness
 from bench.train import prepare_data
 
 pytestmark = pytest.mark.slow

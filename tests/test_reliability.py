@@ -20,9 +20,9 @@ import psutil
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
 from bench.config import config_hash
+from bench.lifecycle import harness
 
 
 @pytest.fixture(autouse=True)

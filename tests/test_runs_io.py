@@ -18,9 +18,9 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
-from bench.runs_io import SOURCE_TAG, export_runs, import_runs, read_export
+from bench.lifecycle import harness
+from bench.store.runs_io import SOURCE_TAG, export_runs, import_runs, read_export
 from bench.tables import regenerate
 
 METRIC_COLUMNS = ["rmse", "mae", "mse", "r2", "rmse_diff", "mae_diff", "mse_diff", "r2_diff"]

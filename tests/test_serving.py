@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.force_model import MODEL_NAME, example_clip
+from bench.lifecycle import harness
 from bench.train import prepare_data
 
 pytestmark = [pytest.mark.slow, pytest.mark.venv, pytest.mark.server]

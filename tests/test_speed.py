@@ -1,11 +1,11 @@
-"""Inference speed measured alone, once per architecture and host (`bench.speed`)."""
+"""Inference speed measured alone, once per architecture and host (`bench.lifecycle.speed`)."""
 
 from __future__ import annotations
 
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness, speed
+from bench.lifecycle import harness, speed
 
 
 def test_a_timing_above_one_per_core_is_marked():

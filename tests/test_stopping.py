@@ -10,8 +10,8 @@ import torch
 import torch.nn as nn
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
+from bench.lifecycle import harness
 from bench.registry import create_model
 from bench.train import TrainState, build_schedule
 

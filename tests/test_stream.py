@@ -1,4 +1,4 @@
-"""Streaming prediction (`bench.stream`) and incremental inference (`bench.incremental`)
+"""Streaming prediction (`bench.serving.stream`) and incremental inference (`bench.serving.incremental`)
 on hand-made frames and small untrained networks: one row per frame from the first full
 window on, the keep-newest policy under a slow model, stalls and short streams, and the
 incremental path against the full-window forward."""
@@ -15,10 +15,10 @@ import torch.nn as nn
 
 from bench.data.normalize import ForceScaler, ImageStats
 from bench.force_model import ForceModel
-from bench.incremental import IncrementalForce, incremental_parts
 from bench.registry import create_model
 from bench.runtime import Runtime
-from bench.stream import COLUMNS, Source, StreamError, WindowPredictor, run_stream
+from bench.serving.incremental import IncrementalForce, incremental_parts
+from bench.serving.stream import COLUMNS, Source, StreamError, WindowPredictor, run_stream
 
 S = 8  # frame side of the hand-made frames
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bench.data import synth
+from bench.data.synth import writer
 from bench.data.layout import load_dataset
 from bench.data.synth import (
     GENERATOR_VERSION,
@@ -244,7 +245,7 @@ def test_ensure_synthetic_generates_once_into_the_cache(tmp_path, monkeypatch):
     cached = ensure_synthetic("smoke", progress=False)
     assert cached == tmp_path / "cache" / "synthetic" / f"smoke-seed0-{GENERATOR_VERSION}"
 
-    monkeypatch.setattr(synth, "generate", fail)
+    monkeypatch.setattr(writer, "generate", fail)
     assert ensure_synthetic("smoke", seed=3, root=tmp_path / "syn") == path
     assert ensure_synthetic("smoke", progress=False) == cached
     with pytest.raises(ValueError, match="unknown synthetic profile 'huge'"):
@@ -258,7 +259,7 @@ def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
         (Path(out) / "sponge_10_75").mkdir()
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(synth, "generate", interrupted)
+    monkeypatch.setattr(writer, "generate", interrupted)
     with pytest.raises(KeyboardInterrupt):
         ensure_synthetic("smoke", root=tmp_path / "syn", progress=False)
     assert list((tmp_path / "syn").iterdir()) == []

@@ -15,8 +15,8 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness
 from bench.cli import main
+from bench.lifecycle import harness
 from bench.tables import regenerate
 from bench.tables.runbook import run_hash
 

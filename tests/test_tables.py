@@ -1,6 +1,6 @@
 """The paper tables: declarations, the paper's transcribed values, regeneration from MLflow.
 
-Most tests replace `bench.harness.resolve_config` / `run` with a small stand-in that creates
+Most tests replace `bench.lifecycle.harness.resolve_config` / `run` with a small stand-in that creates
 real MLflow runs (temporary SQLite store) with the harness's tags, metrics and artifacts, so a
 table is read back exactly as it would be from trained runs. The tests marked `slow` use the
 real harness on the smoke profile.
@@ -20,9 +20,10 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import harness, tables
+from bench import tables
 from bench.config import PROFILES
 from bench.evaluate import final_metrics
+from bench.lifecycle import harness
 from bench.tables import (
     INFER_B1,
     PAPER_FINAL_TDL,

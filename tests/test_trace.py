@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 
-from bench.harness import trace_rows
+from bench.lifecycle.harness import trace_rows
 
 
 def _frames() -> pd.DataFrame:

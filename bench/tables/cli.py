@@ -13,7 +13,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.config import PROFILES
-from bench.runs_io import export_threads, imported_store
+from bench.store.runs_io import export_threads, imported_store
 from bench.tables.custom import load_rows_table
 from bench.tables.declarations import PAPER_TABLES, TABLES, Table
 from bench.tables.figures import write_budget_figure, write_figures
@@ -84,7 +84,7 @@ def regenerate(
     without a FINISHED run as submitit jobs (`bench.tables.parallel`), then render as above,
     which then reuses their runs; without `threads`, K local jobs use `cores // K` each, and
     so does the rendering (`table_threads`). `train=False`: train nothing, only look runs up
-    (`bench.harness.find_run`); a row without a FINISHED run renders as missing.
+    (`bench.lifecycle.harness.find_run`); a row without a FINISHED run renders as missing.
     """
     started = time.monotonic()
     numbers = list(PAPER_TABLES) if table == "all" else [str(table)]

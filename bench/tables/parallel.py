@@ -6,9 +6,9 @@ after another in this process.
 
 The serial regeneration asks the harness for every row in turn, in this process. With
 `--jobs K` the configurations of the table's rows x seeds that have no FINISHED run yet
-(`bench.harness.find_run`, which never trains) are first submitted through submitit -- a
-`LocalExecutor` on this machine or an `AutoExecutor(cluster="slurm")` -- one job per
-configuration, each the equivalent of one `bench run` (`train_job`: `resolve_config` and
+(`bench.lifecycle.identity.find_run`, which never trains) are first submitted through
+submitit -- a `LocalExecutor` on this machine or an `AutoExecutor(cluster="slurm")` -- one
+job per configuration, each the equivalent of one `bench run` (`train_job`: `resolve_config` and
 `run` of the harness). Every job logs to the same tracking store, so once all of them have
 ended, the ordinary serial regeneration finds their FINISHED runs and trains nothing
 (docs/architecture.md, "Runs, cache, tables" and "Scaling out"). A job that failed is
@@ -24,7 +24,7 @@ that same thread count (`table_threads`).
 Jobs are submitted longest first (by the FLOPs of one epoch's training, a cheap estimate of
 `bench perf train`'s measured cost) and a new one starts as soon as one ends, so the
 machine's cores stay busy to the end. Inference time is not measured inside a job: once
-every job has ended, `bench.speed.time_runs` times each architecture alone.
+every job has ended, `bench.lifecycle.speed.time_runs` times each architecture alone.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench.store.tracking import experiment_name
 from bench.tables.declarations import Row, Table
 from bench.tables.runbook import Attempt, RunBook
 
@@ -177,14 +178,14 @@ def train_job(job: Job) -> dict[str, Any]:
     """The submitted function: one `bench run` (resolve the configuration, train and log it,
     or reuse its FINISHED run) in the job's own process; returns the run's id and status."""
     os.environ.update(job.env)  # for executors whose jobs do not inherit the environment
-    from bench import harness
+    from bench.lifecycle import harness
 
     config = harness.resolve_config(**job.arguments)
     if config.to_dict() != job.expected:
         changed = sorted(k for k, v in config.to_dict().items() if job.expected.get(k) != v)
         raise RuntimeError(f"{job.label}: the job resolved another configuration than the "
                            f"submitter (differs in {', '.join(changed)}); check its environment")  # fmt: skip
-    # The inference time is measured later, alone (`bench.speed`), not beside other jobs.
+    # The inference time is measured later, alone (`bench.lifecycle.speed`), not beside other jobs.
     outcome = harness.run(config, experiment=job.experiment, progress=False, time_inference=False)
     return {"label": job.label, "run_id": outcome.run_id, "status": outcome.status,
             "reused": bool(outcome.reused)}  # fmt: skip
@@ -233,7 +234,7 @@ def missing_jobs(
     rows that share a run share a job), longest first, and each job's (row, seed). A
     configuration that cannot be resolved or looked up is left to the serial pass, which
     reports it. `every` (when given) receives every resolved configuration."""
-    from bench import harness
+    from bench.lifecycle import harness, identity
 
     jobs: list[Job] = []
     where: list[tuple[Row, int]] = []
@@ -253,7 +254,7 @@ def missing_jobs(
                     config = harness.resolve_config(**arguments)
                     if every is not None:
                         every.append(config)
-                    if harness.find_run(config, experiment=book.experiment) is not None:
+                    if identity.find_run(config, experiment=book.experiment) is not None:
                         continue
                 except Exception as err:  # refused or unreadable: the rendering says why
                     print(f"not submitted: Table {table.number} row {row.key} seed {seed}: "
@@ -412,7 +413,7 @@ class Progress:
     def _report_one(self, client, index: int, job_id: str, chash: str) -> None:
         job = self.jobs[index]
         experiment = client.get_experiment_by_name(
-            job.experiment or f"visforce-{job.expected['profile']}"
+            experiment_name(job.expected["profile"], job.experiment)
         )
         if experiment is None:
             return
@@ -459,7 +460,7 @@ def train_missing(
     """Train the tables' missing configurations as submitit jobs and wait for them all; a
     failed job is recorded in `book`, so its rows render as failed. Returns the failures."""
     from bench.paths import cache_root
-    from bench.tracking import experiment_id, open_store
+    from bench.store.tracking import experiment_id, experiment_name, open_store
 
     open_store()  # a new SQLite store is initialised here, not by racing jobs
     env = job_environment(threads)
@@ -469,7 +470,7 @@ def train_missing(
         print("every configuration has a FINISHED run: no job to submit", flush=True)
         time_alone(every, book.experiment)
         return []
-    experiment_id(book.experiment or f"visforce-{book.profile.name}")
+    experiment_id(experiment_name(book.profile.name, book.experiment))
     folder = cache_root() / "submitit" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     executor = make_executor(options, folder, env, threads)
     print(f"submitting {len(jobs)} job(s) to the {options.executor} executor, {options.jobs} at "
@@ -487,8 +488,8 @@ def train_missing(
 
 def time_alone(configs: list, experiment: str | None) -> None:
     """Inference times of the table's FINISHED runs that have none, each architecture
-    measured once, alone, now that no job of the table runs (`bench.speed`)."""
-    from bench.speed import time_runs
+    measured once, alone, now that no job of the table runs (`bench.lifecycle.speed`)."""
+    from bench.lifecycle.speed import time_runs
 
     try:
         taken = time_runs(configs, experiment=experiment,

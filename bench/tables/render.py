@@ -17,11 +17,11 @@ from typing import Any
 import pandas as pd
 
 from bench.config import Profile
+from bench.lifecycle.speed import is_loaded
 from bench.profiles_text import PROFILE_DESCRIPTIONS
-from bench.speed import is_loaded
+from bench.store.tracking import experiment_name, git_commit
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
 from bench.tables.runbook import RowResult, RunBook, order_agreement
-from bench.tracking import git_commit
 
 _NAN = float("nan")
 
@@ -232,7 +232,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
-        f"`{book.experiment or f'visforce-{profile.name}'}`",
+        f"`{experiment_name(profile.name, book.experiment)}`",
     ]
     lines += [f"- {column.note}" for column in table.columns if column.note]
     lines += _timing_line(results, runs)
@@ -255,7 +255,7 @@ def _loaded(result: RowResult) -> bool:
 
 
 def _timing_line(results: list[RowResult], runs: list) -> list[str]:
-    """Where and under what load the inference times were measured (`bench.speed`)."""
+    """Where and under what load the inference times were measured (`bench.lifecycle.speed`)."""
     timed = [run for run in runs if "bench.timing_key" in run.data.tags]
     if not timed:
         return []

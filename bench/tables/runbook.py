@@ -17,13 +17,14 @@ from typing import Any
 import pandas as pd
 
 from bench.config import PROFILES
-from bench.runs_io import original_id
+from bench.store.runs_io import original_id
 from bench.tables.declarations import Row, Table
 
-# `bench.harness` is imported in the functions that call it: it loads torch and the recipe,
-# which importing the tables (for every `bench` command) does not need. Its `run`,
-# `find_run` and `resolve_config` are looked up on the module when called, so a test that
-# replaces them there replaces them here too.
+# `bench.lifecycle.harness` and `bench.lifecycle.identity` are imported in the functions
+# that call them: they load torch and the recipe, which importing the tables (for every
+# `bench` command) does not need. The harness's `run` and `resolve_config` and the
+# identity's `find_run` are looked up on their modules when called, so a test that replaces
+# them there replaces them here too.
 
 
 @dataclass
@@ -48,7 +49,7 @@ class Attempt:
 
     @property
     def shown_id(self) -> str | None:
-        """The run id a table names (`bench.runs_io.original_id`); without a run, the id
+        """The run id a table names (`bench.store.runs_io.original_id`); without a run, the id
         the harness gave (or None)."""
         return self.run_id if self.run is None else original_id(self.run)
 
@@ -154,7 +155,7 @@ class RunBook:
     def _config(self, row: Row, sets: dict[str, Any], seed: int, split: str):
         """`resolve_config` of the row's arguments, once per book: `check_rows` resolves
         every row before anything trains, and the rows' attempts reuse what it resolved."""
-        from bench import harness
+        from bench.lifecycle import harness
 
         arguments = self._arguments(row, sets, seed, split)
         key = repr(sorted(arguments.items()))  # repr: a setting may be a list
@@ -192,16 +193,16 @@ class RunBook:
     def lookup(self, row: Row, seed: int, split: str):
         """The FINISHED run of `row` at `seed` under another split, without training; None
         when there is none (the grouped Table 1's inflation reads the random runs)."""
-        from bench import harness
+        from bench.lifecycle import identity
 
         try:
             config = self._config(row, row.run_sets(self.profile), seed, split)
-            return harness.find_run(config, experiment=self.experiment)
+            return identity.find_run(config, experiment=self.experiment)
         except Exception:  # no run to compare with is no error of this table
             return None
 
     def _run(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> Attempt:
-        from bench import harness
+        from bench.lifecycle import harness
 
         attempt = Attempt(seed=seed)
         try:
@@ -226,9 +227,9 @@ class RunBook:
 
     def _look_up(self, config, attempt: Attempt) -> Attempt:
         """`attempt` from the FINISHED run of `config` in the store, training nothing."""
-        from bench import harness
+        from bench.lifecycle import identity
 
-        run = harness.find_run(config, experiment=self.experiment)
+        run = identity.find_run(config, experiment=self.experiment)
         if run is None:
             attempt.missing = True
             attempt.error = "no FINISHED run of this configuration in the store (not trained)"
@@ -238,7 +239,7 @@ class RunBook:
 
     def current_hash(self, row: Row, seed: int) -> tuple[str, str, str]:
         """`run_hash` of `row` at `seed` as this book would resolve it now (no training)."""
-        from bench import harness
+        from bench.lifecycle import harness
 
         key = (*self.key(row, seed), self.threads)
         if key not in self._hashes:
@@ -327,14 +328,12 @@ def check_rows(book: RunBook, tables: list[Table], seeds: int) -> None:
 
 def run_hash(config) -> tuple[str, str, str]:
     """(configuration hash, data content hash, code version) of `config`, as `harness.run`
-    computes them before it trains -- the same three calls, looked up on the harness -- so
-    a committed table can be checked against the current code and data without training."""
-    from bench import harness
+    computes them before it trains (`bench.lifecycle.identity.run_identity`), so a committed
+    table can be checked against the current code and data without training."""
+    from bench.lifecycle import identity
 
-    data = harness.prepare_data(config, progress=False)
-    code = harness.code_version(config.model)
-    chash = harness.config_hash(config, data_hash=data.content_hash, code=code)
-    return chash, data.content_hash, code
+    found = identity.run_identity(config)
+    return found.config_hash, found.data_hash, found.code
 
 
 def _run_values(book: RunBook, table: Table, row: Row, run) -> tuple[dict[str, float], list[str]]:

@@ -312,10 +312,6 @@ def ensure_synthetic(
     it is written to a hidden temporary sibling and renamed when complete, so an interrupted
     generation never looks like a dataset.
     """
-    # The package's `generate`, looked up when called: `bench.data.synth.generate` is the one
-    # name to replace to change how a dataset is written (the tests interrupt it there).
-    from bench.data import synth
-
     if profile not in SYNTH_PROFILES:
         raise ValueError(
             f"unknown synthetic profile {profile!r}; known: {', '.join(SYNTH_PROFILES)}"
@@ -332,7 +328,7 @@ def ensure_synthetic(
     base.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=base))
     try:
-        synth.generate(tmp, spec, progress=progress)
+        generate(tmp, spec, progress=progress)
         try:
             os.rename(tmp, final)
         except OSError:

@@ -12,7 +12,7 @@ writes each of them to `results/<profile>/runs/<run id>/`:
 and an `index.csv` (run id, experiment, model, config hash, seed, status, threads).
 
 `import_runs` loads such a folder into the current tracking store (MLFLOW_TRACKING_URI) with
-the same tags, so the run cache (`bench.harness.find_run`) finds an imported run by its
+the same tags, so the run cache (`bench.lifecycle.harness.find_run`) finds an imported run by its
 configuration hash, and records the original id as `bench.source_run_id`: a table names a run
 by that id in every store, and importing twice skips the runs already there.
 `imported_store` does the same into a temporary store, for `bench table N --from DIR`.
@@ -136,7 +136,7 @@ def export_runs(
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    from bench.tracking import open_store
+    from bench.store.tracking import open_store
 
     folder = Path(results) / profile
     named = table_run_ids(folder, tables)
@@ -319,7 +319,7 @@ def import_runs(folder: Path, *, artifact_root: Path | None = None) -> tuple[lis
     their artifacts (default: the store's own default, as `bench run` creates them)."""
     from mlflow.tracking import MlflowClient
 
-    from bench.tracking import open_store
+    from bench.store.tracking import open_store
 
     runs = read_export(folder)
     open_store()
@@ -335,7 +335,7 @@ def import_runs(folder: Path, *, artifact_root: Path | None = None) -> tuple[lis
 
 
 def _experiment(client, name: str, artifact_root: Path | None) -> str:
-    from bench.tracking import experiment_id
+    from bench.store.tracking import experiment_id
 
     if artifact_root is None:
         return experiment_id(name)

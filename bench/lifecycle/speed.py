@@ -22,7 +22,7 @@ import socket
 import time
 from collections.abc import Iterable
 
-from bench.cost import cpu_model, load_average
+from bench.lifecycle.host import cpu_model, load_average, resolve_device_type
 
 #: The metrics the timing step writes.
 TIMING_METRICS = ("infer_ms_per_sample_b1", "infer_ms_per_sample_b32")
@@ -33,8 +33,6 @@ def timing_key(config) -> str:
     """What an inference time depends on, hashed: model and its arguments, input size,
     precision, memory format, threads, device, repeats, batch sizes, the host CPU and torch."""
     import torch
-
-    from bench.harness import resolve_device_type
 
     payload = {
         "model": config.model, "model_args": config.model_args, "window": config.window,
@@ -86,7 +84,7 @@ def time_runs(configs: Iterable, *, experiment: str | None = None, say=print) ->
     measurements were taken."""
     import mlflow
 
-    from bench.harness import find_run
+    from bench.lifecycle.identity import find_run
 
     client = mlflow.MlflowClient()
     groups: dict[str, list] = {}

@@ -1,6 +1,6 @@
 """Streaming prediction: one force per camera frame, as soon as the frame's window is full.
 
-`bench predict --stream` (`bench.predict`) reads frames one at a time from a video or a
+`bench predict --stream` (`bench.serving.predict`) reads frames one at a time from a video or a
 camera (OpenCV), keeps the model's window in a ring buffer and emits the newest frame's force
 in newtons, with the time the frame was captured and the time its force was out:
 
@@ -248,11 +248,11 @@ def run_stream(
     live: bool = False,
 ) -> StreamReport:
     """Stream `source` through `predictor` (push / ready / force, e.g. `WindowPredictor` or
-    `bench.incremental.IncrementalForce`); rows go to `out` as they are known."""
-    if every < 1:
-        raise ValueError(f"--every: expected a positive integer, got {every}")
-    if queue_size < 1:
-        raise ValueError(f"--queue: expected a positive integer, got {queue_size}")
+    `bench.serving.incremental.IncrementalForce`); rows go to `out` as they are known."""
+    if every < 1 or queue_size < 1:
+        raise ValueError(
+            f"run_stream: every and queue_size must be >= 1, got {every}, {queue_size}"
+        )
     report = StreamReport()
     writer = _Writer(out, live)
     start = time.perf_counter()

@@ -1,9 +1,9 @@
 """`bench run`, `bench runs` and `bench ui`: the command lines of the run lifecycle.
 
 The commands parse their arguments and hand over: the configuration and its run to
-`resolve_config` (`bench.resolve`) and `run`, both looked up on `bench.harness` when called
-(tests replace them there), a server to `bench.processes`. `bench run --nproc N` starts this very command again under
-torchrun. Importing this module loads neither torch nor the recipe: only `bench run` needs them.
+`resolve_config` (`bench.lifecycle.resolve`) and `run`, both looked up on
+`bench.lifecycle.harness` when called (tests replace them there), a server to
+`bench.processes`. `bench run --nproc N` starts this very command again under torchrun. Importing this module loads neither torch nor the recipe: only `bench run` needs them.
 """
 
 from __future__ import annotations
@@ -13,13 +13,9 @@ import json
 import os
 import sys
 
-from bench.config import PROFILES, SETTABLE, RunConfig, parse_sets
+from bench.config import PROFILES, parse_sets
 from bench.processes import server_process_group
-from bench.resolve import changed_settings
-
-#: Settings a resume command leaves out: `--window` and `--seed` are given as such, and the
-#: device and the loader workers never change a run's hash.
-_NOT_IN_RESUME = ("window", "seed", "device", "num_workers")
+from bench.store.tracking import experiment_name
 
 
 def register(subparsers) -> None:
@@ -143,7 +139,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         return _torchrun(args.nproc, getattr(args, "argv", sys.argv[1:]))
-    from bench import harness
+    from bench.lifecycle import harness
     from bench.train import TrainingDiverged
 
     try:
@@ -185,7 +181,7 @@ def _cmd_ui(args: argparse.Namespace) -> int:
     uri = mlflow.get_tracking_uri()
     # The experiment shown: --experiment, else visforce-<--profile> (default quick).
     profile = getattr(args, "profile", None) or "quick"
-    name = getattr(args, "experiment", None) or f"visforce-{profile}"
+    name = experiment_name(profile, getattr(args, "experiment", None))
     if uri.startswith(("http://", "https://")):
         print(f"MLflow UI of the tracking server: {_ui_url(uri, name)}", flush=True)
         return 0
@@ -218,7 +214,7 @@ def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
         if local:
             from mlflow.tracking import MlflowClient
 
-            from bench.tracking import open_store
+            from bench.store.tracking import open_store
 
             open_store()  # a new SQLite store is initialised by one process at a time
             known = MlflowClient().get_experiment_by_name(experiment)
@@ -239,33 +235,16 @@ def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
     return f"{base}/#/{page}?workflowType=machine_learning"
 
 
-def resume_command(config: RunConfig, run_id: str) -> str:
-    """The `bench run` command line that continues `run_id` (same configuration hash)."""
-    import shlex
-
-    words = ["bench", "run", "--model", config.model, "--profile", config.profile,
-             "--window", str(config.window), "--split", config.split, "--seed", str(config.seed)]  # fmt: skip
-    if not config.data.startswith("synthetic:"):
-        words += ["--data", config.data]
-    keys = [key for key in SETTABLE if key not in _NOT_IN_RESUME]
-    for key, value in changed_settings(config, keys).items():
-        words += ["--set", f"{key}={value}"]
-    words += [item for k, v in config.model_args.items() for item in ("--set", f"{k}={v}")]
-    if config.world_size > 1:
-        words += ["--nproc", str(config.world_size)]
-    return shlex.join([*words, "--resume", run_id])
-
-
 def _cmd_runs(args: argparse.Namespace) -> int:
     """`bench runs --stale`: RUNNING runs whose process is gone, marked KILLED, with the
-    command that continues each. `bench runs export|import`: `bench.runs_io`."""
+    command that continues each. `bench runs export|import`: `bench.store.runs_io`."""
     if getattr(args, "runs_action", None) is not None:
-        from bench.runs_io import command
+        from bench.store.runs_io import command
 
         return command(args)
     from mlflow.tracking import MlflowClient
 
-    from bench.tracking import is_alive, open_store, running_runs, sweep_stale
+    from bench.store.tracking import is_alive, open_store, running_runs, sweep_stale
 
     uri = open_store()
     experiments = MlflowClient().search_experiments()

@@ -63,7 +63,7 @@ def resumed_run(resume: str):
     from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
-    from bench.tracking import open_store
+    from bench.store.tracking import open_store
 
     uri = open_store()
     try:

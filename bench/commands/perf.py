@@ -5,7 +5,7 @@
 - ``bench perf models``: the same figures plus milliseconds per sample at several batch
   sizes, at the quick profile's size by default.
 - ``bench perf train``: seconds per training step and evaluation batch of a table's models
-  at a profile's settings, and the table's predicted wall time (`bench.cost`).
+  at a profile's settings, and the table's predicted wall time (`bench.tables.cost`).
 - ``bench time --model NAME``: one model's figures, logged as an MLflow run of its own.
 
 All three measure through `bench.timing.measure`, the path `bench run` uses after training,
@@ -323,7 +323,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     models_parser.add_argument("--csv", default=None, help="also write the rows to this CSV")
     models_parser.set_defaults(func=_run_perf_models)
 
-    from bench.cost import register as register_train_cost
+    from bench.tables.cost import register as register_train_cost
 
     register_train_cost(perf_subparsers)
 
@@ -345,7 +345,7 @@ def _run_time(args: argparse.Namespace) -> int:
     """`bench time`: `measure` one model and log the figures as a run of their own."""
     import mlflow
 
-    from bench.tracking import experiment_id, git_commit
+    from bench.store.tracking import experiment_id, git_commit
 
     kwargs = {"window": args.window, "image_size": args.image_size, "width": args.width}
     try:

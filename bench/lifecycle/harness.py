@@ -8,8 +8,8 @@ What decides a run's numbers is the recipe in `bench.train`; this module only or
   log metrics and artifacts -> end the run FINISHED, KILLED (interrupted) or FAILED.
 Names of tags, metrics and artifacts are fixed: tables and the MLflow UI depend on them.
 
-The configuration comes from `bench.resolve` (`resolve_config`, re-exported here), the command
-lines from `bench.run_commands`, the signal handling from `bench.processes`. Tables, studies
+The configuration comes from `bench.lifecycle.resolve` (`resolve_config`, re-exported here), the command
+lines from `bench.commands.run`, the signal handling from `bench.processes`. Tables, studies
 and tests call `run`, `find_run` and `resolve_config` as attributes of this module, so that a
 test can replace them here.
 """
@@ -25,19 +25,25 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.config import IN_RUN_NAME, PROFILES, RunConfig, config_hash, flatten
-from bench.fingerprint import code_version
-from bench.paths import cache_root
-from bench.preflight import (
+from bench.config import IN_RUN_NAME, PROFILES, RunConfig, flatten
+from bench.lifecycle.host import resolve_device_type
+from bench.lifecycle.identity import run_identity
+from bench.lifecycle.preflight import (
     check_model_output,
     record_checkpoint_digest,
     resumed_run,
     verify_checkpoint,
 )
+from bench.lifecycle.resolve import changed_settings, resolve_config, resume_command
+from bench.paths import cache_root
 from bench.processes import Terminated, signals_as_interrupt
-from bench.resolve import changed_settings, resolve_config
-from bench.run_commands import resume_command
-from bench.tracking import TAG_PREFIX, experiment_id, find_finished_run, git_commit
+from bench.store.tracking import (
+    TAG_PREFIX,
+    experiment_id,
+    experiment_name,
+    find_finished_run,
+    git_commit,
+)
 from bench.train import PreparedData, prepare_data, trace_rows
 
 
@@ -87,20 +93,10 @@ def _existing_outcome(exp_id: str, chash: str, force: bool, resume: str | None):
     return None
 
 
-def find_run(config: RunConfig, *, experiment: str | None = None):
-    """The FINISHED run of `config`, or None: the run cache's lookup, never training."""
-    import mlflow
-
-    data = prepare_data(config, progress=False)
-    chash = config_hash(config, data_hash=data.content_hash, code=code_version(config.model))
-    found = mlflow.get_experiment_by_name(experiment or f"visforce-{config.profile}")
-    return None if found is None else find_finished_run(found.experiment_id, chash)
-
-
 def _wait_for_twins(exp_id: str, chash: str, resume: str | None) -> None:
     """Mark dead RUNNING runs of this configuration KILLED; wait while a live one (another
     process, possibly on another machine) is still training it."""
-    from bench.tracking import STALE_AFTER, sweep_stale
+    from bench.store.tracking import STALE_AFTER, sweep_stale
 
     announced = False
     while True:
@@ -133,12 +129,12 @@ def run(
 
     One configuration trains once: a second process asking for it at the same time waits
     (a lock per config hash) and then reuses the first one's run. `time_inference=False`
-    leaves the inference time to a later step that measures alone (`bench.speed`): runs
+    leaves the inference time to a later step that measures alone (`bench.lifecycle.speed`): runs
     trained side by side must not time each other's contention.
     """
     from bench.distributed import Distributed
     from bench.runtime import Runtime
-    from bench.tracking import file_lock, open_store
+    from bench.store.tracking import file_lock, open_store
     from bench.train import decode_frames
 
     dist = Distributed.from_env(resolve_device_type(config.device))
@@ -147,9 +143,9 @@ def run(
     if resume is not None:
         resumed_run(resume)  # an unknown id is refused before the data is prepared
     data = prepare_data(config, progress=progress)
-    code = code_version(config.model)
-    chash = config_hash(config, data_hash=data.content_hash, code=code)
-    exp_id = experiment_id(experiment or f"visforce-{config.profile}")
+    ident = run_identity(config, data)
+    chash, code = ident.config_hash, ident.code
+    exp_id = experiment_id(experiment_name(config.profile, experiment))
 
     def waiting() -> None:
         print(f"waiting: another process holds configuration {chash}", file=sys.stderr)
@@ -168,12 +164,6 @@ def run(
         decode_frames(config, data, progress=progress)  # bad images fail here, before any run
         return _tracked_run(config, data, runtime, exp_id, chash, code, resume, progress,
                             time_inference=time_inference)  # fmt: skip
-
-
-def resolve_device_type(device: str) -> str:
-    from bench.runtime import resolve_device
-
-    return resolve_device(device).type
 
 
 def _follow_rank_zero(config: RunConfig, dist, resume: str | None) -> RunOutcome:
@@ -201,7 +191,7 @@ def _tracked_run(
     resumable) or FAILED, and a RUNNING run left by SIGKILL is found by `is_alive`."""
     import mlflow
 
-    from bench.tracking import Heartbeat, process_tags
+    from bench.store.tracking import Heartbeat, process_tags
 
     mlflow.set_system_metrics_sampling_interval(5)
     active = mlflow.start_run(run_id=resume, experiment_id=None if resume else exp_id,
@@ -399,13 +389,13 @@ def _train_and_log(
     """The recipe, then the measurements; every metric and artifact logged to the active run."""
     import mlflow
 
-    from bench.speed import measure_alone
+    from bench.lifecycle.speed import measure_alone
     from bench.timing import model_summary
     from bench.train import train_and_test
 
     def log_epoch(record: dict) -> None:
         # The checkpoint of this epoch is on disk (the recipe writes it first): record its
-        # digest, so that `--resume` refuses a checkpoint damaged since (bench.preflight).
+        # digest, so that `--resume` refuses a checkpoint damaged since (bench.lifecycle.preflight).
         record_checkpoint_digest(checkpoint_path(run_id))
         step = record["epoch"]
         mlflow.log_metrics({k: v for k, v in record.items() if k != "epoch"}, step=step)
@@ -418,7 +408,7 @@ def _train_and_log(
     if time_inference:
         measured, timing_tags = measure_alone(config, runtime, trained.model)
         mlflow.set_tags(timing_tags)
-    else:  # size only (meta device); the time is measured alone later (bench.speed)
+    else:  # size only (meta device); the time is measured alone later (bench.lifecycle.speed)
         summary = model_summary(config.model, **config.model_kwargs())
         measured = {"params": float(summary["params"]), "gflops_per_clip": summary["gflops"]}
     metrics.update(measured)

@@ -16,13 +16,20 @@ import time
 from pathlib import Path
 
 TAG_PREFIX = "bench."
+#: The experiment of a profile's runs: `visforce-<profile>`.
+EXPERIMENT_PREFIX = "visforce-"
+
+
+def experiment_name(profile: str, experiment: str | None = None) -> str:
+    """`experiment` when given, else the experiment of `profile`'s runs."""
+    return experiment or f"{EXPERIMENT_PREFIX}{profile}"
 
 
 def git_commit() -> str:
     """The code's git commit, with "-dirty" when tracked files other than the regenerated
     results (`results/`, which a table regeneration itself rewrites) differ from it;
     "unknown" outside git."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # bench/store/tracking.py -> the project
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True

@@ -15,28 +15,26 @@ and the eager `ForceModel` on the run's first test clips (rebuilt from the run's
 dataset, split, the frames of each window decoded as the frame cache decodes them; the
 model's logged input example when the dataset is gone or has changed) and, when the largest
 difference is within the tolerance, logs the file to the run as `export/force_model.onnx`
-(or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.export.<fmt>`
-and `bench.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
+(or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.serving.export.<fmt>`
+and `bench.serving.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
 
 `OnnxForceModel` and `ExportedProgramModel` load such files as engines with the interface of
-`bench.predict.LoadedModel` (`uri`, `window`, `image_size`, `predict(clips)` in newtons, float64);
+`bench.serving.predict.LoadedModel` (`uri`, `window`, `image_size`, `predict(clips)` in newtons, float64);
 `load_exported` picks one by the file's suffix and `onnx_for_run` loads a run's ONNX export.
 
 Mistakes (an unknown or unfinished run, a run without a logged model or without an export,
 a network the exporter cannot trace, a file that does not load, a difference beyond the
-tolerance) raise `bench.predict.UsageError` naming the argument; the command prints
+tolerance) raise `bench.serving.models.UsageError` naming the argument; the command prints
 `error: ...` and exits with status 2, having logged nothing. Heavy imports (torch, MLflow,
 onnxruntime) happen inside the functions, so `bench --help` stays fast.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import functools
 import shutil
-import sys
 import tempfile
 import warnings
 from dataclasses import dataclass
@@ -44,22 +42,22 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.predict import UsageError
+from bench.serving.engines import (
+    EXPORT_DIR,
+    EXPORT_STEM,
+    FORMATS,
+    artifact_path,
+    check_clips,
+    first_line,
+    load_exported,
+)
+from bench.serving.models import UsageError
+from bench.serving.video import clips_at
 
-#: Export formats and the suffix of their files.
-FORMATS = {"onnx": ".onnx", "pt2": ".pt2"}
-#: Where a run keeps its exported files (`export/force_model.onnx`, `export/force_model.pt2`).
-EXPORT_DIR = "export"
-EXPORT_STEM = "force_model"
 #: The dynamic batch dimension of every exported file.
 MAX_BATCH = 4096
 #: Clips per forward pass while the export is checked.
 CHECK_BATCH = 16
-
-
-def artifact_path(fmt: str) -> str:
-    """The run-relative path of an export of format `fmt` (`export/force_model.onnx`)."""
-    return f"{EXPORT_DIR}/{EXPORT_STEM}{FORMATS[fmt]}"
 
 
 # --------------------------------------------------------------------------- the module
@@ -68,7 +66,7 @@ def artifact_path(fmt: str) -> str:
 @functools.cache
 def _exported_force_class():
     """`ExportedForce`, defined once on first use, so that importing this module imports no
-    torch (`from bench.export import ExportedForce` finds it through `__getattr__`)."""
+    torch (`from bench.serving.export import ExportedForce` finds it through `__getattr__`)."""
     import torch
 
     class ExportedForce(torch.nn.Module):
@@ -140,15 +138,9 @@ def export_model(force_model, fmt: str, path: Path) -> Path:
     except Exception as err:  # the exporters raise many kinds; the message is what matters
         model = getattr(force_model, "spec", {}).get("model", "?")
         raise UsageError(
-            f"--format {fmt}: the network of model {model} cannot be exported: {_first_line(err)}"
+            f"--format {fmt}: the network of model {model} cannot be exported: {first_line(err)}"
         ) from err
     return path
-
-
-def _first_line(err: BaseException) -> str:
-    """`Type: the first line of the message` (the exporters' messages run to pages)."""
-    lines = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {lines[0]}" if lines else type(err).__name__
 
 
 def _export(module, example, batch, fmt: str, path: Path) -> None:
@@ -185,144 +177,6 @@ def _known_exporter_warnings_off():
         yield
 
 
-# --------------------------------------------------------------------------- engines
-
-
-def _check_threads(threads: int | None) -> int | None:
-    if threads is not None and (isinstance(threads, bool) or int(threads) < 1):
-        raise UsageError(f"--threads: expected a positive integer, got {threads!r}")
-    return None if threads is None else int(threads)
-
-
-def _check_clips(clips, window: int, image_size: int) -> np.ndarray:
-    """`clips` as a C-contiguous, writable uint8 array (B, 3, window, S, S), else a
-    ValueError (the message of `ForceModel`'s own check)."""
-    array = np.asarray(clips)
-    expected = (3, window, image_size, image_size)
-    if array.ndim != 5 or array.shape[1:] != expected or array.dtype != np.uint8:
-        raise ValueError(
-            f"clips: expected uint8 of shape (B, {', '.join(map(str, expected))}), got "
-            f"{array.dtype} {array.shape}"
-        )
-    array = np.ascontiguousarray(array)
-    return array if array.flags.writeable else array.copy()  # torch wraps no read-only buffer
-
-
-class OnnxForceModel:
-    """An ONNX export on onnxruntime's CPU provider, all graph optimisations on; `threads`
-    sets the session's intra-op thread count (None: onnxruntime's default). Window and
-    resolution are the static dimensions of the graph's input `clips`."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        threads: int | None = None,
-        uri: str | None = None,
-        argument: str = "--model-file",
-    ) -> None:
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        threads = _check_threads(threads)
-        if threads is not None:
-            options.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(
-                str(path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as err:  # onnxruntime's own exception types are not public API
-            raise UsageError(f"{argument} {path}: not an ONNX model onnxruntime loads "
-                             f"({_first_line(err)})") from err  # fmt: skip
-        (clips,) = self.session.get_inputs()
-        shape = clips.shape
-        if (
-            clips.type != "tensor(uint8)"
-            or len(shape) != 5
-            or not all(isinstance(d, int) for d in shape[1:])
-            or shape[1] != 3
-            or shape[3] != shape[4]
-        ):
-            raise UsageError(
-                f"{argument} {path}: not an exported force model (expected one input of uint8 "
-                f"clips (batch, 3, T, S, S), got {clips.type} {shape})"
-            )
-        self.input_name = clips.name
-        self.uri = uri or str(path)
-        self.window, self.image_size = int(shape[2]), int(shape[3])
-
-    def predict(self, clips: np.ndarray) -> np.ndarray:
-        """Forces in newtons (float64, one per clip) of uint8 clips (B, 3, T, S, S)."""
-        batch = _check_clips(clips, self.window, self.image_size)
-        (force,) = self.session.run(None, {self.input_name: batch})
-        return np.asarray(force, dtype=np.float64).reshape(-1)
-
-
-class ExportedProgramModel:
-    """A torch.export file (.pt2) as a module, run under `torch.inference_mode()`; `threads`
-    sets torch's intra-op thread count (process-wide). Window and resolution are the static
-    dimensions of the program's input."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        threads: int | None = None,
-        uri: str | None = None,
-        argument: str = "--model-file",
-    ) -> None:
-        import torch
-
-        threads = _check_threads(threads)
-        if threads is not None:
-            torch.set_num_threads(threads)
-        try:
-            program = torch.export.load(str(path))
-        except Exception as err:  # a zip that is not a program, a newer format, ...
-            raise UsageError(f"{argument} {path}: not a torch.export program torch loads "
-                             f"({_first_line(err)})") from err  # fmt: skip
-        names = set(program.graph_signature.user_inputs)
-        inputs = [n for n in program.graph.nodes if n.op == "placeholder" and n.name in names]
-        shape = tuple(inputs[0].meta["val"].shape) if len(inputs) == 1 else ()
-        static = [d for d in shape[1:] if isinstance(d, int)]
-        if len(shape) != 5 or len(static) != 4 or shape[1] != 3 or shape[3] != shape[4]:
-            raise UsageError(
-                f"{argument} {path}: not an exported force model (expected one input of uint8 "
-                f"clips (batch, 3, T, S, S), got {shape or 'none'})"
-            )
-        self.module = program.module()
-        self.uri = uri or str(path)
-        self.window, self.image_size = int(shape[2]), int(shape[3])
-
-    def predict(self, clips: np.ndarray) -> np.ndarray:
-        """Forces in newtons (float64, one per clip) of uint8 clips (B, 3, T, S, S)."""
-        import torch
-
-        batch = _check_clips(clips, self.window, self.image_size)
-        with torch.inference_mode():
-            force = self.module(torch.from_numpy(batch))
-        return force.detach().to(torch.float64).numpy().reshape(-1)
-
-
-def load_exported(
-    path: str | Path, *, threads: int | None = None, argument: str = "--model-file"
-) -> OnnxForceModel | ExportedProgramModel:
-    """An exported file as an engine, by its suffix (.onnx or .pt2); a missing file or
-    another suffix is a UsageError naming `argument`."""
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{argument} {path}: no such file")
-    if path.suffix == FORMATS["onnx"]:
-        return OnnxForceModel(path, threads=threads, argument=argument)
-    if path.suffix == FORMATS["pt2"]:
-        return ExportedProgramModel(path, threads=threads, argument=argument)
-    raise UsageError(
-        f"{argument} {path}: expected an exported force model ending in "
-        f"{' or '.join(FORMATS.values())}"
-    )
-
-
 # --------------------------------------------------------------------------- a run's export
 
 
@@ -354,7 +208,7 @@ def export_run(
     `tolerance` newtons is a UsageError naming `--format`, and nothing is logged."""
     from mlflow.tracking import MlflowClient
 
-    from bench.predict import logged_model_uri
+    from bench.serving.models import logged_model_uri
 
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
@@ -381,11 +235,11 @@ def export_run(
         name = artifact_path(fmt)
         client.log_artifact(run_id, str(path), artifact_path=EXPORT_DIR)
         client.log_metric(run_id, f"export_{fmt}_max_abs_diff_n", float(diff))
-        client.set_tag(run_id, f"bench.export.{fmt}", name)
-        client.set_tag(run_id, f"bench.export.{fmt}.checked_on", checked_on)
+        client.set_tag(run_id, f"bench.serving.export.{fmt}", name)
+        client.set_tag(run_id, f"bench.serving.export.{fmt}.checked_on", checked_on)
         if fmt == "onnx":
             model_uri = log_onnx_model(run_id, path, clips[:1], force_model)
-            client.set_tag(run_id, "bench.export.onnx.model", model_uri)
+            client.set_tag(run_id, "bench.serving.export.onnx.model", model_uri)
     return ExportResult(copy, fmt, float(diff), len(clips), name, checked_on)
 
 
@@ -477,7 +331,7 @@ def _check_inputs(force_model, model_dir: Path, max_clips: int) -> tuple[np.ndar
     if example is None:
         raise UsageError("RUN_ID: the run's dataset is not at hand and its model has no "
                          "input example: nothing to check the export on")  # fmt: skip
-    return _check_clips(example, force_model.window, force_model.image_size), "the input example"
+    return check_clips(example, force_model.window, force_model.image_size), "the input example"
 
 
 def _test_clips(description: dict, window: int, image_size: int, max_clips: int):
@@ -501,17 +355,22 @@ def _test_clips(description: dict, window: int, image_size: int, max_clips: int)
     if len(targets) == 0:
         return None
     paths = data.frames["path"].to_numpy()
-    decoded: dict[int, np.ndarray] = {}
-    clips = np.empty((len(targets), 3, window, image_size, image_size), dtype=np.uint8)
-    for i, target in enumerate(targets):
-        for j, row in enumerate(range(int(target) - window + 1, int(target) + 1)):
-            if row not in decoded:
-                image = decode_frame(str(paths[row]), image_size)
-                if image is None:
-                    return None
-                decoded[row] = image
-            clips[i, :, j] = decoded[row].transpose(2, 0, 1)
-    return clips
+
+    @functools.cache
+    def frame(row: int) -> np.ndarray:
+        image = decode_frame(str(paths[row]), image_size)
+        if image is None:
+            raise _Undecodable(paths[row])
+        return image
+
+    try:
+        return clips_at(frame, [int(t) for t in targets], window)
+    except _Undecodable:
+        return None
+
+
+class _Undecodable(Exception):
+    """A frame of the run's dataset that does not decode (its path)."""
 
 
 def _max_abs_diff(force_model, engine, clips: np.ndarray) -> float:
@@ -539,81 +398,9 @@ def _copy_out(path: Path, out: Path) -> Path:
     return out
 
 
-def onnx_for_run(
-    run_id: str, *, threads: int | None = None, argument: str = "--run"
-) -> OnnxForceModel:
-    """The ONNX export of run `run_id` (`export/force_model.onnx`) on onnxruntime; an
-    unknown run or a run without one is a UsageError naming `argument`."""
-    from mlflow.exceptions import MlflowException
-    from mlflow.tracking import MlflowClient
-
-    from bench.force_model import _no_artifact_progress_bars
-    from bench.tracking import open_store
-
-    store = open_store()
-    client = MlflowClient()
-    try:
-        client.get_run(run_id)
-    except MlflowException as err:
-        raise UsageError(f"{argument} {run_id!r}: no such MLflow run in {store}") from err
-    name = artifact_path("onnx")
-    if name not in {a.path for a in client.list_artifacts(run_id, EXPORT_DIR)}:
-        raise UsageError(
-            f"{argument} {run_id}: the run has no exported ONNX model; make one with "
-            f"`bench export {run_id} --format onnx`"
-        )
-    with tempfile.TemporaryDirectory(prefix="bench-onnx-") as tmp, _no_artifact_progress_bars():
-        local = client.download_artifacts(run_id, name, tmp)
-        # The session reads the whole file (weights inside) as it starts.
-        return OnnxForceModel(local, threads=threads, uri=f"runs:/{run_id}/{name}",
-                              argument=argument)  # fmt: skip
-
-
-# --------------------------------------------------------------------------- the command
-
-
-def register(subparsers) -> None:
-    e = subparsers.add_parser(
-        "export",
-        help="a run's force model as an ONNX or torch.export file, checked and logged",
-        description="Export the force model a `bench run` logged as one file (uint8 clips in, "
-        "newtons out; dynamic batch), check it against the run's model on the run's first "
-        "test clips and log it to the run as export/force_model.onnx (or .pt2), with the "
-        "largest difference as a metric.",
-    )
-    e.add_argument("run_id", metavar="RUN_ID", help="the MLflow run that logged the model")
-    e.add_argument("--format", required=True, choices=tuple(FORMATS), dest="fmt",
-                   help="onnx (onnxruntime) or pt2 (torch.export.load)")  # fmt: skip
-    e.add_argument("--max-clips", type=int, default=64, metavar="N",
-                   help="test clips the export is checked on (default 64)")  # fmt: skip
-    e.add_argument("--out", type=Path, metavar="FILE", help="also write a copy of the file here")
-    e.set_defaults(func=_cmd_export)
-
-
-def _cmd_export(args: argparse.Namespace) -> int:
-    """`bench export RUN_ID --format F`: export, check, log, say what was checked."""
-    try:
-        result = export_run(args.run_id, args.fmt, max_clips=args.max_clips, out=args.out)
-    except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"exported run {args.run_id} as {result.fmt}: runs:/{args.run_id}/"
-          f"{result.artifact_path}")  # fmt: skip
-    print(f"max |exported - run's model| = {result.max_abs_diff_n:.3g} N on {result.checked_on}")
-    if result.path is not None:
-        print(f"wrote {result.path}")
-    return 0
-
-
 __all__ = [
-    "FORMATS",
     "ExportResult",
     "ExportedForce",  # noqa: F822 (built on first access, see __getattr__)
-    "ExportedProgramModel",
-    "OnnxForceModel",
-    "artifact_path",
     "export_model",
     "export_run",
-    "load_exported",
-    "onnx_for_run",
 ]

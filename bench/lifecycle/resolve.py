@@ -3,7 +3,8 @@
 `resolve_config` turns a model name, a profile and `--set key=value` pairs into a validated
 `bench.config.RunConfig`; `changed_settings` compares one with what its profile gives, the
 comparison behind a run's name and its resume command (docs/architecture.md, "The run
-cache": a model argument equal to its default is dropped, so it does not change the hash).
+cache": a model argument equal to its default is dropped, so it does not change the hash);
+`resume_command` is the inverse of resolution, the command line that gives a config again.
 """
 
 from __future__ import annotations
@@ -110,3 +111,25 @@ def changed_settings(config: RunConfig, keys) -> dict:
         for key in keys
         if not same_value(getattr(config, key), getattr(base, key))
     }
+
+
+#: Settings a resume command leaves out: `--window` and `--seed` are given as such, and the
+#: device and the loader workers never change a run's hash.
+_NOT_IN_RESUME = ("window", "seed", "device", "num_workers")
+
+
+def resume_command(config: RunConfig, run_id: str) -> str:
+    """The `bench run` command line that continues `run_id` (same configuration hash)."""
+    import shlex
+
+    words = ["bench", "run", "--model", config.model, "--profile", config.profile,
+             "--window", str(config.window), "--split", config.split, "--seed", str(config.seed)]  # fmt: skip
+    if not config.data.startswith("synthetic:"):
+        words += ["--data", config.data]
+    keys = [key for key in SETTABLE if key not in _NOT_IN_RESUME]
+    for key, value in changed_settings(config, keys).items():
+        words += ["--set", f"{key}={value}"]
+    words += [item for k, v in config.model_args.items() for item in ("--set", f"{k}={v}")]
+    if config.world_size > 1:
+        words += ["--nproc", str(config.world_size)]
+    return shlex.join([*words, "--resume", run_id])

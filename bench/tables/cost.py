@@ -27,7 +27,6 @@ import argparse
 import heapq
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -35,31 +34,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bench.lifecycle.host import cpu_model, load_average
+
 #: A run's cost outside its epochs: start-up, data preparation, the frame cache check, MLflow
 #: logging and the logged model (seconds; measured on smoke and quick runs here).
 RUN_OVERHEAD_S = 20.0
 #: One one-thread process beside another on a 2-core machine runs this much slower than alone
 #: (measured here: 5-20% for the models of Table 1; the middle of that range).
 SIDE_BY_SIDE_FACTOR = 1.12
-
-
-def cpu_model() -> str:
-    """The processor's model name (/proc/cpuinfo), else what `platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load_average() -> float:
-    """The 1-minute load average (0.0 where the system has none)."""
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return 0.0
 
 
 @dataclass(frozen=True)
@@ -250,7 +232,7 @@ def plan_tables(
 ) -> TablePlan:
     """Measure every distinct configuration of `tables` (one seed; seeds cost the same) and
     predict each run's wall time."""
-    from bench.harness import resolve_config
+    from bench.lifecycle.harness import resolve_config
     from bench.tables.declarations import TABLES
     from bench.tables.runbook import RunBook
 
@@ -390,7 +372,7 @@ def _render_observed(plan: TablePlan, observed: dict) -> list[str]:
 
 def observed_rates(plan: TablePlan, configs: dict) -> dict[str, tuple[float, str]]:
     """For each configuration with a FINISHED run in the store: its `train_samples_per_s`."""
-    from bench.harness import find_run
+    from bench.lifecycle.identity import find_run
 
     found = {}
     for label, config in configs.items():
@@ -451,7 +433,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def _settings(profile: str, sets: dict, *, data: str | None) -> dict:
     """The profile's settings with `sets` applied, as a run of it resolves them."""
-    from bench.harness import resolve_config
+    from bench.lifecycle.harness import resolve_config
 
     config = resolve_config("resnet50", profile=profile, data=data, sets=dict(sets))
     return config.to_dict()

@@ -1,0 +1,69 @@
+"""Argument types of the `bench` commands: one check per kind of number, named once.
+
+Each is an `argparse` type: given to `add_argument(type=...)`, a value it refuses makes
+argparse exit with status 2 and `argument --NAME: expected ..., got ...`, naming the option
+and the value as typed. Nothing here imports anything beyond the standard library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+
+def at_least(low: int) -> Callable[[str], int]:
+    """The type of an integer >= `low`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(
+                f"expected an integer >= {low}, got {text!r}"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"  # argparse's fallback wording for a bad value
+    return parse
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+non_negative_int = at_least(0)
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (not nan, not inf)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def positive_int_list(text: str) -> list[int]:
+    """Comma-separated integers >= 1 (`1,32`)."""
+    return [positive_int(part.strip()) for part in text.split(",") if part.strip()]
+
+
+def name_list(text: str) -> list[str]:
+    """Comma-separated names (`vgg19,resnet50`), blanks dropped."""
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+__all__ = ["at_least", "name_list", "non_negative_int", "positive_float", "positive_int",
+           "positive_int_list"]  # fmt: skip
