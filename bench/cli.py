@@ -106,10 +106,12 @@ def load_model_files(files: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run `bench ARGS...`; returns the exit status. The arguments are parsed before any
+    model file is loaded: `--help` and a refused argument need no model, and loading one
+    (or the registry) imports torch, which `bench --help` does without."""
     try:
         files, argv = split_model_files(list(sys.argv[1:] if argv is None else argv))
-        load_model_files(files)
-    except (ValueError, ImportError) as err:  # ImportError: bench.registry.ModelFileError
+    except ValueError as err:
         print(f"bench: {err}", file=sys.stderr)
         return 2
     parser = build_parser()
@@ -117,6 +119,11 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # --help (0), or a refused argument (2): argparse said why
         return exit_.code if isinstance(exit_.code, int) else 2
+    try:
+        load_model_files(files)
+    except (ValueError, ImportError) as err:  # ImportError: bench.registry.ModelFileError
+        print(f"bench: {err}", file=sys.stderr)
+        return 2
     args.argv = argv  # the command as given (`bench run --nproc N` starts it again)
     try:
         return int(args.func(args) or 0)

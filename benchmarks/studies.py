@@ -32,6 +32,7 @@ from pathlib import Path
 
 from bench.config import PROFILES
 from bench.lifecycle import harness
+from bench.lifecycle.identity import find_run
 from bench.store.runs_io import original_id
 from bench.store.tracking import git_commit
 from bench.tables import parallel
@@ -51,7 +52,7 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
                  for m, s, sets in wanted]  # fmt: skip
     configs = [harness.resolve_config(**a) for a in arguments]
     count = parallel.default_jobs(profile) if jobs is None else jobs
-    missing = [k for k, c in enumerate(configs) if harness.find_run(c) is None]
+    missing = [k for k, c in enumerate(configs) if find_run(c) is None]
     if missing and count > 1:
         _train_side_by_side(profile, [arguments[k] for k in missing],
                             [configs[k] for k in missing], count)  # fmt: skip

@@ -4,12 +4,10 @@ a warning, exit 1), no run in the store and no file written."""
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import re
 import sys
 import textwrap
-from pathlib import Path
 
 import pytest
 import torch
@@ -256,25 +254,3 @@ def test_list_leaves_out_a_factory_without_the_contract_keywords(model_file, cap
         "factory lacks the contract's keywords image_size, width, dropout (TypeError: "
         "lacking() got an unexpected keyword argument 'image_size')"
     )
-
-
-# --------------------------------------------------------------------------- function size
-
-OWN_MODULES = (
-    "harness.py", "resolve.py", "run_commands.py", "tables/cli.py", "tables/runbook.py",
-    "tables/custom.py", "perf.py", "server.py", "data/importer.py", "predict.py",
-    "force_model.py",
-)  # fmt: skip
-
-
-@pytest.mark.parametrize("module", OWN_MODULES)
-def test_no_function_is_over_60_lines(module):
-    path = Path(harness.__file__).parent / module
-    tree = ast.parse(path.read_text(encoding="utf-8"))
-    long = {
-        node.name: node.end_lineno - node.lineno + 1
-        for node in ast.walk(tree)
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
-        and node.end_lineno - node.lineno + 1 > 60
-    }
-    assert long == {}

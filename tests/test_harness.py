@@ -12,7 +12,7 @@ from mlflow.tracking import MlflowClient
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from bench.cli import main
-from bench.commands.perf import model_summary
+from bench.timing import model_summary
 from bench.lifecycle import harness
 
 pytestmark = pytest.mark.slow

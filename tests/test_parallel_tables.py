@@ -18,7 +18,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
-from bench.lifecycle import harness
+from bench.lifecycle import harness, identity
 from bench.tables import TABLES, Column, Row, RunBook, Table, regenerate
 from bench.tables import parallel as par
 from bench.tables.runbook import Attempt
@@ -215,7 +215,7 @@ def fake_executor(store, monkeypatch):
     FakeExecutor.error = "RuntimeError: CUDA out of memory"
     monkeypatch.setattr(submitit, "AutoExecutor", FakeExecutor)
     monkeypatch.setattr(submitit, "LocalExecutor", FakeExecutor)
-    monkeypatch.setattr(harness, "find_run", lambda config, experiment=None: None)
+    monkeypatch.setattr(identity, "find_run", lambda config, experiment=None: None)
     return FakeExecutor
 
 

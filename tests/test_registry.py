@@ -10,7 +10,7 @@ import torch.nn as nn
 
 import bench.registry as registry
 from bench.cli import build_parser, main
-from bench.commands.perf import count_gflops, count_parameters, model_summary
+from bench.timing import count_gflops, count_parameters, model_summary
 from bench.config import PROFILES
 
 PAPER_MODELS = {

@@ -22,7 +22,7 @@ from mlflow.tracking import MlflowClient
 
 from bench.cli import main
 from bench.config import config_hash
-from bench.lifecycle import harness
+from bench.lifecycle import harness, identity
 
 
 @pytest.fixture(autouse=True)
@@ -117,10 +117,7 @@ def test_sigkill_is_found_stale_and_resumed(store, capsys):
 @pytest.mark.slow
 def test_a_dead_running_run_is_marked_by_the_next_run(store):
     config = harness.resolve_config("tdl_simplified", profile="smoke")
-    data = harness.prepare_data(config, progress=False)
-    chash = config_hash(
-        config, data_hash=data.content_hash, code=harness.code_version(config.model)
-    )
+    chash = identity.run_identity(config).config_hash
     client = MlflowClient()
     exp_id = harness.experiment_id("visforce-smoke")
     ghost = client.create_run(exp_id, tags={"bench.config_hash": chash, "bench.pid": "999999",

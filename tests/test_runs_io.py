@@ -19,7 +19,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
-from bench.lifecycle import harness
+from bench.lifecycle import harness, identity
 from bench.store.runs_io import SOURCE_TAG, export_runs, import_runs, read_export
 from bench.tables import regenerate
 
@@ -32,7 +32,7 @@ def exported(module_trained_store):
     mp = pytest.MonkeyPatch()
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
-    mp.setattr(harness, "code_version", functools.cache(harness.code_version))
+    mp.setattr(identity, "code_version", functools.cache(identity.code_version))
     # A results folder of Table 3 alone (the store's own results/ holds Tables 1-5).
     regenerate("3", profile="smoke", out_dir=root / "table3", progress=False)
     csv_path = root / "table3" / "smoke" / "table3.csv"
@@ -119,7 +119,7 @@ def test_import_then_render_gives_the_same_numbers_without_training(exported, em
     assert [m.step for m in history] == [0, 1]
     # The run cache finds the imported run by its configuration hash.
     config = harness.resolve_config("tdl_simplified", profile="smoke", window=32, seed=0)
-    assert harness.find_run(config).info.run_id == imported.info.run_id
+    assert identity.find_run(config).info.run_id == imported.info.run_id
 
     md = regenerate("3", profile="smoke", out_dir=empty_store / "again", progress=False,
                     train=False)  # fmt: skip

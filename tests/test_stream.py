@@ -18,7 +18,15 @@ from bench.force_model import ForceModel
 from bench.registry import create_model
 from bench.runtime import Runtime
 from bench.serving.incremental import IncrementalForce, incremental_parts
-from bench.serving.stream import COLUMNS, Source, StreamError, WindowPredictor, run_stream
+from bench.serving.stream import (
+    COLUMNS,
+    Source,
+    StreamError,
+    Take,
+    WindowPredictor,
+    classify,
+    run_stream,
+)
 
 S = 8  # frame side of the hand-made frames
 
@@ -256,3 +264,22 @@ def test_a_protocol_with_a_bad_context_is_refused():
     bad.stream_context = 0
     with pytest.raises(ValueError, match="stream_context: expected a positive int"):
         incremental_parts(bad)
+
+
+def test_classify_gives_rows_from_the_first_full_window_and_computes_the_newest_due_frame():
+    # A window of 3 fills at frame 2; every frame is due, only the newest one (4) computed.
+    assert classify([0, 1, 2, 3, 4], [], window=3, pushed=0, first_full=None, every=1) == Take(
+        rows=((2, "dropped"), (3, "dropped"), (4, "computed")), target=4, first_full=2
+    )
+    # Later, every second frame from frame 2 on is due (6, 8); 5 never reached the window.
+    assert classify([6, 7, 8], [5], window=3, pushed=3, first_full=2, every=2) == Take(
+        rows=((5, "lost"), (6, "dropped"), (7, "skipped"), (8, "computed")),
+        target=8,
+        first_full=2,
+    )
+    # Nothing has a row before the window is full, a frame lost by then neither.
+    assert classify([1], [0], window=3, pushed=0, first_full=None, every=1) == Take((), None, None)
+    # A take of skipped frames alone computes nothing.
+    assert classify([3], [], window=3, pushed=3, first_full=2, every=2) == Take(
+        ((3, "skipped"),), None, 2
+    )

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from bench.data import synth
-from bench.data.synth import writer
 from bench.data.layout import load_dataset
 from bench.data.synth import (
     GENERATOR_VERSION,
@@ -27,6 +26,7 @@ from bench.data.synth import (
     press_stapler,
     press_tube,
     simulate_condition,
+    writer,
 )
 
 DT = 1.0 / 120.0

@@ -16,7 +16,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
-from bench.lifecycle import harness
+from bench.lifecycle import harness, identity
 from bench.tables import regenerate
 from bench.tables.runbook import run_hash
 
@@ -29,7 +29,7 @@ def smoke_table(module_trained_store):
     mp = pytest.MonkeyPatch()
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
-    mp.setattr(harness, "code_version", functools.cache(harness.code_version))
+    mp.setattr(identity, "code_version", functools.cache(identity.code_version))
     # A results folder of Table 3 alone (the store's own results/ holds Tables 1-5).
     regenerate("3", profile="smoke", out_dir=root / "table3", progress=False)
     csv = root / "table3" / "smoke" / "table3.csv"
@@ -91,7 +91,7 @@ def test_a_fresh_table_is_current(smoke_table, no_training, capsys):
 def test_another_code_fingerprint_makes_every_row_stale(smoke_table, no_training, monkeypatch,
                                                         capsys):  # fmt: skip
     old = smoke_table.frame.loc["tube", "code_versions"]
-    monkeypatch.setattr(harness, "code_version", lambda model=None, **_: "0123456789abcdef")
+    monkeypatch.setattr(identity, "code_version", lambda model=None, **_: "0123456789abcdef")
     code, lines = _check(smoke_table.results, capsys)
     assert code == 1
     expected = f"stale (seed 0: code fingerprint changed ({old} -> 0123456789abcdef))"
@@ -100,12 +100,12 @@ def test_another_code_fingerprint_makes_every_row_stale(smoke_table, no_training
 
 def test_other_data_is_named_as_the_change(smoke_table, no_training, monkeypatch, capsys):
     old = smoke_table.frame.loc["tube", "data_hashes"]
-    prepare = harness.prepare_data
+    prepare = identity.prepare_data
 
     def other_data(config, progress=True):
         return dataclasses.replace(prepare(config, progress=progress), content_hash="f" * 64)
 
-    monkeypatch.setattr(harness, "prepare_data", other_data)
+    monkeypatch.setattr(identity, "prepare_data", other_data)
     code, lines = _check(smoke_table.results, capsys)
     assert code == 1
     assert lines[1] == f"  papercup: stale (seed 0: data hash changed ({old[:12]} -> ffffffffffff))"

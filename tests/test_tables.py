@@ -23,7 +23,7 @@ from mlflow.tracking import MlflowClient
 from bench import tables
 from bench.config import PROFILES
 from bench.evaluate import final_metrics
-from bench.lifecycle import harness
+from bench.lifecycle import harness, identity
 from bench.tables import (
     INFER_B1,
     PAPER_FINAL_TDL,
@@ -223,7 +223,7 @@ class FakeHarness:
         return FakeConfig(model, profile, window, split, seed, tuple(sorted(sets.items())))
 
     def find_run(self, config, *, experiment=None):
-        """The run cache's lookup without training, as `harness.find_run`."""
+        """The run cache's lookup without training, as `identity.find_run`."""
         return self.client.get_run(self.cache[config]) if config in self.cache else None
 
     def experiment(self, name):
@@ -317,7 +317,7 @@ class FakeHarness:
 def _install(monkeypatch, fake: FakeHarness) -> FakeHarness:
     monkeypatch.setattr(harness, "resolve_config", fake.resolve_config)
     monkeypatch.setattr(harness, "run", fake.run)
-    monkeypatch.setattr(harness, "find_run", fake.find_run, raising=False)
+    monkeypatch.setattr(identity, "find_run", fake.find_run)
     return fake
 
 

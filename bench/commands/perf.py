@@ -22,11 +22,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from bench.registry import get_entry, list_models
-from bench.runtime import Runtime
-from bench.timing import count_gflops, count_parameters, measure, model_summary
+from bench.arguments import (
+    name_list,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    positive_int_list,
+)
 
 # The paper's input size (Sec. 4.1): a 32-frame window of 112x112 frames, full widths.
 PAPER_SIZE = {"window": 32, "image_size": 112, "width": 1.0}
@@ -61,6 +63,12 @@ def benchmark_models(
     Measured by `bench.timing.measure` on a model built with seed 0, under a `Runtime` with
     the given memory format and autocast precision (`amp`: off | bf16 | fp16).
     """
+    import torch
+
+    from bench.registry import get_entry
+    from bench.runtime import Runtime
+    from bench.timing import measure
+
     runtime = Runtime.create(device, amp, channels_last)
     rows = []
     for name in names:
@@ -102,44 +110,6 @@ def _format_table(rows: list[dict], columns: Sequence[tuple[str, str, str]]) -> 
     return "\n".join(lines)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _int_list(text: str) -> list[int]:
-    return [_positive_int(part) for part in text.split(",") if part.strip()]
-
-
-def _name_list(text: str) -> list[str]:
-    return [part.strip() for part in text.split(",") if part.strip()]
-
-
 def runtime_sets(pairs: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
     """`--set KEY=VALUE` pairs as (amp and channels_last, checked as `bench run` checks them,
     each `RunConfig`'s default when not given; the other pairs, parsed). Raises ValueError
@@ -163,9 +133,9 @@ def _add_runtime_sets(parser: argparse.ArgumentParser, what: str = "") -> None:
 
 
 def _add_size_options(parser: argparse.ArgumentParser, defaults: Mapping[str, float]) -> None:
-    parser.add_argument("--window", type=_positive_int, default=defaults["window"])
-    parser.add_argument("--image-size", type=_positive_int, default=defaults["image_size"])
-    parser.add_argument("--width", type=_positive_float, default=defaults["width"])
+    parser.add_argument("--window", type=positive_int, default=defaults["window"])
+    parser.add_argument("--image-size", type=positive_int, default=defaults["image_size"])
+    parser.add_argument("--width", type=positive_float, default=defaults["width"])
 
 
 #: The keywords every factory takes (docs/architecture.md, "The model contract").
@@ -176,6 +146,9 @@ def _run_list(args: argparse.Namespace) -> int:
     """Every model that builds at the size asked for; a model that does not (a plug-in
     whose factory breaks the contract) is left out with a one-line warning naming it and
     where it comes from, so one bad plug-in hides none of the others. Exit 1 if any was."""
+    from bench.registry import list_models
+    from bench.timing import model_summary
+
     summaries, left_out = [], 0
     for name in list_models():
         try:
@@ -211,7 +184,7 @@ def not_listed(name: str, err: Exception) -> str:
     contract keywords its factory lacks (if any) and the error."""
     import inspect
 
-    from bench.registry import model_source
+    from bench.registry import get_entry, model_source
 
     parameters = inspect.signature(get_entry(name).factory).parameters.values()
     accepted = {p.name for p in parameters if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
@@ -225,6 +198,10 @@ def not_listed(name: str, err: Exception) -> str:
 
 
 def _run_perf_models(args: argparse.Namespace) -> int:
+    import torch
+
+    from bench.registry import get_entry, list_models
+
     names = args.models or list_models()
     for name in names:
         try:
@@ -308,15 +285,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     _add_size_options(models_parser, quick_size())
     models_parser.add_argument(
-        "--models", type=_name_list, default=None, help="comma-separated names (default: all)"
+        "--models", type=name_list, default=None, help="comma-separated names (default: all)"
     )
     models_parser.add_argument(
-        "--batch-sizes", type=_int_list, default=[1, 8], help="comma-separated (default 1,8)"
+        "--batch-sizes",
+        type=positive_int_list,
+        default=[1, 8],
+        help="comma-separated (default 1,8)",
     )
-    models_parser.add_argument("--repeats", type=_positive_int, default=10)
-    models_parser.add_argument("--warmup", type=_non_negative_int, default=2)
+    models_parser.add_argument("--repeats", type=positive_int, default=10)
+    models_parser.add_argument("--warmup", type=non_negative_int, default=2)
     models_parser.add_argument(
-        "--threads", type=_positive_int, default=None, help="torch threads (default: torch's)"
+        "--threads", type=positive_int, default=None, help="torch threads (default: torch's)"
     )
     _add_runtime_sets(models_parser)
     models_parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
@@ -332,9 +312,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     time_parser.add_argument("--model", required=True)
     _add_size_options(time_parser, PAPER_SIZE)
-    time_parser.add_argument("--batch-sizes", type=_int_list, default=[1, 32])
-    time_parser.add_argument("--repeats", type=_positive_int, default=10)
-    time_parser.add_argument("--warmup", type=_non_negative_int, default=3)
+    time_parser.add_argument("--batch-sizes", type=positive_int_list, default=[1, 32])
+    time_parser.add_argument("--repeats", type=positive_int, default=10)
+    time_parser.add_argument("--warmup", type=non_negative_int, default=3)
     _add_runtime_sets(time_parser, " or a model argument")
     time_parser.add_argument("--device", default="auto")
     time_parser.add_argument("--experiment", default="visforce-timing")
@@ -344,8 +324,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run_time(args: argparse.Namespace) -> int:
     """`bench time`: `measure` one model and log the figures as a run of their own."""
     import mlflow
+    import torch
 
+    from bench.registry import get_entry
+    from bench.runtime import Runtime
     from bench.store.tracking import experiment_id, git_commit
+    from bench.timing import measure
 
     kwargs = {"window": args.window, "image_size": args.image_size, "width": args.width}
     try:
@@ -388,4 +372,4 @@ def _run_time(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["benchmark_models", "count_gflops", "count_parameters", "model_summary"]
+__all__ = ["benchmark_models", "quick_size", "runtime_sets"]

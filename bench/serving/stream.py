@@ -237,6 +237,84 @@ class _Writer:
             self._file.close()
 
 
+@dataclass(frozen=True)
+class Take:
+    """What one take of frames gives (`classify`): each frame with a row, in frame order,
+    and its status (None: pushed into the window, computed or not decided by `target`), the
+    frame whose force is computed (None: no frame of the take is due) and the index of the
+    stream's first frame with a full window (None: not yet)."""
+
+    rows: tuple[tuple[int, str | None], ...]
+    target: int | None
+    first_full: int | None
+
+
+def classify(
+    arrived: list[int], lost: list[int], *, window: int, pushed: int, first_full: int | None,
+    every: int,
+) -> Take:  # fmt: skip
+    """The rows of one take: `arrived` frames (indices, in order) are pushed into a window of
+    `window` frames that already holds `pushed`; `lost` ones never reach it.
+
+    A frame before the first full window gets no row (nor does a frame lost before it). From
+    the first full window on, every `every`-th frame is due; of the due frames that arrived,
+    only the newest is computed: the others are `dropped`, the frames not due `skipped`."""
+    events = sorted([(i, LOST) for i in lost] + [(i, None) for i in arrived])
+    rows: list[tuple[int, str | None]] = []
+    count = pushed
+    for index, status in events:
+        if status is None:
+            count += 1
+            if count == window:
+                first_full = index
+            if count < window:
+                continue
+        elif first_full is None:
+            continue  # lost before the first full window: no row, as any earlier frame
+        rows.append((index, status))
+    due = [i for i, status in rows if status is None and (i - first_full) % every == 0]
+    target = due[-1] if due else None
+    statuses = tuple(
+        (i, status if status is not None
+         else COMPUTED if i == target else DROPPED if (i - first_full) % every == 0 else SKIPPED)
+        for i, status in rows
+    )  # fmt: skip
+    return Take(statuses, target, first_full)
+
+
+class _Resolver:
+    """Pushes each take into the predictor, computes the due frame's force, writes the rows."""
+
+    def __init__(self, predictor, writer: _Writer, report: StreamReport, every: int) -> None:
+        self.predictor, self.writer, self.report, self.every = predictor, writer, report, every
+        self.start = time.perf_counter()
+        self.pushed = 0
+        self.first_full: int | None = None
+
+    def take(self, frames: list[Frame], lost: list[Frame]) -> None:
+        take = classify([f.index for f in frames], [f.index for f in lost],
+                        window=self.predictor.window, pushed=self.pushed,
+                        first_full=self.first_full, every=self.every)  # fmt: skip
+        self.first_full = take.first_full
+        force = emitted = None
+        for frame in frames:
+            self.predictor.push(frame.image)
+            self.pushed += 1
+            if frame.index == take.target:
+                force, emitted = self.predictor.force(), time.perf_counter()
+        captured = {f.index: f.captured for f in [*frames, *lost]}
+        for index, status in take.rows:
+            computed = status == COMPUTED
+            self.writer.row({
+                "frame": index,
+                "capture_s": captured[index] - self.start,
+                "emit_s": emitted - self.start if computed else None,
+                "latency_ms": (emitted - captured[index]) * 1e3 if computed else None,
+                "force": force if computed else None,
+                "status": status,
+            }, self.report)  # fmt: skip
+
+
 def run_stream(
     source: Source,
     predictor,
@@ -255,78 +333,14 @@ def run_stream(
         )
     report = StreamReport()
     writer = _Writer(out, live)
-    start = time.perf_counter()
-    first_full: list[int] = []  # index of the first frame with a full window
-
-    def rel(t: float) -> float:
-        return t - start
-
-    pushed = [0]  # frames pushed into the window so far
-
-    def resolve(frames: list[Frame], lost: list[Frame]) -> None:
-        """Push `frames` (in order) into the window, computing the newest due one right
-        after it is pushed (the frames after it are not due); write every frame's row, in
-        frame order."""
-        events = sorted([(f, LOST) for f in lost] + [(f, None) for f in frames],
-                        key=lambda e: e[0].index)  # fmt: skip
-        rows: list[tuple[Frame, str | None]] = []
-        count = pushed[0]
-        for frame, status in events:
-            if status is None:
-                count += 1
-                if count == predictor.window:
-                    first_full.append(frame.index)
-                if count < predictor.window:
-                    continue
-            elif not first_full:
-                continue  # lost before the first full window: no row, as any earlier frame
-            rows.append((frame, status))
-
-        def due(frame: Frame) -> bool:
-            return (frame.index - first_full[0]) % every == 0
-
-        newest_due = [f for f, s in rows if s is None and due(f)]
-        target = newest_due[-1] if newest_due else None
-        force = emitted = None
-        for frame in frames:
-            predictor.push(frame.image)
-            pushed[0] += 1
-            if frame is target:
-                force = predictor.force()
-                emitted = time.perf_counter()
-        for frame, status in rows:
-            if status is None:
-                status = COMPUTED if frame is target else DROPPED if due(frame) else SKIPPED
-            computed = status == COMPUTED
-            writer.row({
-                "frame": frame.index,
-                "capture_s": rel(frame.captured),
-                "emit_s": rel(emitted) if computed else None,
-                "latency_ms": (emitted - frame.captured) * 1e3 if computed else None,
-                "force": force if computed else None,
-                "status": status,
-            }, report)  # fmt: skip
-
+    resolver = _Resolver(predictor, writer, report, every)
     try:
         try:
-            if source.paced:
-                capture = _Capture(source, queue_size)
-                capture.start()
-                while True:
-                    frames, lost, ended = capture.take(stall_timeout)
-                    report.frames_read += len(frames) + len(lost)
-                    if frames or lost:
-                        resolve(frames, lost)
-                    if ended:
-                        break
-            else:
-                for index, image in enumerate(source.frames):
-                    report.frames_read += 1
-                    resolve([Frame(index, time.perf_counter(), image)], [])
+            _read(source, resolver, report, queue_size, stall_timeout)
         except KeyboardInterrupt:  # Ctrl-C ends a camera stream: report what was streamed
             report.interrupted = True
-        report.wall_s = time.perf_counter() - start
-        if not first_full:
+        report.wall_s = time.perf_counter() - resolver.start
+        if resolver.first_full is None:
             raise StreamError(
                 f"{source.name}: ended after {report.frames_read} frame(s), before the "
                 f"model's window of {predictor.window} frames was full"
@@ -336,5 +350,25 @@ def run_stream(
     return report
 
 
-__all__ = ["COLUMNS", "Frame", "Source", "StreamError", "StreamReport", "WindowPredictor",
-           "paced", "run_stream"]  # fmt: skip
+def _read(source: Source, resolver: _Resolver, report: StreamReport, queue_size: int,
+          stall_timeout: float) -> None:  # fmt: skip
+    """Every frame of `source` through `resolver`: a paced source through the capture
+    thread's queue (each take what arrived meanwhile), another one frame at a time."""
+    if not source.paced:
+        for index, image in enumerate(source.frames):
+            report.frames_read += 1
+            resolver.take([Frame(index, time.perf_counter(), image)], [])
+        return
+    capture = _Capture(source, queue_size)
+    capture.start()
+    while True:
+        frames, lost, ended = capture.take(stall_timeout)
+        report.frames_read += len(frames) + len(lost)
+        if frames or lost:
+            resolver.take(frames, lost)
+        if ended:
+            return
+
+
+__all__ = ["COLUMNS", "Frame", "Source", "StreamError", "StreamReport", "Take", "WindowPredictor",
+           "classify", "paced", "run_stream"]  # fmt: skip

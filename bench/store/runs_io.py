@@ -12,7 +12,7 @@ writes each of them to `results/<profile>/runs/<run id>/`:
 and an `index.csv` (run id, experiment, model, config hash, seed, status, threads).
 
 `import_runs` loads such a folder into the current tracking store (MLFLOW_TRACKING_URI) with
-the same tags, so the run cache (`bench.lifecycle.harness.find_run`) finds an imported run by its
+the same tags, so the run cache (`bench.lifecycle.identity.find_run`) finds an imported run by its
 configuration hash, and records the original id as `bench.source_run_id`: a table names a run
 by that id in every store, and importing twice skips the runs already there.
 `imported_store` does the same into a temporary store, for `bench table N --from DIR`.

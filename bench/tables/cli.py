@@ -84,7 +84,7 @@ def regenerate(
     without a FINISHED run as submitit jobs (`bench.tables.parallel`), then render as above,
     which then reuses their runs; without `threads`, K local jobs use `cores // K` each, and
     so does the rendering (`table_threads`). `train=False`: train nothing, only look runs up
-    (`bench.lifecycle.harness.find_run`); a row without a FINISHED run renders as missing.
+    (`bench.lifecycle.identity.find_run`); a row without a FINISHED run renders as missing.
     """
     started = time.monotonic()
     numbers = list(PAPER_TABLES) if table == "all" else [str(table)]

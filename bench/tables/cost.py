@@ -4,13 +4,13 @@ For every distinct configuration of the chosen tables (rows x the profile's sett
 process measures, alone and one model at a time, under the run's own `Runtime` (threads,
 precision, memory format):
 
-- the bare training step: forward, MSE, backward and an Adam step on clips already
-  standardised, in the run's layout (`train_step_seconds`);
-- the recipe's step: `bench.train.train_one_epoch` over uint8 batches as the loader hands
-  them out, so standardisation and augmentation are included exactly as a run pays them
+- the bare training step: `bench.train.train_one_epoch` (forward, MSE, backward and an Adam
+  step, the clips standardised on the way) over uint8 batches as the loader hands them out,
+  without augmentation (`train_step_seconds`);
+- the recipe's step: the same with the run's augmentation, exactly as a run pays it
   (`recipe_step_seconds`); bare / recipe is the share of a run's training time spent in
-  the step itself (`step_share`, 1.0 when loading and augmentation cost nothing on the
-  step's critical path);
+  the step itself (`step_share`, 1.0 when augmentation costs nothing on the step's
+  critical path);
 - one evaluation batch (`bench.train.predict`, no gradient, no augmentation).
 
 A run's wall time is then predicted from its split (steps per epoch, validation and test
@@ -106,13 +106,17 @@ def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE
 # --------------------------------------------------------------------------- measuring
 
 
-def _median_seconds(step, repeats: int, warmup: int) -> float:
+def _median_seconds(step, runtime, repeats: int, warmup: int) -> float:
+    """Median wall seconds of `step()` after `warmup` calls, the device synchronised around
+    each timed call as `bench.timing.time_inference` does (a GPU runs asynchronously)."""
     for _ in range(warmup):
         step()
     timings = []
     for _ in range(repeats):
+        runtime.synchronize()
         start = time.perf_counter()
         step()
+        runtime.synchronize()
         timings.append(time.perf_counter() - start)
     return statistics.median(timings)
 
@@ -139,10 +143,9 @@ def measure_step(
     `config` (a resolved `RunConfig`), on random data of its shape, under its runtime.
     `bare_only`: the bare step alone, on one batch (recipe and evaluation are NaN)."""
     import torch
-    import torch.nn as nn
 
     from bench.data.augment import HybridAugment
-    from bench.data.normalize import ImageStats, standardize
+    from bench.data.normalize import ImageStats
     from bench.runtime import Runtime
     from bench.train import build_model, build_optimizer, predict, train_one_epoch
 
@@ -152,35 +155,24 @@ def measure_step(
     generator = torch.Generator().manual_seed(0)
     stats = ImageStats(mean=(0.45, 0.45, 0.45), std=(0.25, 0.25, 0.25))
     batches = _uint8_batches(config, 1 if bare_only else max(repeats, 2), generator)
-    ready = [(runtime.inputs(standardize(b["clip"], stats)), b["target"]) for b in batches]
-    loss_fn = nn.MSELoss()
-    model.train()
-
-    def bare() -> None:
-        for clips, targets in ready:
-            with runtime.autocast():
-                pred = model(clips)
-            loss = loss_fn(pred.float(), targets)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-
     augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
 
-    def recipe() -> None:
-        train_one_epoch(model, batches, optimizer, runtime, stats, augment,
+    # Both steps are the recipe's own (`train_one_epoch`): the bare one without the
+    # augmentation, the recipe's with the run's.
+    def step(augmentation) -> None:
+        train_one_epoch(model, batches, optimizer, runtime, stats, augmentation,
                         torch.Generator().manual_seed(1), progress=False)  # fmt: skip
 
     def evaluate() -> None:
         predict(model, batches, runtime, stats, progress=False)
 
     per = len(batches)
-    train_s = _median_seconds(bare, repeats, warmup) / per
+    train_s = _median_seconds(lambda: step(None), runtime, repeats, warmup) / per
     if bare_only:
         return StepCost(label or config.model, config.model, train_s, float("nan"),
                         float("nan"), config.batch_size)  # fmt: skip
-    recipe_s = _median_seconds(recipe, repeats, warmup) / per
-    eval_s = _median_seconds(evaluate, repeats, warmup) / per
+    recipe_s = _median_seconds(lambda: step(augment), runtime, repeats, warmup) / per
+    eval_s = _median_seconds(evaluate, runtime, repeats, warmup) / per
     return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,
                     config.batch_size)  # fmt: skip
 

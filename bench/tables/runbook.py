@@ -144,12 +144,10 @@ class RunBook:
         self._mlflow = None
 
     def attempt(self, row: Row, seed: int) -> Attempt:
-        sets = row.run_sets(self.profile)
-        split = row.split or self.split
-        key = (row.model, row.window, tuple(sorted(sets.items(), key=lambda kv: kv[0])), seed,
-               split)  # fmt: skip
+        key = self.key(row, seed)
         if key not in self._attempts:
-            self._attempts[key] = self._run(row, sets, seed, split)
+            self._attempts[key] = self._run(row, row.run_sets(self.profile), seed,
+                                            row.split or self.split)  # fmt: skip
         return self._attempts[key]
 
     def _config(self, row: Row, sets: dict[str, Any], seed: int, split: str):
