@@ -12,8 +12,8 @@ from mlflow.tracking import MlflowClient
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from bench.cli import main
-from bench.timing import model_summary
 from bench.lifecycle import harness
+from bench.timing import model_summary
 
 pytestmark = pytest.mark.slow
 

@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     synth.set_defaults(func=run_synth)
 
-    from bench.data.importer import add_import_parser  # numpy and the layout; cv2 on use
+    from bench.commands.data_import import add_import_parser  # numpy and the layout; cv2 on use
 
     add_import_parser(commands)
 

@@ -238,6 +238,12 @@ def _run_perf_models(args: argparse.Namespace) -> int:
         return 2
     finally:
         torch.set_num_threads(threads_before)
+    _print_perf_models(args, rows, precision)
+    return 0
+
+
+def _print_perf_models(args: argparse.Namespace, rows: list[dict], precision: dict) -> None:
+    """The rows of `bench perf models` as a table, and as CSV at `--csv` when given."""
     print(
         f"# window={args.window} image_size={args.image_size} width={args.width} "
         f"threads={rows[0]['threads']} channels_last={precision['channels_last']} "
@@ -260,7 +266,6 @@ def _run_perf_models(args: argparse.Namespace) -> int:
             writer.writeheader()
             writer.writerows(rows)
         print(f"wrote {path}")
-    return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -1,4 +1,4 @@
-"""Facts of the machine a run is timed on: its processor, its load and its device type.
+"""Facts of the machine a run is timed on: its cores, processor, load and device type.
 
 A timing is filed under them (`bench.lifecycle.speed`), and the cost model names them
 (`bench.tables.cost`). Nothing here imports torch at module level.
@@ -9,6 +9,14 @@ from __future__ import annotations
 import os
 import platform
 from pathlib import Path
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity), as `default_threads` counts."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def cpu_model() -> str:
@@ -38,4 +46,4 @@ def resolve_device_type(device: str) -> str:
     return resolve_device(device).type
 
 
-__all__ = ["cpu_model", "load_average", "resolve_device_type"]
+__all__ = ["available_cores", "cpu_model", "load_average", "resolve_device_type"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from bench.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
+from bench.data.synth.reference import parse_reference, synthetic_reference
 
 
 def _split_sets(model: str, sets: dict, values: dict) -> dict:
@@ -72,7 +73,7 @@ def resolve_config(
     data_value = (
         str(Path(data).expanduser().resolve())
         if data
-        else f"synthetic:{PROFILES[profile].synth}:seed{values.get('data_seed', 0)}"
+        else synthetic_reference(PROFILES[profile].synth, values.get("data_seed", 0))
     )
     config = RunConfig(model=model, profile=profile, data=data_value, split=split, seed=seed,
                        model_args=model_args, device=device, num_workers=num_workers,
@@ -124,7 +125,7 @@ def resume_command(config: RunConfig, run_id: str) -> str:
 
     words = ["bench", "run", "--model", config.model, "--profile", config.profile,
              "--window", str(config.window), "--split", config.split, "--seed", str(config.seed)]  # fmt: skip
-    if not config.data.startswith("synthetic:"):
+    if parse_reference(config.data) is None:
         words += ["--data", config.data]
     keys = [key for key in SETTABLE if key not in _NOT_IN_RESUME]
     for key, value in changed_settings(config, keys).items():

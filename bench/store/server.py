@@ -49,6 +49,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+from bench.arguments import positive_int
 from bench.processes import server_process_group
 
 #: Seconds between two `/health` probes while the server starts.
@@ -199,8 +200,6 @@ def server_command(args: argparse.Namespace, backend: str, destination: str) -> 
     """The `python -m mlflow server` command line for the parsed `bench server` arguments,
     with `backend` (from `backend_uri`) as the backend store and `destination` (from
     `artifacts_destination`) as the served artifact store."""
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers: expected at least 1, got {args.workers}")
     command = [
         sys.executable, "-m", "mlflow", "server",
         "--backend-store-uri", backend,
@@ -283,7 +282,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=5000)
-    p.add_argument("--workers", type=int, default=None, help="server workers (MLflow's default)")
+    p.add_argument(
+        "--workers", type=positive_int, default=None, help="server workers (MLflow's default)"
+    )
     p.add_argument(
         "--allowed-hosts",
         default=None,

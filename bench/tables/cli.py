@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from bench.arguments import at_least
 from bench.config import PROFILES
 from bench.store.runs_io import export_threads, imported_store
 from bench.tables.custom import load_rows_table
@@ -364,7 +365,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
     parser.add_argument(
-        "--seeds", type=int, default=None, help="seeds 0..N-1 per row (default: the profile's)"
+        "--seeds",
+        type=at_least(1),
+        default=None,
+        help="seeds 0..N-1 per row (default: the profile's)",
     )
     parser.add_argument("--split", default="random", help="random | grouped | condition:KEY=VALUE")
     parser.add_argument(
@@ -397,7 +401,7 @@ def _register_modes(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--threads",
-        type=_at_least(1),
+        type=at_least(1),
         default=None,
         metavar="T",
         help="CPU threads of every run (its `threads` setting). threads is part of each run's "
@@ -408,21 +412,6 @@ def _register_modes(parser: argparse.ArgumentParser) -> None:
         "(else 1). The count in use is printed first; to render such a table again (or "
         "extend it) without training anew, pass the same --threads.",
     )
-
-
-def _at_least(low: int) -> Callable[[str], int]:
-    """An argparse type: an integer >= `low` (argparse names the option in its error)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
-        return value
-
-    return parse
 
 
 def _register_parallel(parser: argparse.ArgumentParser) -> None:
@@ -441,7 +430,7 @@ def _register_parallel(parser: argparse.ArgumentParser) -> None:
         "inference is timed afterwards, alone, once per architecture.",
     )
     group.add_argument(
-        "--jobs", type=_at_least(1), default=None, metavar="K",
+        "--jobs", type=at_least(1), default=None, metavar="K",
         help="train the missing configurations as submitit jobs, at most K at once (default: "
         "one per usable core for a profile with one thread per run, e.g. smoke and quick; "
         "else 1). --jobs 1: one after another in this process",
@@ -453,14 +442,14 @@ def _register_parallel(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     group.add_argument("--partition", default=None, metavar="P", help="Slurm partition")
     group.add_argument(
-        "--gpus-per-job", type=_at_least(0), default=None, metavar="G",
+        "--gpus-per-job", type=at_least(0), default=None, metavar="G",
         help="GPUs per job (gpus_per_node; default: Slurm 0, local jobs see this process's GPUs)",
     )  # fmt: skip
     group.add_argument(
-        "--time-limit", type=_at_least(1), default=None, metavar="MIN",
+        "--time-limit", type=at_least(1), default=None, metavar="MIN",
         help=f"wall-clock limit per job in minutes (timeout_min; default {DEFAULT_TIME_LIMIT_MIN})",
     )  # fmt: skip
     group.add_argument(
-        "--cpus-per-job", type=_at_least(1), default=None, metavar="C",
+        "--cpus-per-job", type=at_least(1), default=None, metavar="C",
         help="Slurm CPUs per job (cpus_per_task; default: the runs' --threads)",
     )  # fmt: skip

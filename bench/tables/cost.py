@@ -34,7 +34,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bench.lifecycle.host import cpu_model, load_average
+from bench.arguments import at_least
+from bench.lifecycle.host import available_cores, cpu_model, load_average
 
 #: A run's cost outside its epochs: start-up, data preparation, the frame cache check, MLflow
 #: logging and the logged model (seconds; measured on smoke and quick runs here).
@@ -396,8 +397,6 @@ def run_command(args: argparse.Namespace) -> int:
             raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
         models = [m.strip() for m in args.models.split(",")] if args.models else None
         seeds = args.seeds or PROFILES[args.profile].seeds
-        from bench.tables.parallel import available_cores
-
         jobs = args.jobs or available_cores()
         before = load_average()
         plan = plan_tables(tables, profile=args.profile, seeds=seeds, jobs=jobs, sets=sets,
@@ -453,15 +452,15 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="a setting for every run, as bench run --set (e.g. image_size=32)",
     )  # fmt: skip
-    parser.add_argument("--seeds", type=int, default=None, help="default: the profile's")
+    parser.add_argument("--seeds", type=at_least(1), default=None, help="default: the profile's")
     parser.add_argument(
-        "--jobs", type=int, default=None, help="parallel runs (default: the usable cores)"
+        "--jobs", type=at_least(1), default=None, help="parallel runs (default: the usable cores)"
     )
     parser.add_argument(
-        "--expected-epochs", type=int, default=None, metavar="E",
+        "--expected-epochs", type=at_least(1), default=None, metavar="E",
         help="epochs per run (default: the budget, an upper bound)",
     )  # fmt: skip
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
+    parser.add_argument("--repeats", type=at_least(1), default=3, help="timed repeats (median)")
     parser.add_argument("--write", action="store_true", help="write <out>/<profile>/cost.md")
     parser.add_argument("--write-name", default=None, help="file name instead of cost.md")
     parser.add_argument("--out", default="results")

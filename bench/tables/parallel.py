@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench.lifecycle.host import available_cores
 from bench.store.tracking import experiment_name
 from bench.tables.declarations import Row, Table
 from bench.tables.runbook import Attempt, RunBook
@@ -81,14 +82,6 @@ class ParallelOptions:
                 if value is not None:
                     raise ValueError(f"{name}: only with --executor slurm (local jobs share "
                                      "this machine; their threads are --threads)")  # fmt: skip
-
-
-def available_cores() -> int:
-    """The cores this process may run on (its CPU affinity), as `default_threads` counts."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def default_jobs(profile: str) -> int:

@@ -289,14 +289,13 @@ def _synthetic_meta(run) -> dict | None:
     """meta.json of the synthetic dataset a run trained on, or None (real data)."""
     import json
 
-    data = run.data.params.get("data", "")
-    if not data.startswith("synthetic:"):
-        return None
-    from bench.data.synth import ensure_synthetic
+    from bench.data.synth.reference import dataset_path, parse_reference
 
-    _, profile, seed = data.split(":")
+    data = run.data.params.get("data", "")
     try:
-        path = ensure_synthetic(profile, seed=int(seed[4:]), progress=False)
+        if parse_reference(data) is None:
+            return None
+        path = dataset_path(data, progress=False)
         return json.loads((path / "meta.json").read_text())
     except Exception:  # the floor is context, not a result: leave it out when unreadable
         return None

@@ -269,14 +269,10 @@ class RunBook:
         if key not in self._targets:
             from bench.config import MAX_WINDOW
             from bench.data.layout import load_dataset
-            from bench.data.synth import ensure_synthetic
+            from bench.data.synth.reference import dataset_path
             from bench.data.windows import target_rows
 
-            if config.data.startswith("synthetic:"):
-                _, synth, seed = config.data.split(":")
-                path = ensure_synthetic(synth, seed=int(seed[4:]), progress=self.progress)
-            else:
-                path = config.data
+            path = dataset_path(config.data, progress=self.progress)
             frames = load_dataset(path, allow_gaps=config.allow_gaps).frames
             targets = target_rows(frames, max_window=MAX_WINDOW, stride=config.target_stride)
             self._targets[key] = frames, targets
