@@ -215,9 +215,7 @@ def test_mistakes_exit_2_naming_the_argument(smoke, tmp_path, capsys):
     assert "RUN_ID" in capsys.readouterr().err
     assert main(["export", smoke["run_id"], "--format", "onnx", "--max-clips", "0"]) == 2
     assert "--max-clips" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exited:
-        main(["export", smoke["run_id"], "--format", "tflite"])
-    assert exited.value.code == 2
+    assert main(["export", smoke["run_id"], "--format", "tflite"]) == 2
     assert "--format" in capsys.readouterr().err
     experiment = MlflowClient().get_run(smoke["run_id"]).info.experiment_id
     with mlflow.start_run(experiment_id=experiment):

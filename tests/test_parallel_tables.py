@@ -125,9 +125,7 @@ def test_option_errors_name_the_option(store, capsys, argv, message):
 
 @pytest.mark.parametrize("argv", [["--jobs", "0"], ["--threads", "0"], ["--time-limit", "x"]])
 def test_bad_numbers_are_refused_by_the_parser(store, capsys, argv):
-    with pytest.raises(SystemExit) as stop:
-        main(["table", "3", "--profile", "smoke", *argv])
-    assert stop.value.code == 2
+    assert main(["table", "3", "--profile", "smoke", *argv]) == 2
     assert f"argument {argv[0]}" in capsys.readouterr().err
 
 
