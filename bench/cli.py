@@ -127,6 +127,14 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv  # the command as given (`bench run --nproc N` starts it again)
     try:
         return int(args.func(args) or 0)
+    except Exception as err:  # a tracking server that wants credentials says so in one line
+        from bench.store.auth import refusal
+
+        line = refusal(err)
+        if line is None:
+            raise
+        print(f"bench: {line}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as err:
         # SIGTERM / SIGHUP arrive as `bench.processes.Terminated` (a KeyboardInterrupt).
         terminated = type(err).__name__ == "Terminated"

@@ -43,14 +43,16 @@ def signals_as_interrupt():
 
 
 @contextlib.contextmanager
-def server_process_group(command: list[str]):
-    """`command` started as a server in its own process group, stopped (the whole group)
-    however the `with` block ends. SIGTERM and SIGHUP arrive as `Terminated`; the handlers
-    are installed before the server starts, so a signal during its start still stops it."""
+def server_process_group(command: list[str], env: dict[str, str] | None = None):
+    """`command` started as a server in its own process group (with this environment and
+    `env` over it), stopped (the whole group) however the `with` block ends. SIGTERM and
+    SIGHUP arrive as `Terminated`; the handlers are installed before the server starts, so
+    a signal during its start still stops it."""
     with signals_as_interrupt():
         server = None
         try:
-            server = subprocess.Popen(command, env=os.environ.copy(), start_new_session=True)
+            server = subprocess.Popen(command, env={**os.environ, **(env or {})},
+                                      start_new_session=True)  # fmt: skip
             yield server
         finally:
             if server is not None:

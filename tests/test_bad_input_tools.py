@@ -48,7 +48,7 @@ def _closed_port() -> int:
 def no_server(monkeypatch):
     """Fail the test if `bench server` gets as far as starting MLflow."""
 
-    def refuse(command):
+    def refuse(command, env=None):
         raise AssertionError(f"the server was started: {command}")
 
     monkeypatch.setattr(server, "server_process_group", refuse)

@@ -51,6 +51,7 @@ from pathlib import Path
 
 from bench.arguments import positive_int
 from bench.processes import server_process_group
+from bench.store.auth import auth_setup, is_loopback
 
 #: Seconds between two `/health` probes while the server starts.
 _PROBE_EVERY = 0.5
@@ -196,10 +197,13 @@ def check_port(host: str, port: int) -> None:
             raise ValueError(f"--port: cannot listen on {host}:{port} ({err.strerror})") from None
 
 
-def server_command(args: argparse.Namespace, backend: str, destination: str) -> list[str]:
+def server_command(
+    args: argparse.Namespace, backend: str, destination: str, *, auth: bool = False
+) -> list[str]:
     """The `python -m mlflow server` command line for the parsed `bench server` arguments,
     with `backend` (from `backend_uri`) as the backend store and `destination` (from
-    `artifacts_destination`) as the served artifact store."""
+    `artifacts_destination`) as the served artifact store; `auth`: MLflow's basic-auth app
+    (its configuration comes through the environment, `bench.store.auth`)."""
     command = [
         sys.executable, "-m", "mlflow", "server",
         "--backend-store-uri", backend,
@@ -212,7 +216,20 @@ def server_command(args: argparse.Namespace, backend: str, destination: str) -> 
         command += ["--workers", str(args.workers)]
     if args.allowed_hosts:
         command += ["--allowed-hosts", args.allowed_hosts]
+    if auth:
+        command += ["--app-name", "basic-auth"]
     return command
+
+
+def check_exposure(host: str, setup) -> None:
+    """Refuse to listen beyond this machine without authentication, naming `--host`: a
+    server that anyone on the network can write to lets anyone rewrite the results."""
+    if setup is None and not is_loopback(host):
+        raise ValueError(
+            f"--host {host}: listens beyond this machine, and the server would let anyone "
+            "who reaches it read, write and delete runs; turn on MLflow's authentication "
+            'with --auth-config FILE (README, "A shared tracking server")'
+        )
 
 
 def wait_until_ready(server: subprocess.Popen, url: str) -> bool:
@@ -234,19 +251,24 @@ def _cmd_server(args: argparse.Namespace) -> int:
     """Start the server as a child process group, announce its URL once `/health` answers,
     and stop the group however this command ends (the pattern of `bench ui`)."""
     try:
+        setup = auth_setup(args.auth_config)
+        check_exposure(args.host, setup)
         backend = backend_uri(args.backend_store_uri)
         destination = artifacts_destination(args.artifacts_destination)
-        command = server_command(args, backend, destination)
+        command = server_command(args, backend, destination, auth=setup is not None)
         check_port(args.host, args.port)
         check_connects(backend)  # last: the other checks cost nothing
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    who = f"MLflow basic-auth ({setup.config})" if setup else "none (this machine only)"
     print(f"starting the MLflow server: backend {shown_uri(backend)}, "
-          f"artifacts {destination}", flush=True)  # fmt: skip
+          f"artifacts {destination}, authentication {who}", flush=True)  # fmt: skip
+    for note in setup.notes if setup else ():
+        print(f"note: {note}", flush=True)
 
     try:
-        with server_process_group(command) as server:
+        with server_process_group(command, env=setup.env if setup else None) as server:
             if not wait_until_ready(server, _probe_url(args.host, args.port)):
                 print(f"error: the MLflow server exited with status {server.returncode} "
                       "before it answered /health (its messages are above)",
@@ -254,6 +276,9 @@ def _cmd_server(args: argparse.Namespace) -> int:
                 return 1
             print("ready; log to it with:", flush=True)
             print(f"export MLFLOW_TRACKING_URI={tracking_url(args.host, args.port)}", flush=True)
+            if setup:
+                print("with MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD set to a "
+                      "user the admin made", flush=True)  # fmt: skip
             return server.wait()
     except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP as `Terminated`: a requested stop
         return 0
@@ -280,7 +305,8 @@ def register(subparsers) -> None:
         metavar="PATH_OR_URI",
         help="where served artifacts are stored (default ./mlartifacts)",
     )
-    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to bind (default 127.0.0.1; any other needs --auth-config)")  # fmt: skip
     p.add_argument("--port", type=int, default=5000)
     p.add_argument(
         "--workers", type=positive_int, default=None, help="server workers (MLflow's default)"
@@ -289,5 +315,13 @@ def register(subparsers) -> None:
         "--allowed-hosts",
         default=None,
         help="Host headers MLflow accepts, comma-separated (needed beyond localhost/private IPs)",
+    )
+    p.add_argument(
+        "--auth-config",
+        default=None,
+        metavar="FILE",
+        help="turn on MLflow's basic-auth app with this configuration file (MLflow's "
+        "basic_auth.ini format; default $MLFLOW_AUTH_CONFIG_PATH); passwords come from the "
+        "file or the environment, never the command line",
     )
     p.set_defaults(func=_cmd_server)
