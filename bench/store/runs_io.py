@@ -33,6 +33,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.store.runs_check import metric_problem, non_finite, refuse_links, run_problems
+
 FORMAT = "visforce-run/1"
 #: The original id of an imported run.
 SOURCE_TAG = "bench.source_run_id"
@@ -226,6 +228,7 @@ def read_export(folder: Path) -> list[ExportedRun]:
     index = folder / "index.csv"
     if not index.is_file():
         raise ValueError(f"{index}: no such file (not a `bench runs export` folder)")
+    refuse_links(folder)
     rows = _read_csv(index, INDEX_COLUMNS)
     runs = []
     for line, row in rows:
@@ -261,6 +264,9 @@ def _read_run(folder: Path) -> ExportedRun:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: cannot read it ({type(err).__name__}: {err})") from None
     _check_meta(path, meta)
+    problems = run_problems(meta)
+    if problems:
+        raise ValueError(f"{path}: {'; '.join(problems)}")
     for name in meta["artifacts"]:
         if not isinstance(name, str) or Path(name).is_absolute() or ".." in Path(name).parts:
             raise ValueError(f"{path}: bad artifact path {name!r}")
@@ -279,6 +285,8 @@ def _check_meta(path: Path, meta) -> None:
         if isinstance(value, bool) or not isinstance(value, types):
             expected = " or ".join("null" if t is type(None) else t.__name__ for t in types)
             raise ValueError(f"{path}: field {name!r} must be {expected}, got {value!r}")
+    if not meta["experiment"].strip():
+        raise ValueError(f"{path}: field 'experiment' is empty: an imported run needs one")
     if meta["format"] != FORMAT:
         raise ValueError(f"{path}: format {meta['format']!r}, expected {FORMAT!r}")
     if meta["status"] not in ENDED:
@@ -295,10 +303,13 @@ def _read_metrics(path: Path) -> list[tuple[str, float, int, int]]:
         try:
             if not row["key"]:
                 raise ValueError("empty key")
-            metrics.append((row["key"], float(row["value"]), int(row["step"]),
-                            int(row["timestamp"])))  # fmt: skip
+            metric = (row["key"], float(row["value"]), int(row["step"]), int(row["timestamp"]))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path}, line {line}: bad metric ({err})") from None
+        problem = metric_problem(*metric)
+        if problem:
+            raise ValueError(f"{path}, line {line}: {problem}")
+        metrics.append(metric)
     return metrics
 
 
@@ -324,13 +335,19 @@ def import_runs(folder: Path, *, artifact_root: Path | None = None) -> tuple[lis
     runs = read_export(folder)
     open_store()
     client = MlflowClient()
-    imported, skipped = [], []
-    for run in runs:
-        if stored_run(client, run.run_id) is not None:
-            skipped.append(run.run_id)
-            continue
-        _import_run(client, run, _experiment(client, run.meta["experiment"], artifact_root))
-        imported.append(run.run_id)
+    imported, skipped, written = [], [], []
+    try:
+        for run in runs:
+            if stored_run(client, run.run_id) is not None:
+                skipped.append(run.run_id)
+                continue
+            exp_id = _experiment(client, run.meta["experiment"], artifact_root)
+            written.append(_import_run(client, run, exp_id))
+            imported.append(run.run_id)
+    except BaseException:  # all or nothing: the runs this import wrote go again
+        for run_id in written:
+            client.delete_run(run_id)
+        raise
     return imported, skipped
 
 
@@ -346,9 +363,10 @@ def _experiment(client, name: str, artifact_root: Path | None) -> str:
     return client.create_experiment(name, artifact_location=location.resolve().as_uri())
 
 
-def _import_run(client, run: ExportedRun, exp_id: str) -> None:
-    """One run, created, filled and ended; the source tag last, so a run cut short by an
-    error is deleted and one cut short otherwise is never taken as imported."""
+def _import_run(client, run: ExportedRun, exp_id: str) -> str:
+    """One run, created, filled and ended (its id in this store); the source tag last, so a
+    run cut short by an error is deleted and one cut short otherwise is never taken as
+    imported."""
     from mlflow.entities import Metric, Param, RunTag
 
     meta = run.meta
@@ -375,6 +393,7 @@ def _import_run(client, run: ExportedRun, exp_id: str) -> None:
     except BaseException:
         client.delete_run(run_id)
         raise
+    return run_id
 
 
 @contextlib.contextmanager
@@ -401,6 +420,18 @@ def imported_store(folder: Path):
                 os.environ["MLFLOW_TRACKING_URI"] = previous
 
 
+def _non_finite_note(runs: list[ExportedRun]) -> str | None:
+    """One line naming the metrics of `runs` that are NaN or infinite, per key."""
+    keys: dict[str, int] = {}
+    for run in runs:
+        for key in non_finite(run.metrics):
+            keys[key] = keys.get(key, 0) + 1
+    if not keys:
+        return None
+    named = ", ".join(f"{key} in {count} run(s)" for key, count in sorted(keys.items()))
+    return f"note: not a finite number: {named}; a table shows such a value as missing"
+
+
 # --------------------------------------------------------------------------- the command
 
 
@@ -420,6 +451,9 @@ def command(args) -> int:
             imported, skipped = import_runs(Path(args.folder))
             print(f"imported {len(imported)} run(s) from {args.folder}; {len(skipped)} "
                   "already in the store, skipped")  # fmt: skip
+            note = _non_finite_note(read_export(Path(args.folder)))
+            if note:
+                print(note)
     except ValueError as err:
         print(f"bench runs {args.runs_action}: error: {err}", file=sys.stderr)
         return 2

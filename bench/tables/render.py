@@ -124,7 +124,19 @@ def _newton_rmse(result: RowResult) -> list[float]:
     if result.row.medium is not None:  # the run's whole test fold is not this medium's
         return []
     values = [a.run.data.metrics.get("test_rmse_newton") for a in result.finished]
-    return [] if not values or None in values else values
+    if not values or None in values or not all(math.isfinite(v) for v in values):
+        return []  # a seed without a finite value: the mean is missing (`_non_finite_lines`)
+    return values
+
+
+def _non_finite_lines(results: list[RowResult]) -> list[str]:
+    """A header line naming each row and run whose `test_rmse_newton` is NaN or infinite."""
+    named = [f"{r.row.key} (run {a.shown_id})" for r in results for a in r.finished
+             if not math.isfinite(a.run.data.metrics.get("test_rmse_newton", 0.0))]  # fmt: skip
+    if not named:
+        return []
+    return [f"- Not a finite number: test_rmse_newton of {', '.join(named)}; its row shows "
+            "RMSE in newtons as missing (—)"]  # fmt: skip
 
 
 def _stops(result: RowResult) -> list[tuple[int | None, str]]:
@@ -474,6 +486,7 @@ def render_markdown(
     how long."""
     lines = _header(table, results, book, seeds)
     lines += [f"- Made by: {made}"] if made else []
+    lines += _non_finite_lines(results)
     lines += ["", *_summary_table(table, results, frame), ""]
     lines += _separation_line(results, seeds)
     lines += ["## All numbers", "", "Ours (mean ± sample std over seeds), the paper's and the "
