@@ -55,6 +55,23 @@ def positive_float(text: str) -> float:
     return value
 
 
+#: The fastest frame rate a source is paced at (high-speed cameras reach a few thousand).
+MAX_FRAME_RATE = 10_000.0
+
+
+def frame_rate(text: str) -> float:
+    """Frames per second: a finite number in (0, MAX_FRAME_RATE]."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= MAX_FRAME_RATE):
+        raise argparse.ArgumentTypeError(
+            f"expected frames per second in (0, {MAX_FRAME_RATE:g}], got {text!r}"
+        )
+    return value
+
+
 def positive_int_list(text: str) -> list[int]:
     """Comma-separated integers >= 1 (`1,32`)."""
     return [positive_int(part.strip()) for part in text.split(",") if part.strip()]
@@ -65,5 +82,5 @@ def name_list(text: str) -> list[str]:
     return [part.strip() for part in text.split(",") if part.strip()]
 
 
-__all__ = ["at_least", "name_list", "non_negative_int", "positive_float", "positive_int",
+__all__ = ["MAX_FRAME_RATE", "at_least", "frame_rate", "name_list", "non_negative_int", "positive_float", "positive_int",
            "positive_int_list"]  # fmt: skip

@@ -216,3 +216,95 @@ def test_runs_of_an_unknown_experiment_name_the_known_ones(failed_run, bad_store
     )
     assert main(["runs", "--experiment", "visforce-smoke"]) == 0
     assert capsys.readouterr().out == "no RUNNING runs\n"
+
+
+# --------------------------------------------------------------------------- streams, costs, exports
+
+
+RUN_ID = "0" * 32
+
+
+def test_a_negative_camera_index_is_refused_before_opencv_sees_it(bad_store, capsys):
+    code = main(["predict", "--stream", "--run", RUN_ID, "--camera", "-1"])
+    assert code == 2  # OpenCV given -1 ends the process in SIGSEGV here
+    assert "argument --camera: expected an integer >= 0, got '-1'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fps", ["0", "-5", "nan", "inf", "1e308"])
+def test_a_frame_rate_outside_its_range_is_named(bad_store, capsys, fps):
+    code = main(["predict", "--stream", "--realtime", "--run", RUN_ID, "--video", "v.mp4",
+                 "--fps", fps])  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"argument --fps: expected frames per second in (0, 10000], got '{fps}'" in err
+
+
+def test_a_short_video_is_named_against_the_count_its_container_declares(tmp_path):
+    from bench.serving.models import UsageError
+    from bench.serving.video import declared_frames, short_video
+
+    video, cut, _ = _recording(tmp_path)
+    decoded = _decoded(cut)
+    assert declared_frames(cut) == declared_frames(video) == N_FRAMES
+    assert short_video(video, N_FRAMES, allow_short=False) is None
+    with pytest.raises(UsageError) as refused:
+        short_video(cut, decoded, allow_short=False)
+    assert str(refused.value) == (
+        f"--video {cut}: {decoded} of the {N_FRAMES} frames its container declares could be "
+        f"read (a truncated or damaged file); pass --allow-short to use the {decoded} frames"
+    )
+    assert short_video(cut, decoded, allow_short=True) == (
+        f"warning: --video {cut}: {decoded} of the {N_FRAMES} frames its container declares "
+        f"could be read (a truncated or damaged file); the trace ends at frame {decoded - 1}"
+    )
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--profile", "nosuch"], "argument --profile: invalid choice: 'nosuch'"),
+        (["--expected-epochs", "-3"], "argument --expected-epochs: expected an integer >= 1"),
+        (["--jobs", "0"], "argument --jobs: expected an integer >= 1"),
+        (["--seeds", "0"], "argument --seeds: expected an integer >= 1"),
+        (["--repeats", "0"], "argument --repeats: expected an integer >= 1"),
+        (["--models", "nosuch"], "--models: no such model nosuch; see `bench list`"),
+        (["--data", "missing-folder"], "--data missing-folder: no such dataset folder"),
+        (["--write", "--write-name", "../../x.md"], "--write-name '../../x.md': expected a file"),
+        (["--write", "--out", "a-file/sub"], "--out a-file/sub: cannot be written"),
+    ],
+)  # fmt: skip
+def test_bench_perf_train_refuses_what_it_cannot_honour_before_measuring(
+    bad_store, capsys, extra, named
+):
+    (bad_store / "a-file").write_text("not a folder\n")
+    before = sorted(p.name for p in bad_store.iterdir())
+    code = main(["perf", "train", "--profile", "smoke", "--tables", "2", *extra])
+    assert code == 2
+    assert named in capsys.readouterr().err
+    assert sorted(p.name for p in bad_store.iterdir()) == before  # nothing written
+    assert not (bad_store.parent / "x.md").exists()
+
+
+def test_a_table_check_of_a_negative_seed_count_names_the_argument(bad_store, capsys):
+    assert main(["table", "1", "--check", "--seeds", "-2"]) == 2
+    assert "argument --seeds: expected an integer >= 1, got '-2'" in capsys.readouterr().err
+
+
+def test_an_export_destination_is_checked_before_any_work(bad_store, capsys):
+    taken = bad_store / "taken.onnx"
+    taken.write_bytes(b"someone's file")
+    (bad_store / "a-file").write_text("")
+    cases = [
+        (taken, f"--out {taken}: exists; pass --force to replace it"),
+        (bad_store, f"--out {bad_store}: is a folder; name the file to write"),
+        (bad_store / "a-file" / "x.onnx", f"--out {bad_store / 'a-file' / 'x.onnx'}: cannot be "
+         "written"),
+    ]  # fmt: skip
+    for out, message in cases:
+        assert main(["export", RUN_ID, "--format", "onnx", "--out", str(out)]) == 2
+        assert _one_line(capsys.readouterr().err).startswith(f"error: {message}")
+    assert taken.read_bytes() == b"someone's file"
+    # With --force the destination passes, and the unknown run is what is named next.
+    assert main(["export", RUN_ID, "--format", "onnx", "--out", str(taken), "--force"]) == 2
+    assert f"RUN_ID '{RUN_ID}': no such MLflow run" in capsys.readouterr().err
+    assert taken.read_bytes() == b"someone's file"

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.arguments import non_negative_int, positive_float, positive_int
+from bench.arguments import frame_rate, non_negative_int, positive_float, positive_int
 from bench.commands import reports_usage_errors
 from bench.serving.models import UsageError, logged_model_uri
 from bench.serving.predict import (
@@ -28,6 +28,7 @@ from bench.serving.predict import (
     stream_source,
     video_trace,
 )
+from bench.serving.video import short_video
 
 
 def register(subparsers) -> None:
@@ -60,6 +61,9 @@ def register(subparsers) -> None:
                    help="trace CSV (default trace.csv here); the PNG goes beside it")  # fmt: skip
     p.add_argument("--batch-size", type=positive_int, default=32, help="clips per forward pass")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--allow-short", action="store_true",
+                   help="--video: use a file that gives fewer frames than its container "
+                   "declares (truncated), with a warning")  # fmt: skip
     p.add_argument("--allow-gaps", action="store_true",
                    help="--data: accept frames without labels (and labels without frames)")  # fmt: skip
     p.add_argument("--engine", choices=("torch", "onnxruntime"), default="torch",
@@ -83,7 +87,7 @@ def _add_stream_arguments(p) -> None:
                       "window is full, report the latency")  # fmt: skip
     live.add_argument("--realtime", action="store_true",
                       help="--video: release frames at the video's frame rate, as a camera")  # fmt: skip
-    live.add_argument("--fps", type=positive_float, default=None,
+    live.add_argument("--fps", type=frame_rate, default=None,
                       help="--realtime: the rate to pace at (default: the video's own)")  # fmt: skip
     live.add_argument("--every", type=positive_int, default=1, metavar="K",
                       help="compute every K-th frame only (the others are 'skipped')")  # fmt: skip
@@ -127,12 +131,16 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 def _trace(args: argparse.Namespace) -> int:
     model = load_engine(args)
     start = time.perf_counter()
+    warning = None
     if args.video is not None:
-        trace = video_trace(model, args.video, args.batch_size)
+        trace, warning = video_trace(model, args.video, args.batch_size,
+                                     allow_short=args.allow_short)  # fmt: skip
     else:
         trace = dataset_trace(model, args.data, args.batch_size, args.allow_gaps)
     seconds = time.perf_counter() - start
     png = _write_trace(trace, args.out, title=f"{model.uri}: {args.video or args.data}")
+    if warning:
+        print(warning, file=sys.stderr)
     print(f"{len(trace)} frames predicted in {seconds:.2f} s: "
           f"{len(trace) / max(seconds, 1e-9):.1f} frames/s (decoding included)")  # fmt: skip
     _report_accuracy(trace)
@@ -188,6 +196,14 @@ def _cmd_stream(args: argparse.Namespace) -> int:
                             live=sys.stderr.isatty())  # fmt: skip
     except StreamError as err:
         raise UsageError(f"{err}; {args.out} holds every frame emitted before") from err
+    if args.video is not None:
+        try:
+            warning = short_video(args.video, report.frames_read, allow_short=args.allow_short)
+        except UsageError:
+            args.out.unlink(missing_ok=True)  # a trace of half a file is no trace of it
+            raise
+        if warning:
+            print(warning, file=sys.stderr)
     summary = report.summary()
     if report.interrupted:
         print(f"stopped by Ctrl-C after {report.wall_s:.1f} s")

@@ -32,6 +32,7 @@ from bench.serving.video import (
     decode_rows,
     open_video,
     read_frames,
+    short_video,
     slide,
 )
 
@@ -73,17 +74,35 @@ def _torch_threads(threads: int) -> None:
 # --------------------------------------------------------------------------- traces
 
 
-def video_trace(model: LoadedModel, path: Path, batch_size: int) -> pd.DataFrame:
-    """frame, time, force over a video: one row per frame from frame window-1 on."""
+def video_trace(
+    model: LoadedModel, path: Path, batch_size: int, *, allow_short: bool = False
+) -> tuple[pd.DataFrame, str | None]:
+    """(frame, time, force over a video: one row per frame from frame window-1 on; the
+    warning of `short_video` when the file gave fewer frames than it declares)."""
     frames, fps = open_video(path, model.image_size)
-    rows = list(slide(frames, model.window, batch_size, model.predict))
+    counted = _Counted(frames)
+    rows = list(slide(counted, model.window, batch_size, model.predict))
+    warning = short_video(path, counted.count, allow_short=allow_short)
     if not rows:
         raise UsageError(
             f"--video {path}: has fewer frames than the model's window of {model.window} "
             "(or none that decode)"
         )
     index = np.array([r[0] for r in rows], dtype=np.int64)
-    return pd.DataFrame({"frame": index, "time": index / fps, "force": [r[1] for r in rows]})
+    trace = pd.DataFrame({"frame": index, "time": index / fps, "force": [r[1] for r in rows]})
+    return trace, warning
+
+
+class _Counted:
+    """The frames of an iterator, counted as they pass."""
+
+    def __init__(self, frames) -> None:
+        self.frames, self.count = frames, 0
+
+    def __iter__(self):
+        for frame in self.frames:
+            self.count += 1
+            yield frame
 
 
 def dataset_trace(model: LoadedModel, path: Path, batch_size: int, allow_gaps: bool):

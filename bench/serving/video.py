@@ -44,6 +44,33 @@ def open_video(path: Path, image_size: int) -> tuple[Iterator[np.ndarray], float
     return read_frames(capture, image_size), capture_fps(capture)
 
 
+def declared_frames(path: Path) -> int | None:
+    """The frame count a video's container declares (`CAP_PROP_FRAME_COUNT`), or None when
+    it declares none."""
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    try:
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if capture.isOpened() else 0
+    finally:
+        capture.release()
+    return count if count > 0 else None
+
+
+def short_video(path: Path, read: int, *, allow_short: bool) -> str | None:
+    """A line for a video that gave fewer frames than its container declares (a truncated
+    or damaged file): raised as a UsageError naming `--video`, or with `allow_short` returned
+    as a warning to print; None when the counts agree or the container gives none."""
+    declared = declared_frames(path)
+    if declared is None or read >= declared:
+        return None
+    line = (f"--video {path}: {read} of the {declared} frames its container declares could "
+            "be read (a truncated or damaged file)")  # fmt: skip
+    if not allow_short:
+        raise UsageError(f"{line}; pass --allow-short to use the {read} frames")
+    return f"warning: {line}; the trace ends at frame {read - 1}"
+
+
 def read_frames(capture, image_size: int) -> Iterator[np.ndarray]:
     """The frames of an opened `cv2.VideoCapture` as the cache would hold them, until it
     gives no more; the capture is released at the end."""
@@ -150,4 +177,5 @@ def clips_at(frame: Callable[[int], np.ndarray], ends: Sequence[int], window: in
 
 
 __all__ = ["DATASET_FPS", "capture_fps", "clips_at", "dataset_fps", "dataset_segments",
+           "declared_frames", "short_video",
            "decode_rows", "open_video", "read_frames", "slide", "to_model_frame"]  # fmt: skip

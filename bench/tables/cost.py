@@ -381,21 +381,46 @@ def observed_rates(plan: TablePlan, configs: dict) -> dict[str, tuple[float, str
 # --------------------------------------------------------------------------- command
 
 
+def _checked(args: argparse.Namespace) -> tuple[dict, list[str], list[str] | None, Path | None]:
+    """(sets, tables, models, the file `--write` writes) of `bench perf train`, each checked
+    before anything is measured; a ValueError naming the argument otherwise."""
+    from bench.config import parse_sets
+    from bench.registry import list_models
+    from bench.tables.declarations import PAPER_TABLES, TABLES
+
+    sets = parse_sets(args.set)
+    tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+    tables = list(PAPER_TABLES) if tables == ["all"] else tables
+    unknown = [t for t in tables if t not in TABLES]
+    if unknown or not tables:
+        raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
+    models = [m.strip() for m in args.models.split(",") if m.strip()] if args.models else None
+    missing = sorted(set(models or ()) - set(list_models()))
+    if missing:
+        raise ValueError(f"--models: no such model {', '.join(missing)}; see `bench list`")
+    if args.data is not None and not Path(args.data).is_dir():
+        raise ValueError(f"--data {args.data}: no such dataset folder")
+    out = None
+    if args.write:
+        name = args.write_name or "cost.md"
+        if Path(name).name != name or not name.endswith(".md"):
+            raise ValueError(f"--write-name {name!r}: expected a file name ending in .md "
+                             "(it is written in <out>/<profile>/)")  # fmt: skip
+        out = Path(args.out) / args.profile / name
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ValueError(f"--out {args.out}: cannot be written ({err.strerror})") from None
+        if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+            raise ValueError(f"--out {args.out}: {out} cannot be written (permission denied)")
+    return sets, tables, models, out
+
+
 def run_command(args: argparse.Namespace) -> int:
-    from bench.config import PROFILES, parse_sets
-    from bench.tables.declarations import TABLES
+    from bench.config import PROFILES
 
     try:
-        sets = parse_sets(args.set)
-        tables = [t.strip() for t in args.tables.split(",") if t.strip()]
-        if tables == ["all"]:
-            from bench.tables.declarations import PAPER_TABLES
-
-            tables = list(PAPER_TABLES)
-        unknown = [t for t in tables if t not in TABLES]
-        if unknown:
-            raise ValueError(f"--tables: unknown table(s) {unknown}; known: {list(TABLES)}")
-        models = [m.strip() for m in args.models.split(",")] if args.models else None
+        sets, tables, models, out = _checked(args)
         seeds = args.seeds or PROFILES[args.profile].seeds
         jobs = args.jobs or available_cores()
         before = load_average()
@@ -411,9 +436,7 @@ def run_command(args: argparse.Namespace) -> int:
     text = render(plan, settings=settings, load=(before, after),
                   observed=observed_rates(plan, plan.configs))  # fmt: skip
     print(text)
-    if args.write:
-        out = Path(args.out) / args.profile / (args.write_name or "cost.md")
-        out.parent.mkdir(parents=True, exist_ok=True)
+    if out is not None:
         sweep = out.parent / "sweep.md"
         if sweep.exists():  # the sizing sweep behind the profile (benchmarks/profile_sweep.py)
             text += "\n" + sweep.read_text(encoding="utf-8").replace("# ", "## ", 1)
@@ -441,7 +464,9 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "run's and each table's wall time on --jobs parallel one-thread processes. Writes "
         "<out>/<profile>/cost.md with --write.",
     )
-    parser.add_argument("--profile", default="quick")
+    from bench.config import PROFILES
+
+    parser.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     parser.add_argument(
         "--tables", default="1,2",
         help="comma-separated tables, or all (default 1,2: every model of the paper)",
