@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -177,3 +178,47 @@ def test_a_row_with_a_nan_newton_rmse_renders_it_as_missing_and_names_its_run():
         "as missing (—)"
     ]
     assert render._non_finite_lines([good]) == []
+
+
+# --------------------------------------------------------------------------- what an export reveals
+
+
+def test_an_exported_run_names_no_user_host_or_absolute_path(tmp_path):
+    from bench.store.redact import redact_folder
+
+    folder = _export(tmp_path, meta={
+        "params": {"data": "/home/ana/private/rig-2026", "seed": "0"},
+        "tags": {"mlflow.user": "ana", "bench.host": "lab-pc-7", "bench.timing_host": "lab-pc-7",
+                 "bench.config_hash": "c" * 20,
+                 "bench.resume_command": "bench run --model vgg19 --data /home/ana/private/rig-2026",
+                 "mlflow.note.content": "- dataset: `rig-2026` (`/home/ana/private/rig-2026`)\n"
+                                        "- cache: /root/.cache/visforce-bench, see http://x/y"},
+    })  # fmt: skip
+    run = folder / RUN
+    (run / "artifacts" / "config.json").write_text(json.dumps({
+        "config": {"data": "/home/ana/private/rig-2026"},
+        "data": {"path": "/home/ana/private/rig-2026", "name": "rig-2026",
+                 "content_hash": "0123456789abcdef" * 4},
+    }))  # fmt: skip
+    redact_folder(run)
+    meta = json.loads((run / "run.json").read_text())
+    assert not {"mlflow.user", "bench.host", "bench.timing_host"} & set(meta["tags"])
+    reference = "rig-2026@0123456789ab"  # the dataset's name and content hash
+    assert meta["params"]["data"] == reference
+    assert meta["tags"]["bench.resume_command"] == f"bench run --model vgg19 --data {reference}"
+    assert meta["tags"]["mlflow.note.content"] == (
+        f"- dataset: `rig-2026` (`{reference}`)\n- cache: <path>, see http://x/y"
+    )
+    assert meta["tags"]["bench.config_hash"] == "c" * 20  # what the run cache reads: kept
+    config = json.loads((run / "artifacts" / "config.json").read_text())
+    assert config["config"]["data"] == config["data"]["path"] == reference
+    assert runs_io.read_export(folder)[0].meta == meta  # still an export that reads
+
+
+def test_the_committed_export_names_no_user_host_or_absolute_path():
+    root = Path(__file__).resolve().parent.parent / "results" / "quick" / "runs"
+    texts = [p.read_text() for p in root.rglob("*.json")]
+    assert len(texts) == 2 * len(runs_io.read_export(root)) > 0  # run.json and config.json
+    for text in texts:
+        assert '"mlflow.user"' not in text and '"bench.host"' not in text
+        assert not re.search(r"(?<![\w.:/~-])/(root|home|tmp|work|Users)/", text)

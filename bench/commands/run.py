@@ -98,6 +98,9 @@ def _add_runs_parser(subparsers) -> None:
     e.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     e.add_argument("--results", default="results", help="tables folder (default results)")
     e.add_argument("--out", default=None, help="default <results>/<profile>/runs")
+    e.add_argument("--keep-host", action="store_true",
+                   help="keep who ran each run, its host and its absolute paths (left out by "
+                   "default: the dataset is named by its name and content hash)")  # fmt: skip
     e.add_argument("--tables", default=None, metavar="STEMS",
                    help="only these tables' runs, comma-separated file stems (e.g. "
                    "table1,table1_grouped; default: every table CSV of the folder)")  # fmt: skip

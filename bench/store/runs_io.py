@@ -33,6 +33,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.store.redact import redact_folder
 from bench.store.runs_check import metric_problem, non_finite, refuse_links, run_problems
 
 FORMAT = "visforce-run/1"
@@ -129,12 +130,15 @@ def export_runs(
     results: Path = Path("results"),
     out: Path | None = None,
     tables: list[str] | None = None,
+    *,
+    keep_host: bool = False,
 ) -> Path:
     """Write every run the table CSVs of `results/<profile>/` name (those of `tables` only,
     when given: file stems such as `table1`) to `out` (default `results/<profile>/runs/`),
     one folder per run and `index.csv`; returns `out`. Folders of runs the exported tables
     no longer name are removed. Raises ValueError naming a run the store does not hold (and
-    the table naming it), before anything is written."""
+    the table naming it), before anything is written. Who ran each run, on which machine,
+    and where its files were are left out unless `keep_host` (`bench.store.redact`)."""
     import mlflow
     from mlflow.tracking import MlflowClient
 
@@ -154,7 +158,8 @@ def export_runs(
                              f"{mlflow.get_tracking_uri()}")  # fmt: skip
     out = Path(out) if out is not None else folder / "runs"
     out.mkdir(parents=True, exist_ok=True)
-    index = [_export_run(client, run_id, run, out / run_id) for run_id, run in runs.items()]
+    index = [_export_run(client, run_id, run, out / run_id, keep_host)
+             for run_id, run in runs.items()]  # fmt: skip
     for stale in out.iterdir():  # an earlier export's runs that no table names any more
         if stale.is_dir() and stale.name not in runs and (stale / "run.json").exists():
             shutil.rmtree(stale)
@@ -165,8 +170,9 @@ def export_runs(
     return out
 
 
-def _export_run(client, original: str, run, folder: Path) -> dict:
-    """One run as `folder/{run.json, metrics.csv, artifacts/}`; returns its index row."""
+def _export_run(client, original: str, run, folder: Path, keep_host: bool = False) -> dict:
+    """One run as `folder/{run.json, metrics.csv, artifacts/}`, redacted unless `keep_host`;
+    returns its index row."""
     if folder.exists():
         shutil.rmtree(folder)
     artifacts = folder / "artifacts"
@@ -194,6 +200,8 @@ def _export_run(client, original: str, run, folder: Path) -> dict:
             history = client.get_metric_history(run.info.run_id, key)
             for m in sorted(history, key=lambda m: (m.step, m.timestamp)):
                 writer.writerow([m.key, repr(float(m.value)), m.step, m.timestamp])
+    if not keep_host:
+        redact_folder(folder)
     return {"run_id": original, "experiment": experiment, "model": tags.get("bench.model", ""),
             "config_hash": tags.get("bench.config_hash", ""), "seed": tags.get("bench.seed", ""),
             "status": run.info.status, "threads": run.data.params.get("threads", "")}  # fmt: skip
@@ -444,7 +452,8 @@ def command(args) -> int:
         if args.runs_action == "export":
             tables = None if args.tables is None else [t for t in args.tables.split(",") if t]
             out = export_runs(args.profile, Path(args.results),
-                              None if args.out is None else Path(args.out), tables)  # fmt: skip
+                              None if args.out is None else Path(args.out), tables,
+                              keep_host=args.keep_host)  # fmt: skip
             runs = len(read_export(out))
             print(f"exported {runs} run(s) to {out} (index {out / 'index.csv'})")
         else:
