@@ -79,11 +79,14 @@ def test_export_writes_run_json_metric_histories_small_artifacts_and_an_index(ex
         "FINISHED", original.info.start_time, original.info.end_time)  # fmt: skip
     assert meta["params"] == original.data.params
     assert meta["tags"]["bench.config_hash"] == original.data.tags["bench.config_hash"]
-    # Every tag but this machine's checkpoint path, script path and process liveness.
+    # Every tag but this machine's checkpoint path, script path and process liveness, and
+    # (by default) who ran it on which host (bench.store.redact).
     assert "bench.checkpoint" in original.data.tags and "bench.pid" in original.data.tags
+    assert {"mlflow.user", "bench.host", "bench.timing_host"} <= set(original.data.tags)
     assert set(meta["tags"]) == set(original.data.tags) - {
         "bench.checkpoint", "bench.pid", "bench.pid_started", "bench.heartbeat",
-        "mlflow.source.name", "mlflow.log-model.history", "mlflow.runName"}  # fmt: skip
+        "mlflow.source.name", "mlflow.log-model.history", "mlflow.runName",
+        "mlflow.user", "bench.host", "bench.timing_host"}  # fmt: skip
     assert not any(v.startswith("/") for v in meta["tags"].values())
     # The small artifacts only: no weights (model/), no logged model, no figures.
     names = sorted(p.relative_to(folder / "artifacts").as_posix()
