@@ -82,8 +82,8 @@ def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smo
     data = client.get_run(run_id).data
     diff = data.metrics["export_onnx_max_abs_diff_n"]
     assert 0 <= diff <= TOLERANCE
-    assert data.tags["bench.serving.export.onnx"] == "export/force_model.onnx"
-    assert data.tags["bench.serving.export.onnx.checked_on"] == f"{n_clips} test clips"
+    assert data.tags["bench.export.onnx"] == "export/force_model.onnx"
+    assert data.tags["bench.export.onnx.checked_on"] == f"{n_clips} test clips"
     assert f"runs:/{run_id}/export/force_model.onnx" in printed
     assert f"on {n_clips} test clips" in printed and f"{diff:.3g} N" in printed
     # Nothing the run had before changed: its params, and its tags apart from the new ones.
@@ -91,16 +91,16 @@ def test_export_onnx_logs_the_file_the_difference_and_what_it_was_checked_on(smo
     assert data.params == before.params
     assert before.tags.items() <= data.tags.items()
     assert {k for k in data.tags if k not in before.tags} == {
-        "bench.serving.export.onnx",
-        "bench.serving.export.onnx.checked_on",
-        "bench.serving.export.onnx.model",
+        "bench.export.onnx",
+        "bench.export.onnx.checked_on",
+        "bench.export.onnx.model",
     }
 
 
 def test_the_onnx_export_is_a_logged_model_of_its_own_that_predicts_the_runs_forces(smoke):
     import mlflow
 
-    uri = MlflowClient().get_run(smoke["run_id"]).data.tags["bench.serving.export.onnx.model"]
+    uri = MlflowClient().get_run(smoke["run_id"]).data.tags["bench.export.onnx.model"]
     info = mlflow.models.get_model_info(uri)
     assert "onnx" in info.flavors and info.run_id == smoke["run_id"]
     (clips,) = info.signature.inputs.inputs
@@ -177,7 +177,7 @@ def test_export_pt2_writes_a_copy_that_predicts_the_runs_forces(smoke, tmp_path,
     ]
     data = client.get_run(smoke["run_id"]).data
     assert 0 <= data.metrics["export_pt2_max_abs_diff_n"] <= TOLERANCE
-    assert data.tags["bench.serving.export.pt2"] == "export/force_model.pt2"
+    assert data.tags["bench.export.pt2"] == "export/force_model.pt2"
 
 
 def test_a_difference_beyond_the_tolerance_logs_nothing(smoke, monkeypatch):

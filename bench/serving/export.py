@@ -15,8 +15,8 @@ and the eager `ForceModel` on the run's first test clips (rebuilt from the run's
 dataset, split, the frames of each window decoded as the frame cache decodes them; the
 model's logged input example when the dataset is gone or has changed) and, when the largest
 difference is within the tolerance, logs the file to the run as `export/force_model.onnx`
-(or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.serving.export.<fmt>`
-and `bench.serving.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
+(or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.export.<fmt>`
+and `bench.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
 
 `OnnxForceModel` and `ExportedProgramModel` load such files as engines with the interface of
 `bench.serving.predict.LoadedModel` (`uri`, `window`, `image_size`, `predict(clips)` in newtons, float64);
@@ -235,11 +235,11 @@ def export_run(
         name = artifact_path(fmt)
         client.log_artifact(run_id, str(path), artifact_path=EXPORT_DIR)
         client.log_metric(run_id, f"export_{fmt}_max_abs_diff_n", float(diff))
-        client.set_tag(run_id, f"bench.serving.export.{fmt}", name)
-        client.set_tag(run_id, f"bench.serving.export.{fmt}.checked_on", checked_on)
+        client.set_tag(run_id, f"bench.export.{fmt}", name)
+        client.set_tag(run_id, f"bench.export.{fmt}.checked_on", checked_on)
         if fmt == "onnx":
             model_uri = log_onnx_model(run_id, path, clips[:1], force_model)
-            client.set_tag(run_id, "bench.serving.export.onnx.model", model_uri)
+            client.set_tag(run_id, "bench.export.onnx.model", model_uri)
     return ExportResult(copy, fmt, float(diff), len(clips), name, checked_on)
 
 
