@@ -43,7 +43,7 @@ def load_engine(args: argparse.Namespace):
     same `window`, `image_size` and `predict(clips)`."""
     exported = args.model_uri is not None and Path(args.model_uri).suffix in (".onnx", ".pt2")
     if exported:
-        from bench.serving.export import load_exported
+        from bench.serving.engines import load_exported
 
         if args.engine == "onnxruntime" and Path(args.model_uri).suffix != ".onnx":
             raise UsageError(f"--engine onnxruntime: --model-uri {args.model_uri} is not .onnx")
@@ -54,7 +54,7 @@ def load_engine(args: argparse.Namespace):
         if args.run is None:
             raise UsageError("--engine onnxruntime: takes --run RUN_ID (its exported ONNX "
                              "model) or --model-uri FILE.onnx")  # fmt: skip
-        from bench.serving.export import onnx_for_run
+        from bench.serving.engines import onnx_for_run
 
         return onnx_for_run(args.run, threads=args.threads, argument="--run")
     if args.threads is not None:
