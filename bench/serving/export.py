@@ -18,9 +18,9 @@ difference is within the tolerance, logs the file to the run as `export/force_mo
 (or `.pt2`) with the metric `export_<fmt>_max_abs_diff_n` and the tags `bench.export.<fmt>`
 and `bench.export.<fmt>.checked_on`. The run's own params, tags and artifacts stay as they are.
 
-`OnnxForceModel` and `ExportedProgramModel` load such files as engines with the interface of
-`bench.serving.predict.LoadedModel` (`uri`, `window`, `image_size`, `predict(clips)` in newtons, float64);
-`load_exported` picks one by the file's suffix and `onnx_for_run` loads a run's ONNX export.
+`bench.serving.engines` loads such files as engines with the interface of
+`bench.serving.models.LoadedModel` (`OnnxForceModel`, `ExportedProgramModel`,
+`load_exported`, `onnx_for_run`).
 
 Mistakes (an unknown or unfinished run, a run without a logged model or without an export,
 a network the exporter cannot trace, a file that does not load, a difference beyond the
