@@ -331,16 +331,19 @@ def export_threads(folder: Path) -> int | None:
 # --------------------------------------------------------------------------- import
 
 
-def import_runs(folder: Path, *, artifact_root: Path | None = None) -> tuple[list[str], list[str]]:
+def import_runs(
+    folder: Path, *, artifact_root: Path | None = None, runs: list[ExportedRun] | None = None
+) -> tuple[list[str], list[str]]:
     """Load the export in `folder` into the current tracking store: (original ids imported
     now, original ids already there and skipped). The whole export is checked first, so a
-    malformed one imports nothing. `artifact_root`: where experiments this creates keep
-    their artifacts (default: the store's own default, as `bench run` creates them)."""
+    malformed one imports nothing (`runs`: that export as `read_export` already read it).
+    `artifact_root`: where experiments this creates keep their artifacts (default: the
+    store's own default, as `bench run` creates them)."""
     from mlflow.tracking import MlflowClient
 
     from bench.store.tracking import open_store
 
-    runs = read_export(folder)
+    runs = read_export(folder) if runs is None else runs
     open_store()
     client = MlflowClient()
     imported, skipped, written = [], [], []
@@ -457,10 +460,11 @@ def command(args) -> int:
             runs = len(read_export(out))
             print(f"exported {runs} run(s) to {out} (index {out / 'index.csv'})")
         else:
-            imported, skipped = import_runs(Path(args.folder))
+            runs = read_export(Path(args.folder))
+            imported, skipped = import_runs(Path(args.folder), runs=runs)
             print(f"imported {len(imported)} run(s) from {args.folder}; {len(skipped)} "
                   "already in the store, skipped")  # fmt: skip
-            note = _non_finite_note(read_export(Path(args.folder)))
+            note = _non_finite_note(runs)
             if note:
                 print(note)
     except ValueError as err:
