@@ -127,14 +127,18 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv  # the command as given (`bench run --nproc N` starts it again)
     try:
         return int(args.func(args) or 0)
-    except Exception as err:  # a tracking server that wants credentials says so in one line
+    except Exception as err:  # a tracking server that refuses or is gone says so in one line
         from bench.store.auth import refusal
+        from bench.store.outage import first_line, is_unreachable
 
         line = refusal(err)
-        if line is None:
-            raise
-        print(f"bench: {line}", file=sys.stderr)
-        return 2
+        if line is not None:
+            print(f"bench: {line}", file=sys.stderr)
+            return 2
+        if is_unreachable(err):
+            print(f"bench: {first_line(err)}", file=sys.stderr)
+            return 1
+        raise
     except KeyboardInterrupt as err:
         # SIGTERM / SIGHUP arrive as `bench.processes.Terminated` (a KeyboardInterrupt).
         terminated = type(err).__name__ == "Terminated"

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.config import IN_RUN_NAME, PROFILES, RunConfig, flatten
+from bench.config import RunConfig, flatten
+from bench.lifecycle.describe import describe_new_run, run_name
 from bench.lifecycle.host import resolve_device_type
 from bench.lifecycle.identity import run_identity
 from bench.lifecycle.preflight import (
@@ -34,9 +35,10 @@ from bench.lifecycle.preflight import (
     resumed_run,
     verify_checkpoint,
 )
-from bench.lifecycle.resolve import changed_settings, resolve_config, resume_command
+from bench.lifecycle.resolve import resolve_config, resume_command
 from bench.paths import cache_root
 from bench.processes import Terminated, signals_as_interrupt
+from bench.store.outage import EpochLog, end_run_or_keep, is_unreachable, store_uri
 from bench.store.tracking import (
     TAG_PREFIX,
     experiment_id,
@@ -195,7 +197,7 @@ def _tracked_run(
 
     mlflow.set_system_metrics_sampling_interval(5)
     active = mlflow.start_run(run_id=resume, experiment_id=None if resume else exp_id,
-                              run_name=None if resume else _run_name(config),
+                              run_name=None if resume else run_name(config),
                               log_system_metrics=True)  # fmt: skip
     run_id = active.info.run_id
     runtime.dist.broadcast(run_id)  # under torchrun: the other ranks train this run
@@ -204,26 +206,19 @@ def _tracked_run(
             mlflow.set_tags({**_tags(config, data, runtime, chash, code, run_id), **process_tags()})
             if resume is None:
                 mlflow.log_params(flatten(config))
-                _describe_new_run(config, data, exp_id, run_id)
+                describe_new_run(config, data, exp_id, run_id)
             with Heartbeat(run_id):
                 metrics = _train_and_log(config, data, runtime, run_id, chash, code, resume,
                                          progress, time_inference)  # fmt: skip
     except KeyboardInterrupt as err:
-        mlflow.set_tag("bench.error", f"interrupted ({type(err).__name__} {err})".strip())
-        mlflow.end_run("KILLED")
-        print(f"run {run_id} KILLED; continue it with --resume {run_id}", file=sys.stderr)
+        reason = f"interrupted ({type(err).__name__} {err})".strip()
+        if end_run_or_keep("KILLED", {"bench.error": reason}):
+            print(f"run {run_id} KILLED; continue it with --resume {run_id}", file=sys.stderr)
+        else:
+            print(_left_running(config, run_id), file=sys.stderr)
         raise
     except BaseException as err:
-        from bench.train import TrainingDiverged
-
-        # A diverged run is an outcome of its settings, not a bug: its message says it all.
-        diverged = isinstance(err, TrainingDiverged)
-        reason = str(err) if diverged else f"{type(err).__name__}: {err}"
-        mlflow.set_tag("bench.error", reason[:4000])
-        mlflow.end_run("FAILED")
-        kept = checkpoint_path(run_id)
-        note = f"; the last checkpoint is kept at {kept}" if kept.exists() else ""
-        print(f"run {run_id} FAILED{': ' + reason if diverged else ''}{note}", file=sys.stderr)
+        _end_after_failure(config, run_id, err)
         raise
     client = mlflow.MlflowClient()
     if resume is not None and "bench.error" in client.get_run(run_id).data.tags:
@@ -233,124 +228,35 @@ def _tracked_run(
     return RunOutcome(run_id, "FINISHED", False, metrics)
 
 
-#: MLflow's limit on run names (characters).
-_MAX_RUN_NAME = 250
+def _end_after_failure(config: RunConfig, run_id: str, err: BaseException) -> None:
+    """End the active run after `err`: FAILED with its reason, or KILLED (resumable) when
+    the tracking store stopped answering, which is no fault of the run; left RUNNING, and
+    said so, when the store does not answer even now."""
+    from bench.train import TrainingDiverged
 
-
-def _differences(config: RunConfig) -> dict:
-    """What sets this run apart from its profile: the model arguments, then every setting
-    that differs from the profile's value (or RunConfig's default), and a split other than
-    `random`. Window and seed are left out (the run name shows them), and so are the
-    settings that never change a name's meaning (threads, device, workers, data): the keys
-    of `bench.config.IN_RUN_NAME`."""
-    changed = {**config.model_args, **changed_settings(config, IN_RUN_NAME)}
-    if config.split != "random":
-        changed["split"] = config.split
-    return changed
-
-
-def _run_name(config: RunConfig) -> str:
-    """`model-profile-wWINDOW-sSEED` and then `-key=value` for each difference from the
-    profile, so that runs of one table (e.g. the Table 5 ablations) are told apart in the
-    MLflow UI. A name over MLflow's limit keeps its first whole parts and ends with how
-    many were left out and a hash of all of them, so two long names still differ."""
-    import hashlib
-
-    def text(value) -> str:
-        if isinstance(value, (list, tuple)):
-            return ",".join(map(str, value))
-        return str(value).replace(" ", "")
-
-    head = f"{config.model}-{config.profile}-w{config.window}-s{config.seed}"
-    parts = [f"{key}={text(value)}" for key, value in _differences(config).items()]
-    name = "-".join([head, *parts])
-    if len(name) <= _MAX_RUN_NAME:
-        return name
-    digest = hashlib.sha256(name.encode()).hexdigest()[:8]
-    room = _MAX_RUN_NAME - 20  # room for the suffix "-+NNNmore-<digest>"
-    kept, count = head[:room], 0
-    for part in parts:
-        if len(kept) + 1 + len(part) > room:
-            break
-        kept, count = f"{kept}-{part}", count + 1
-    return f"{kept}-+{len(parts) - count}more-{digest}"
-
-
-def _log_dataset_input(dataset, context: str, content_hash: str, attempts: int = 4) -> None:
-    """`mlflow.log_input`, tolerant of a racing run: two runs logging the same new dataset
-    at once make the store's dataset insert collide (a unique-key error); the retry finds
-    the dataset the other run created and only links it. A description never fails a run:
-    after the last attempt the error is kept in the tag `bench.dataset_input_error`."""
-    import mlflow
-
-    for attempt in range(attempts):
-        try:
-            mlflow.log_input(dataset, context=context, tags={"bench.data_hash": content_hash})
-            return
-        except Exception as err:  # MlflowException / RestException from the store
-            if attempt == attempts - 1:
-                mlflow.set_tag("bench.dataset_input_error", f"{type(err).__name__}: {err}"[:500])
-                print(f"warning: the dataset input was not logged ({err})", file=sys.stderr)
-                return
-            time.sleep(0.3 * (attempt + 1))
-
-
-def _describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id: str) -> None:
-    """What the MLflow UI shows about a new run: its dataset as a run input (the runs
-    table's Dataset column and filter; digest = the start of the content hash, as MLflow
-    limits digests to 36 characters), its description, and the experiment's description
-    when it has none yet (the experiment was just created by `run`)."""
-    import mlflow
-    from mlflow.data.dataset_source_registry import get_dataset_source_from_json
-    from mlflow.data.meta_dataset import MetaDataset
-
-    from bench.profiles_text import PROFILE_DESCRIPTIONS
-
-    source = get_dataset_source_from_json(json.dumps({"uri": str(data.path)}), "local")
-    dataset = MetaDataset(source, name=data.name, digest=data.content_hash[:16])
-    _log_dataset_input(dataset, config.split, data.content_hash)
-    profile = PROFILES[config.profile]
-    description = PROFILE_DESCRIPTIONS[profile.name]
-    changed = ", ".join(f"`{k}={v}`" for k, v in _differences(config).items()) or "nothing"
-    mlflow.set_tag("mlflow.note.content", "\n".join([
-        f"**{config.model}** on the **{profile.name}** profile ({description}).",
-        "",
-        f"- dataset: `{data.name}` (`{data.path}`), content hash `{data.content_hash}`",
-        f"- split: `{config.split}` (manifest sha256 `{data.split_hash}`)",
-        f"- seed: {config.seed}, window: {config.window}",
-        f"- differs from the profile: {changed}",
-        f"- resume: `{resume_command(config, run_id)}`",
-    ]))  # fmt: skip
-    client = mlflow.MlflowClient()
-    tags = client.get_experiment(exp_id).tags
-    # Plain text: the experiments list shows it unrendered.
-    _tag_experiment_once(client, exp_id, tags, "mlflow.note.content", (
-        f"visforce-bench runs, created for the {profile.name} profile "
-        f"({description}). One run per configuration (model and its arguments, "
-        "window, split, seed, settings), each with its test metrics, timings, "
-        "loss_curve.png (Figure 3), trace.png (Figure 4) and best weights. Tables are "
-        f"built from its FINISHED runs: bench table N --profile {profile.name}."
-    ))  # fmt: skip
-    # The UI's classic training view.
-    _tag_experiment_once(client, exp_id, tags, "mlflow.experimentKind",
-                         "custom_model_development")  # fmt: skip
-
-
-def _tag_experiment_once(client, exp_id: str, tags: dict, key: str, value: str) -> None:
-    """Set the experiment's tag `key` unless its `tags` (read once by the caller) have it.
-    Runs that start at once in a new experiment all find it untagged; on a shared store
-    (PostgreSQL) all but the first then fail with a duplicate key. A loser reads the
-    experiment again, finds the winner's tag and leaves it; an error that leaves the tag
-    unset is raised."""
-    from mlflow.exceptions import MlflowException
-
-    if key in tags:
+    # A diverged run is an outcome of its settings, not a bug: its message says it all.
+    diverged = isinstance(err, TrainingDiverged)
+    reason = str(err) if diverged else f"{type(err).__name__}: {err}"
+    status = "KILLED" if is_unreachable(err) else "FAILED"
+    if not end_run_or_keep(status, {"bench.error": reason[:4000]}):
+        print(_left_running(config, run_id), file=sys.stderr)
         return
-    try:
-        client.set_experiment_tag(exp_id, key, value)
-    except MlflowException:
-        if key not in client.get_experiment(exp_id).tags:
-            raise
+    kept = checkpoint_path(run_id)
+    note = f"; the last checkpoint is kept at {kept}" if kept.exists() else ""
+    if status == "KILLED":
+        note += f"; continue it with --resume {run_id}"
+    print(f"run {run_id} {status}{': ' + reason if diverged else ''}{note}", file=sys.stderr)
+
+
+def _left_running(config: RunConfig, run_id: str) -> str:
+    """What a run that could not be ended in its store is left as, and how it goes on."""
+    kept = checkpoint_path(run_id)
+    where = f"its checkpoint is kept at {kept}" if kept.exists() else "it has no checkpoint yet"
+    return (
+        f"run {run_id}: {store_uri()} did not answer, so it stays RUNNING there; {where}. "
+        f"Once the store answers: bench runs --stale (marks it KILLED), then "
+        f"{resume_command(config, run_id)}"
+    )
 
 
 def _tags(config: RunConfig, data: PreparedData, runtime, chash: str, code: str, run_id: str):
@@ -393,16 +299,22 @@ def _train_and_log(
     from bench.timing import model_summary
     from bench.train import train_and_test
 
+    # What the store does not take while it is down is kept and written when it answers
+    # (bench.store.outage); on --resume, the epochs the checkpoint holds and it lacks.
+    epochs = EpochLog(run_id)
+
     def log_epoch(record: dict) -> None:
         # The checkpoint of this epoch is on disk (the recipe writes it first): record its
         # digest, so that `--resume` refuses a checkpoint damaged since (bench.lifecycle.preflight).
         record_checkpoint_digest(checkpoint_path(run_id))
-        step = record["epoch"]
-        mlflow.log_metrics({k: v for k, v in record.items() if k != "epoch"}, step=step)
+        epochs.log(record["epoch"], {k: v for k, v in record.items() if k != "epoch"})
 
     trained = train_and_test(config, data, runtime, checkpoint=checkpoint_path(run_id),
                              resume=resume is not None, on_epoch_end=log_epoch,
                              progress=progress)  # fmt: skip
+    if resume is not None:
+        epochs.add_missing(trained.state.history)
+    epochs.flush()
     state, split = trained.state, data.split
     metrics = dict(trained.test.metrics)
     if time_inference:
