@@ -15,7 +15,7 @@ from mlflow.tracking import MlflowClient
 
 from bench.cli import main
 from bench.commands import run as run_commands
-from bench.lifecycle import harness
+from bench.lifecycle import describe, harness
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 
 
@@ -62,12 +62,12 @@ def _config(model: str = "tdl_full", **kwargs):
 
 
 def test_run_names_show_what_differs_from_the_profile():
-    assert harness._run_name(_config("tdl_simplified")) == "tdl_simplified-smoke-w32-s0"
+    assert describe.run_name(_config("tdl_simplified")) == "tdl_simplified-smoke-w32-s0"
     ablation = _config(sets={"pathways": "scene", "augment": False})
-    assert harness._run_name(ablation) == "tdl_full-smoke-w32-s0-pathways=scene-augment=False"
+    assert describe.run_name(ablation) == "tdl_full-smoke-w32-s0-pathways=scene-augment=False"
     # A setting equal to the profile's, and threads, say nothing; a split other than random does.
     other = _config(seed=2, split="condition:object=sponge", sets={"threads": 2, "epochs": 2})
-    assert harness._run_name(other) == "tdl_full-smoke-w32-s2-split=condition:object=sponge"
+    assert describe.run_name(other) == "tdl_full-smoke-w32-s2-split=condition:object=sponge"
 
 
 def test_a_very_long_run_name_is_cut_to_mlflows_limit_and_stays_distinct():
@@ -75,7 +75,7 @@ def test_a_very_long_run_name_is_cut_to_mlflows_limit_and_stays_distinct():
     many = {f"argument_{i}": "v" * 30 for i in range(20)}
     long = dataclasses.replace(base, model_args=many)
     other = dataclasses.replace(base, model_args={**many, "argument_19": "w" * 30})
-    names = [harness._run_name(long), harness._run_name(other)]
+    names = [describe.run_name(long), describe.run_name(other)]
     assert all(len(name) <= 250 for name in names) and names[0] != names[1]
     assert names[0].startswith("tdl_full-smoke-w32-s0-argument_0=" + "v" * 30 + "-")
     assert "more-" in names[0]
@@ -133,7 +133,7 @@ def test_dataset_input_survives_a_racing_run(monkeypatch):
     import mlflow
 
     calls, tags = [], {}
-    monkeypatch.setattr(harness.time, "sleep", lambda seconds: None)
+    monkeypatch.setattr(describe.time, "sleep", lambda seconds: None)
     monkeypatch.setattr(mlflow, "set_tag", lambda key, value: tags.__setitem__(key, value))
 
     def collide_once(dataset, context=None, tags=None):
@@ -142,14 +142,14 @@ def test_dataset_input_survives_a_racing_run(monkeypatch):
             raise RuntimeError('duplicate key value violates unique constraint "dataset_pk"')
 
     monkeypatch.setattr(mlflow, "log_input", collide_once)
-    harness._log_dataset_input("dataset", "random", "c0ffee")
+    describe.log_dataset_input("dataset", "random", "c0ffee")
     assert calls == ["random", "random"] and "bench.dataset_input_error" not in tags
 
     def always(dataset, context=None, tags=None):
         raise RuntimeError("store down")
 
     monkeypatch.setattr(mlflow, "log_input", always)
-    harness._log_dataset_input("dataset", "random", "c0ffee", attempts=3)
+    describe.log_dataset_input("dataset", "random", "c0ffee", attempts=3)
     assert tags["bench.dataset_input_error"] == "RuntimeError: store down"
 
 
@@ -177,12 +177,36 @@ def test_an_experiment_tag_lost_to_a_racing_run_keeps_the_winners():
     from mlflow.exceptions import MlflowException
 
     raced = _RacedClient(winner={"mlflow.note.content": "the other run's"})
-    harness._tag_experiment_once(raced, "1", {}, "mlflow.note.content", "ours")
+    describe.tag_experiment_once(raced, "1", {}, "mlflow.note.content", "ours")
     assert raced.tags == {"mlflow.note.content": "the other run's"}
     assert raced.writes == ["mlflow.note.content"]
     # Already tagged: nothing is written.
-    harness._tag_experiment_once(raced, "1", raced.tags, "mlflow.note.content", "ours")
+    describe.tag_experiment_once(raced, "1", raced.tags, "mlflow.note.content", "ours")
     assert raced.writes == ["mlflow.note.content"]
     # A failure that leaves the tag unset is not swallowed.
     with pytest.raises(MlflowException, match="duplicate key"):
-        harness._tag_experiment_once(_RacedClient(winner=None), "1", {}, "mlflow.note.content", "x")
+        describe.tag_experiment_once(_RacedClient(winner=None), "1", {}, "mlflow.note.content", "x")
+
+
+def test_bench_ui_passes_its_workers_to_mlflow_and_refuses_zero(store, monkeypatch, capsys):
+    started = []
+
+    class Finished:  # the server, as `server_process_group` sees it: exits at once
+        pid = 0
+
+        def __init__(self, command, **kwargs):
+            started.append(command)
+
+        def wait(self, timeout=None):
+            return 0
+
+    monkeypatch.setattr("subprocess.Popen", Finished)
+    monkeypatch.setattr("os.killpg", lambda pid, sig: None)
+    assert main(["ui", "--port", "5998", "--workers", "2"]) == 0
+    (command,) = started
+    assert command[command.index("--workers") + 1] == "2"
+    assert command[command.index("--port") + 1] == "5998"
+    assert main(["ui", "--port", "5998"]) == 0
+    assert "--workers" not in started[1]  # MLflow's own default
+    assert main(["ui", "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err

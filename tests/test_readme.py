@@ -20,8 +20,9 @@ Profiles: a `bench run` or `bench table` line that names no profile gets `--prof
 where it would train the quick profile (hours here). The quick profile's committed tables
 (`--profile quick`, `results/quick/...`) are the smoke profile's here, for the same reason.
 Paths under /tmp/ are taken into the temporary folder. A command that serves (`bench ui`,
-`bench server`) gets a free `--port`, must answer there, and is stopped with SIGTERM: it
-exits 0 and leaves nothing serving.
+`bench server`) gets a free `--port` and one worker (`--workers 1`: MLflow's default of 4
+costs a start each), must answer there, and is stopped with SIGTERM: it exits 0 and leaves
+nothing serving.
 """
 
 from __future__ import annotations
@@ -235,6 +236,8 @@ def as_run_here(argv: list[str], reader: Reader) -> list[str]:
         argv = [*argv, "--profile", SMOKE]
     if command[:1] and command[0] in SERVING and "--port" not in argv:
         argv = [*argv, "--port", str(_free_port())]
+    if command[:1] and command[0] in SERVING and "--workers" not in argv:
+        argv = [*argv, "--workers", "1"]  # one request at a time; each worker costs a start
     _make_inputs(argv, reader)
     return argv
 

@@ -194,7 +194,7 @@ def auth_server(tmp_path_factory):
     process = subprocess.Popen(
         [sys.executable, "-m", "bench", "server", "--backend-store-uri",
          f"sqlite:///{root}/backend.db", "--artifacts-destination", str(root / "artifacts"),
-         "--port", str(port), "--auth-config", str(config)],
+         "--port", str(port), "--workers", "1", "--auth-config", str(config)],
         cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     try:

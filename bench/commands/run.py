@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from bench.arguments import positive_int
 from bench.config import PROFILES, parse_sets
 from bench.processes import server_process_group
 from bench.store.tracking import experiment_name
@@ -74,6 +75,9 @@ def _add_run_parser(subparsers) -> None:
 def _add_ui_parser(subparsers) -> None:
     u = subparsers.add_parser("ui", help="start the MLflow UI on 127.0.0.1")
     u.add_argument("--port", type=int, default=5000)
+    u.add_argument(
+        "--workers", type=positive_int, default=None, help="server workers (MLflow's default)"
+    )
     u.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     u.add_argument(
         "--experiment", default=None, help="show this experiment (default visforce-<profile>)"
@@ -192,6 +196,8 @@ def _cmd_ui(args: argparse.Namespace) -> int:
     print(f"MLflow UI for {uri} on {url}", flush=True)
     command = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
                "--host", "127.0.0.1", "--port", str(args.port)]  # fmt: skip
+    if getattr(args, "workers", None) is not None:
+        command += ["--workers", str(args.workers)]
 
     try:
         with server_process_group(command) as server:

@@ -109,7 +109,8 @@ def ui(two_runs):
     root, _, _ = two_runs
     port, log = _free_port(), root / "ui.log"
     with open(log, "w") as out:
-        ui = subprocess.Popen([sys.executable, "-m", "bench", "ui", "--port", str(port)],
+        ui = subprocess.Popen([sys.executable, "-m", "bench", "ui", "--port", str(port),
+                               "--workers", "1"],
                               stdout=out, stderr=subprocess.STDOUT, cwd=root)  # fmt: skip
     family: list[psutil.Process] = []
     try:
