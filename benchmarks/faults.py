@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import os
 import random
@@ -798,6 +799,184 @@ def fault_server_restarted(store: Store) -> Trial:
     )
 
 
+# --------------------------------------------------------------------------- hostile imports
+
+#: What a hostile export's linked file holds; found nowhere in the store afterwards.
+_SECRET = "visforce-secret-8f41c2: root:x:0:0:root:/root:/bin/bash"
+
+
+def _baseline_export(store: Store, out: Path) -> Path:
+    """`bench runs export` of the store's baseline run (named by a table CSV of its own, as a
+    table would name it) into `out`, its run id then changed to a new one, so that the store
+    would import it as a run it does not hold."""
+    (baseline,) = [r for r in store.runs() if r.info.status == "FINISHED"]
+    tables = store.root / "results" / "smoke"
+    tables.mkdir(parents=True, exist_ok=True)
+    (tables / "baseline.csv").write_text(f"row,run_ids\nbaseline,{baseline.info.run_id}\n")
+    done = store.bench("runs", "export", "--profile", "smoke", "--results",
+                       str(store.root / "results"), "--out", str(out))  # fmt: skip
+    if done.returncode != 0:
+        raise RuntimeError(f"bench runs export failed: {done.stderr[-2000:]}")
+    return _renamed(out, baseline.info.run_id, "f" * 32)
+
+
+def _renamed(export: Path, old: str, new: str) -> Path:
+    """The export's run `old` made run `new` (its folder, run.json and index.csv)."""
+    (export / old).rename(export / new)
+    meta = json.loads((export / new / "run.json").read_text())
+    meta["run_id"] = new
+    (export / new / "run.json").write_text(json.dumps(meta, indent=1))
+    index = export / "index.csv"
+    index.write_text(index.read_text().replace(old, new))
+    return export
+
+
+def _imports(store: Store, export: Path, uri: str | None = None) -> subprocess.CompletedProcess:
+    env = {**store.env, **({"MLFLOW_TRACKING_URI": uri} if uri else {})}
+    return subprocess.run([sys.executable, "-m", "bench", "runs", "import", str(export)],
+                          env=env, cwd=store.root, capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+
+
+def _hostile_imports(store: Store, did: str, tamper: dict[str, Callable[[Path], str]]) -> Trial:
+    """Each of `tamper` applied to a copy of the baseline's export, which is then imported.
+    Handled when every import exits 2 with one line naming what it refused (what the tamper
+    returns), no traceback and no run reaching the store, and the untampered export imports
+    (into a scratch store, not the one counted)."""
+    clean = _baseline_export(store, store.root / "exports" / "clean")
+    store.fault_starts()
+    cases = []
+    for name, damage in tamper.items():
+        export = store.root / "exports" / name
+        shutil.copytree(clean, export, symlinks=True)
+        named = damage(export)
+        done = _imports(store, export)
+        lines = [line for line in done.stderr.strip().splitlines() if line.strip()]
+        cases.append((name, done.returncode, len(lines) == 1, named in done.stderr,
+                      "Traceback" in done.stderr))  # fmt: skip
+    control = _imports(store, clean, f"sqlite:///{store.root / 'scratch.db'}").returncode == 0
+    new = store.new_runs()
+    observed = "; ".join(f"{name}: exit {code}, one line {one}, named {named}, traceback {tb}"
+                         for name, code, one, named, tb in cases)  # fmt: skip
+    ok = all(code == 2 and one and named and not tb for _, code, one, named, tb in cases)
+    return Trial(
+        did,
+        "each import exits 2 with one line naming what it refused, no traceback, and no run "
+        "of it reaches the store; the untampered export imports",
+        f"{observed}; new runs in the store {len(new)}; the untampered export imports: {control}",
+        ok and not new and control,
+    )
+
+
+def _secret_file(store: Store) -> Path:
+    secret = store.root / "outside" / "passwd"
+    secret.parent.mkdir(exist_ok=True)
+    secret.write_text(_SECRET + "\n")
+    return secret
+
+
+def _stored_bytes_hold(store: Store, text: str) -> bool:
+    """Whether any file of the store (database, artifacts) holds `text`."""
+    needle = text.encode()
+    places = [store.root / "mlflow.db", *(store.root / "mlruns").rglob("*")]
+    return any(p.is_file() and not p.is_symlink() and needle in p.read_bytes() for p in places)
+
+
+def fault_import_links(store: Store) -> Trial:
+    secret = _secret_file(store)
+
+    def file_link(export: Path) -> str:
+        target = next(export.glob("*/artifacts/config.json"))
+        target.unlink()
+        target.symlink_to(secret)
+        return str(target.relative_to(export))
+
+    def folder_link(export: Path) -> str:
+        artifacts = next(export.glob("*/artifacts"))
+        shutil.rmtree(artifacts)
+        artifacts.symlink_to(secret.parent, target_is_directory=True)
+        return str(artifacts.relative_to(export))
+
+    def metadata_link(export: Path) -> str:
+        meta = next(export.glob("*/run.json"))
+        copy = store.root / "outside" / "run.json"
+        shutil.copy2(meta, copy)
+        meta.unlink()
+        meta.symlink_to(copy)
+        return str(meta.relative_to(export))
+
+    trial = _hostile_imports(store, "`bench runs import` of the baseline's export (as a new run) "
+                             "with a symbolic link out of it: an artifact, the artifacts "
+                             "folder, run.json", {"an artifact linked out": file_link,
+                                                  "the artifacts folder linked out": folder_link,
+                                                  "run.json linked out": metadata_link})  # fmt: skip
+    leaked = _stored_bytes_hold(store, _SECRET)
+    trial.observed += f"; the linked file's text found in the store: {leaked}"
+    trial.ok = trial.ok and not leaked
+    return trial
+
+
+def fault_import_out_of_limits(store: Store) -> Trial:
+    def long_param(export: Path) -> str:
+        meta_path = next(export.glob("*/run.json"))
+        meta = json.loads(meta_path.read_text())
+        meta["params"]["lr"] = "1" * 6001  # MLflow keeps 6000 characters of a param value
+        meta_path.write_text(json.dumps(meta))
+        return "param 'lr': a value of 6001 characters"
+
+    def second_run_bad(export: Path) -> str:
+        # Two runs, the first good: all or nothing, so neither may be written.
+        first = next(p.name for p in export.iterdir() if (p / "run.json").is_file())
+        shutil.copytree(export / first, export / ("e" * 32))
+        second = export / ("e" * 32) / "run.json"
+        meta = json.loads(second.read_text())
+        meta["run_id"], meta["end_time"] = "e" * 32, meta["start_time"] - 1
+        second.write_text(json.dumps(meta))
+        index = (export / "index.csv").read_text().splitlines()
+        index.append(index[1].replace(first, "e" * 32))
+        (export / "index.csv").write_text("\n".join(index) + "\n")
+        return "is before start_time"
+
+    def future_metric(export: Path) -> str:
+        metrics = next(export.glob("*/metrics.csv"))
+        with metrics.open("a") as handle:
+            handle.write(f"val_loss,0.1,99,{2**64}\n")
+        return "outside 0.."
+
+    return _hostile_imports(store, "`bench runs import` of the baseline's export (as a new run) "
+                            "holding what the store would refuse or cut: a 6001-character "
+                            "param value; a second run ending before it starts; a metric "
+                            "timestamp of 2**64", {"a param over MLflow's limit": long_param,
+                                                   "a good run then a bad one": second_run_bad,
+                                                   "a timestamp past 64 bits": future_metric})  # fmt: skip
+
+
+def fault_import_malformed(store: Store) -> Trial:
+    def truncated_meta(export: Path) -> str:
+        meta = next(export.glob("*/run.json"))
+        meta.write_bytes(meta.read_bytes()[: meta.stat().st_size // 2])
+        return f"{meta.relative_to(export)}: cannot read it"
+
+    def bad_metric_line(export: Path) -> str:
+        metrics = next(export.glob("*/metrics.csv"))
+        lines = metrics.read_text().splitlines()
+        lines.insert(2, "val_loss,not-a-number,0,1")
+        metrics.write_text("\n".join(lines) + "\n")
+        return "line 3"
+
+    def missing_artifact(export: Path) -> str:
+        config = next(export.glob("*/artifacts/config.json"))
+        config.unlink()
+        return "listed in"
+
+    return _hostile_imports(store, "`bench runs import` of the baseline's export (as a new run), "
+                            "malformed: run.json cut in half; metrics.csv with a value that is "
+                            "no number; an artifact run.json lists, gone",
+                            {"run.json cut in half": truncated_meta,
+                             "a metric line that is no number": bad_metric_line,
+                             "a listed artifact missing": missing_artifact})  # fmt: skip
+
+
 def fault_diverging(store: Store) -> Trial:
     done = store.bench("run", "--model", "vgg19", "--profile", "smoke", "--set", "lr=1e9")
     (run,) = store.new_runs()
@@ -880,6 +1059,9 @@ FAULTS: tuple[tuple[Callable[[Store], Trial], bool], ...] = (
     (fault_server_restarted, False),
     (fault_ui, False),
     (fault_threads, False),
+    (fault_import_links, False),
+    (fault_import_out_of_limits, False),
+    (fault_import_malformed, False),
 )
 
 

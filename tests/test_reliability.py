@@ -6,6 +6,7 @@ comparison of two counts (`benchmarks/faults.py`), on a tiny store."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import signal
 import socket
@@ -193,7 +194,7 @@ def _free_port() -> int:
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
 def test_bench_ui_leaves_no_server_behind(store, stop):
     port = _free_port()
-    ui = _bench("ui", "--port", str(port))
+    ui = _bench("ui", "--port", str(port), "--workers", "1")
     deadline = time.time() + 300
     while True:
         try:
@@ -323,3 +324,21 @@ def test_a_cloned_store_names_its_own_folder(tmp_path):
     with sqlite3.connect(db) as con:
         rows = con.execute("SELECT * FROM runs ORDER BY id").fetchall()
     assert rows == [(1, "/tmp/t/fault/mlruns/1", "template"), (2, "file:///tmp/t/fault/x", None)]
+
+
+def test_an_export_renamed_for_a_hostile_import_names_the_new_run_everywhere(tmp_path):
+    old, new = "a" * 32, "f" * 32
+    (tmp_path / old).mkdir()
+    (tmp_path / old / "run.json").write_text(json.dumps({"run_id": old, "params": {}}))
+    (tmp_path / "index.csv").write_text(f"run_id,experiment\n{old},visforce-smoke\n")
+    faults._renamed(tmp_path, old, new)
+    assert [p.name for p in tmp_path.iterdir() if p.is_dir()] == [new]
+    assert json.loads((tmp_path / new / "run.json").read_text())["run_id"] == new
+    assert (tmp_path / "index.csv").read_text() == f"run_id,experiment\n{new},visforce-smoke\n"
+    # A store that holds a file with the marker is found; one without it is not.
+    store = faults.Store(tmp_path / "store")
+    (store.root / "mlruns" / "1").mkdir(parents=True)
+    (store.root / "mlflow.db").write_bytes(b"nothing here")
+    assert not faults._stored_bytes_hold(store, faults._SECRET)
+    (store.root / "mlruns" / "1" / "config.json").write_text(faults._SECRET)
+    assert faults._stored_bytes_hold(store, faults._SECRET)
