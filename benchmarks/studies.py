@@ -1,7 +1,7 @@
 """Two studies that say how far the reduced quick profile can be believed.
 
     python benchmarks/studies.py precision [--profile quick] [--seeds 3] [--models a,b]
-    python benchmarks/studies.py fidelity  [--profile quick] [--factor 4]
+    python benchmarks/studies.py fidelity  [--profile quick] [--factor 4] [--models a,b]
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
   the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
@@ -9,8 +9,8 @@ precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_atten
   where one is predicted under --max-run-min. The profile keeps bf16 only if it is faster for
   every model and, for all of them, bf16's mean test R2 is within one fp32 seed-std of fp32's
   mean. Writes `results/<profile>/precision.md`.
-fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified at the profile's budget and at
-  `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
+fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at the profile's
+  budget and at `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
   the two rankings. Writes `results/<profile>/fidelity.md`.
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
@@ -235,14 +235,16 @@ def precision(profile: str, seeds: int, jobs: int | None = None,
     return lines
 
 
-def fidelity(profile: str, factor: int, jobs: int | None = None) -> list[str]:
+def fidelity(
+    profile: str, factor: int, jobs: int | None = None, models: tuple[str, ...] = FIDELITY_MODELS
+) -> list[str]:
     budget = PROFILES[profile].epochs
     settings = ({}, {"epochs": budget * factor, "patience": 0})
-    found = iter(train_all(profile, [(m, 0, s) for s in settings for m in FIDELITY_MODELS], jobs))
-    short = {m: next(found) for m in FIDELITY_MODELS}
-    long = {m: next(found) for m in FIDELITY_MODELS}
-    rank_short = sorted(FIDELITY_MODELS, key=lambda m: -short[m]["test_r2"])
-    rank_long = sorted(FIDELITY_MODELS, key=lambda m: -long[m]["test_r2"])
+    found = iter(train_all(profile, [(m, 0, s) for s in settings for m in models], jobs))
+    short = {m: next(found) for m in models}
+    long = {m: next(found) for m in models}
+    rank_short = sorted(models, key=lambda m: -short[m]["test_r2"])
+    rank_long = sorted(models, key=lambda m: -long[m]["test_r2"])
     tau = kendall_tau(rank_short, rank_long)
     lines = [f"# Fidelity of the {profile} profile: its ranking against {factor}x the budget",
              "", f"Code commit {git_commit()}. Seed 0; `{profile}`: its own budget ({budget} "
@@ -250,7 +252,7 @@ def fidelity(profile: str, factor: int, jobs: int | None = None) -> list[str]:
              "stopping rule.", "",
              f"| Model | R2 {profile} | epochs | rank | R2 long | epochs | rank | runs |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for m in FIDELITY_MODELS:
+    for m in models:
         lines.append(f"| {m} | {short[m]['test_r2']:.4f} | {short[m]['epochs_trained']:.0f} | "
                      f"{rank_short.index(m) + 1} | {long[m]['test_r2']:.4f} | "
                      f"{long[m]['epochs_trained']:.0f} | {rank_long.index(m) + 1} | "
@@ -262,14 +264,27 @@ def fidelity(profile: str, factor: int, jobs: int | None = None) -> list[str]:
     return lines
 
 
+def _models(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
+    """The comma-separated `--models`, each a known model, else a usage error naming it."""
+    from bench.registry import list_models
+
+    models = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    unknown = [m for m in models if m not in list_models()]
+    if not models or unknown:
+        parser.error(f"--models: unknown model(s) {', '.join(unknown) or repr(text)}; known: "
+                     f"{', '.join(list_models())}")  # fmt: skip
+    return models
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("study", choices=("precision", "fidelity"))
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--factor", type=int, default=4)
-    parser.add_argument("--models", default=",".join(PRECISION_MODELS),
-                        help="precision: comma-separated models (default: %(default)s)")  # fmt: skip
+    parser.add_argument("--models", default=None,
+                        help="comma-separated models (default: precision "
+                        f"{','.join(PRECISION_MODELS)}; fidelity {','.join(FIDELITY_MODELS)})")  # fmt: skip
     parser.add_argument("--max-run-min", type=float, default=60.0,
                         help="precision: a model's bf16 runs are trained only if one is "
                         "predicted under this many minutes (default: %(default)s)")  # fmt: skip
@@ -279,11 +294,14 @@ def main() -> None:
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
     started = time.monotonic()
+    default = PRECISION_MODELS if args.study == "precision" else FIDELITY_MODELS
+    models = default if args.models is None else _models(parser, args.models)
     if args.study == "precision":
-        models = tuple(m.strip() for m in args.models.split(",") if m.strip())
         lines = precision(args.profile, args.seeds, args.jobs, models, args.max_run_min)
     else:
-        lines = fidelity(args.profile, args.factor, args.jobs)
+        if len(models) < 2:
+            parser.error("--models: fidelity ranks models, it needs at least two")
+        lines = fidelity(args.profile, args.factor, args.jobs, models)
     command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])
     lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
                  "time (training the runs it found missing, then timing them alone).")  # fmt: skip

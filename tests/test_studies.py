@@ -43,10 +43,30 @@ def test_precision_rule_by_hand():
     assert not studies.keeps_bf16({"a": close, "b": far})  # every model, not most of them
 
 
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["fidelity", "--models", "resnet50,nosuchnet"], "unknown model(s) nosuchnet"),
+        (["precision", "--models", " , "], "unknown model(s) ' , '"),
+        (["fidelity", "--models", "resnet50"], "fidelity ranks models, it needs at least two"),
+    ],
+)
+def test_bad_models_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, argv, named):
+    monkeypatch.setattr(sys, "argv", ["studies.py", *argv, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as stopped:
+        studies.main()
+    assert stopped.value.code == 2
+    assert f"--models: {named}" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no report written
+
+
 # --------------------------------------------------------------------------- smoke scale
 
 SMOKE_EPOCHS = 2  # the smoke profile's budget, without a stopping rule
 PRECISION_MODELS = ("resnet50",)  # the study's models at smoke scale
+#: Fidelity's at smoke scale: three, so that the two rankings can disagree in part; the
+#: cheapest of the frame models and TDL (the study's own four cost twice the training).
+FIDELITY_MODELS = ("resnet50", "vgg19", "tdl_full")
 PRECISION_ROW = re.compile(
     r"^\| (\w+) \| (-?[\d.]+) ± ([\d.]+) \| (-?[\d.]+) \| ([+-][\d.]+) \| (yes|no) \|"
 )
@@ -61,7 +81,8 @@ def smoke_studies(module_store):
     # resnet50 alone for precision: on a CPU without native bf16 a bf16 step of the 3-D
     # models costs 5-30x its fp32 step, minutes per smoke run.
     precision = ["precision", "--seeds", "2", "--models", ",".join(PRECISION_MODELS)]
-    for argv in (precision, ["fidelity", "--factor", "2", "--jobs", "1"]):
+    fidelity = ["fidelity", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
+    for argv in (precision, fidelity):
         command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
         done = subprocess.run(command, cwd=module_store, env={**os.environ, "OMP_NUM_THREADS": "1"},
                               capture_output=True, text=True, timeout=1800)  # fmt: skip
@@ -86,9 +107,9 @@ def _r2(runs, model: str, **params: str) -> list[float]:
 @pytest.mark.slow
 def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     assert {r.info.status for r in smoke_studies.runs} == {"FINISHED"}
-    # resnet50 x 2 precisions x 2 seeds, then fidelity's 4 long runs and its 3 budget runs
+    # resnet50 x 2 precisions x 2 seeds, then fidelity's 3 long runs and its 2 budget runs
     # that precision has not trained (resnet50's fp32 seed 0 is reused).
-    assert len(smoke_studies.runs) == 2 * 2 + 4 + 3
+    assert len(smoke_studies.runs) == 2 * 2 + 3 + 2
     rows = {}
     for line in smoke_studies.precision.splitlines():
         found = PRECISION_ROW.match(line)
@@ -123,7 +144,7 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
 
 @pytest.mark.slow
 def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies):
-    models = studies.FIDELITY_MODELS
+    models = FIDELITY_MODELS
     # Seed 0 at the smoke budget (fp32, the profile's precision) and at twice it.
     short, long = (
         {m: _r2(smoke_studies.runs, m, seed="0", amp="off", epochs=str(epochs)) for m in models}
