@@ -14,10 +14,12 @@ nox.options.sessions = ["tests", "lint"]
 #: both cores test by test. Each prints its 30 slowest tests, so a test that has grown slow
 #: shows in every run.
 FAST_TIER = ("-m", "not slow", "-n", "2", "--timeout", "120", "--durations", "30")
-#: The slow tier on both cores, each test file on one worker (its module fixtures and the
-#: shared stores of tests/stores.py are built once), the files in the order tests/conftest.py
-#: collects them (longest first), with each test's time bounded.
-SLOW_TIER = ("-m", "slow", "-n", "2", "--dist", "loadfile", "--no-loadscope-reorder",
+#: The slow tier, each test file on one worker (its module fixtures and the shared stores of
+#: tests/stores.py are built once), the files in the order tests/conftest.py collects them
+#: (longest first), with each test's time bounded. Three workers on two cores: about half of
+#: a slow test's time is spent waiting (for a server or a subprocess to start, for pip's
+#: writes), and a third worker uses it (docs/testing.md, "Measured": 950 s against 1296 s).
+SLOW_TIER = ("-m", "slow", "-n", "3", "--dist", "loadfile", "--no-loadscope-reorder",
              "--timeout", "1800", "--durations", "30")  # fmt: skip
 #: The virtualenv of the `tests` session, which `fast` runs in too.
 TESTS_VENV = Path(".nox") / "tests"

@@ -16,6 +16,7 @@ runs the rest.
 
 from __future__ import annotations
 
+import os
 import sys
 import textwrap
 from pathlib import Path
@@ -29,16 +30,20 @@ TRAINED_FIXTURES = frozenset(
 )
 
 
-#: The slow tier's longest files, longest first (docs/testing.md, "Measured"). Collected in
-#: this order, and scheduled in it by `--dist loadfile --no-loadscope-reorder`, the longest
-#: start first on the two workers and the short ones fill in behind (longest processing
-#: time first). The README test comes first: it builds the trained store, which the
-#: template readers listed after it then find made.
+#: The slow tier's files in the order they start (docs/testing.md, "Scheduling"): the
+#: longest first, so the short ones fill in behind (longest processing time first), with
+#: `--dist loadfile --no-loadscope-reorder` keeping this order. The README test comes first:
+#: it builds the trained store. xdist gives the three workers the first three files, then
+#: queues the next three behind them: the fourth, queued behind the README test, is a short
+#: reader of the trained store, which finds the store made (a reader started third would
+#: wait minutes for it). test_serving installs its virtualenv before it asks for the store,
+#: so it can start at once.
 LONGEST_FIRST = (
-    "test_readme.py", "test_studies.py", "test_reliability.py", "test_server.py",
-    "test_serving.py", "test_distributed.py", "test_parallel_tables.py", "test_tables.py",
-    "test_stopping.py", "test_custom_table.py", "test_export.py", "test_harness.py",
-    "test_plugins.py",
+    "test_readme.py", "test_serving.py", "test_reliability.py", "test_stores.py",
+    "test_runs_io.py", "test_server_auth.py", "test_server.py", "test_studies.py",
+    "test_tables.py", "test_distributed.py", "test_parallel_tables.py", "test_custom_table.py",
+    "test_stopping.py", "test_export.py", "test_plugins.py", "test_harness.py",
+    "test_predict.py", "test_table_check.py",
 )  # fmt: skip
 
 
@@ -49,6 +54,26 @@ def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     # A stable sort: each file's tests stay together and in their own order.
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+#: The slow tier's longest chain is the README test: it builds the trained store (CPU-bound,
+#: minutes) and then runs the README's commands. Under xdist, every other worker lowers its
+#: own priority by this much when it starts its first test, so the README test's worker gets
+#: a core whenever it can use one and the others use what it leaves (docs/testing.md,
+#: "Scheduling"). Raising one's niceness needs no privilege; nothing is raised back.
+YIELD_TO_README = 5
+_README_TEST = "test_readme.py::test_every_bench_command_of_the_readme_runs_as_written"
+_first_test_seen = False
+
+
+def pytest_runtest_setup(item):
+    global _first_test_seen
+    if _first_test_seen or not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    _first_test_seen = True
+    readme_here = any(i.nodeid.endswith(_README_TEST) for i in item.session.items)
+    if readme_here and not item.nodeid.endswith(_README_TEST):
+        os.nice(YIELD_TO_README)
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -19,9 +19,10 @@ from pathlib import Path
 import mlflow
 import numpy as np
 import pytest
+import torch
 from mlflow.tracking import MlflowClient
 
-from bench.force_model import MODEL_NAME, example_clip
+from bench.force_model import MODEL_NAME, example_clip, pip_requirements
 from bench.lifecycle import harness
 from bench.train import prepare_data
 
@@ -43,8 +44,33 @@ def _post(url: str, payload: dict) -> dict:
         return json.loads(response.read())
 
 
-def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(trained_store, tmp_path):
+def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(request, tmp_path):
+    # A virtualenv of the requirements a logged force model declares, outside the project.
+    # Made first: installing them (torch among them) takes minutes and needs no run, so it
+    # goes on while the trained store is built; the model's own file is compared below.
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    declared = outside / "requirements.txt"
+    # What `log_force_model` declares, and MLflow's own pin, which `log_model` adds to it.
+    declared.write_text("\n".join([f"mlflow=={mlflow.__version__}", *pip_requirements()]) + "\n")
+    env_dir = outside / "env"
+    subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True)
+    python, mlflow_cli = env_dir / "bin" / "python", env_dir / "bin" / "mlflow"
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    clean["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"  # activated
+    # One thread in the server and here: a parallel reduction on another thread count gives
+    # other last digits (1e-8), whichever thread count this process was left with.
+    clean["OMP_NUM_THREADS"] = "1"
+    # --no-compile: the interpreter compiles what the server imports; the rest of torch's
+    # thousands of modules need no bytecode written ahead.
+    subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-compile", "-r",
+                    str(declared)], check=True, cwd=outside, env=clean)  # fmt: skip
+    probe = subprocess.run([str(python), "-c", "import bench"], cwd=outside, env=clean,
+                           capture_output=True, text=True)  # fmt: skip
+    assert probe.returncode != 0 and "No module named 'bench'" in probe.stderr
+
     # The Table 1 (h) run of the trained smoke store, found by its configuration.
+    request.getfixturevalue("trained_store")
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     outcome = harness.run(config, progress=False)
     assert outcome.status == "FINISHED"
@@ -60,21 +86,24 @@ def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(trained
     rng = np.random.default_rng(0)
     noise = rng.integers(0, 256, (2, *first.shape[1:]), dtype=np.uint8)
     clips = np.concatenate([first, noise])
-    expected = mlflow.pyfunc.load_model(str(local)).predict(clips)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        expected = mlflow.pyfunc.load_model(str(local)).predict(clips)
+    finally:
+        torch.set_num_threads(threads)
 
-    # A virtualenv of the model's requirements alone, outside the project.
-    outside = tmp_path / "outside"
-    outside.mkdir()
-    env_dir = outside / "env"
-    subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True)
-    python, mlflow_cli = env_dir / "bin" / "python", env_dir / "bin" / "mlflow"
-    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    clean["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"  # activated
-    subprocess.run([str(python), "-m", "pip", "install", "-q", "-r",
-                    str(local / "requirements.txt")], check=True, cwd=outside, env=clean)  # fmt: skip
-    probe = subprocess.run([str(python), "-c", "import bench"], cwd=outside, env=clean,
-                           capture_output=True, text=True)  # fmt: skip
-    assert probe.returncode != 0 and "No module named 'bench'" in probe.stderr
+    # The environment holds exactly what the model declares: its requirements.txt is the one
+    # installed above, and pip finds nothing of it missing or conflicting there.
+    def pins(path: Path) -> set[str]:
+        lines = (line.strip() for line in path.read_text().splitlines())
+        return {line for line in lines if line and not line.startswith("#")}
+
+    assert pins(local / "requirements.txt") == pins(declared)
+    checked = subprocess.run([str(python), "-m", "pip", "install", "--dry-run", "-q", "-r",
+                              str(local / "requirements.txt")], cwd=outside, env=clean,
+                             capture_output=True, text=True)  # fmt: skip
+    assert checked.returncode == 0 and "Would install" not in checked.stdout, checked.stdout
 
     port = _free_port()
     log = (outside / "serve.log").open("w")
