@@ -19,6 +19,7 @@ reaches the run hash through the dataset's content hash instead (docs/architectu
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import importlib.util
 import sys
@@ -43,25 +44,42 @@ def _module_file(name: str, root: Path) -> Path | None:
     return None
 
 
+@functools.lru_cache(maxsize=1024)
+def _parsed(source: bytes, filename: str) -> tuple[tuple, str]:
+    """What the fingerprint reads of a file's bytes: its imports, as (level, module, names)
+    with level -1 for a plain `import`, and its normalised syntax tree. Keyed by the bytes
+    themselves, so a process that fingerprints many runs parses each file once and an edited
+    file is parsed again."""
+    tree = ast.parse(source, filename=filename)
+    imports = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imports.append((-1, "", tuple(alias.name for alias in node.names)))
+        elif isinstance(node, ast.ImportFrom):
+            imports.append((node.level, node.module or "", tuple(a.name for a in node.names)))
+    dump = ast.dump(_without_docstrings(tree), annotate_fields=False, include_attributes=False)
+    return tuple(imports), dump
+
+
 def _imported_names(path: Path, module: str) -> set[str]:
     """Every module name an `import` in `path` may refer to (absolute, relative resolved)."""
-    tree = ast.parse(path.read_bytes(), filename=str(path))
+    imports, _ = _parsed(path.read_bytes(), str(path))
     is_package = path.name == "__init__.py"
     package = module if is_package else module.rpartition(".")[0]
     names: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                parts = package.split(".")
-                base_parts = parts[: len(parts) - node.level + 1] if node.level > 1 else parts
-                base = ".".join(p for p in [*base_parts, node.module or ""] if p)
-            else:
-                base = node.module or ""
-            names.add(base)
-            # `from package import submodule` names a module too.
-            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    for level, module_name, aliases in imports:
+        if level < 0:
+            names.update(aliases)
+            continue
+        if level:
+            parts = package.split(".")
+            base_parts = parts[: len(parts) - level + 1] if level > 1 else parts
+            base = ".".join(p for p in [*base_parts, module_name] if p)
+        else:
+            base = module_name
+        names.add(base)
+        # `from package import submodule` names a module too.
+        names.update(f"{base}.{alias}" for alias in aliases if alias != "*")
     return {n for n in names if n}
 
 
@@ -152,8 +170,7 @@ def _without_docstrings(tree: ast.AST) -> ast.AST:
 def normalised_source(path: Path) -> str:
     """What the fingerprint hashes of a file: its syntax tree without docstrings, comments,
     formatting or line numbers, so that only an edit of what the code does changes it."""
-    tree = ast.parse(path.read_bytes(), filename=str(path))
-    return ast.dump(_without_docstrings(tree), annotate_fields=False, include_attributes=False)
+    return _parsed(path.read_bytes(), str(path))[1]
 
 
 def code_version(model: str | None = None, *, root: Path | None = None) -> str:
