@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "bench.commands.perf",  # bench list, bench perf models|train, bench time
     "bench.commands.run",  # bench run, bench runs [export|import], bench ui
     "bench.tables",  # bench table N
+    "bench.commands.report",  # bench report (the results page)
     "bench.commands.predict",  # bench register, bench predict
     "bench.commands.export",  # bench export (ONNX / torch.export files of a run's model)
     "bench.store.server",  # bench server (shared MLflow tracking server)

@@ -21,7 +21,8 @@ from bench.fingerprint import code_files
 ROOT = Path(__file__).resolve().parent.parent
 
 #: Bottom to top. A module may import its own layer and the layers below it; `tables` and
-#: `serving` stand side by side and import neither each other nor anything above them.
+#: `serving` stand side by side and import neither each other nor anything above them. The
+#: results page (`bench.report`) is of the tables' layer: it reads the tables, never serving.
 LAYERS: tuple[tuple[str, int, tuple[str, ...]], ...] = (
     ("models", 0, ("bench.registry", "bench.contract")),
     ("recipe and data core", 1, (
@@ -31,7 +32,7 @@ LAYERS: tuple[tuple[str, int, tuple[str, ...]], ...] = (
     )),
     ("storage", 2, ("bench.store", "bench.force_model")),
     ("a run", 3, ("bench.lifecycle",)),
-    ("tables", 4, ("bench.tables",)),
+    ("tables", 4, ("bench.tables", "bench.report")),
     ("serving", 4, ("bench.serving",)),
     ("commands", 5, ("bench.commands", "bench.cli", "bench.__main__")),
 )  # fmt: skip

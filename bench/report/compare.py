@@ -1,0 +1,142 @@
+"""The comparisons a section states: neighbouring rows (and each row against the top one)
+with the paired bootstrap's interval beside the seed-by-seed order, and the sentences that
+say which are separated. Intervals over seeds use scipy.stats (Student's t), the agreement
+of our order with the paper's its Kendall's tau."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from bench.report.bootstrap import Comparison, compare_rows
+from bench.report.runs import ReportRow, ReportTable
+
+
+@dataclass
+class Pair:
+    """Two rows of a table, upper (higher mean R2) first."""
+
+    upper: ReportRow
+    lower: ReportRow
+    neighbours: bool  # next to each other in R2 order (else: the top row against this one)
+    holds: int  # seeds in which the upper row's R2 is above the lower's
+    common: int  # seeds both have
+    comparison: Comparison | None = None
+    why_none: str = ""  # why there is no interval
+
+    @property
+    def name(self) -> str:
+        return f"{self.upper.key} vs {self.lower.key}"
+
+
+def mean_interval(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): the mean over seeds and its Student-t interval (nan with one)."""
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return (math.nan,) * 3
+    mean = float(np.mean(finite))
+    if len(finite) < 2:
+        return mean, math.nan, math.nan
+    half = stats.t.ppf(0.5 + level / 2, len(finite) - 1) * stats.sem(finite)
+    return mean, mean - float(half), mean + float(half)
+
+
+def ranked(report: ReportTable) -> list[ReportRow]:
+    """The rows with an R2, in descending mean R2 (the tables' order for the seed counts)."""
+    rows = [r for r in report.rows if math.isfinite(r.value("r2"))]
+    return sorted(rows, key=lambda r: r.value("r2"), reverse=True)
+
+
+def _order(upper: ReportRow, lower: ReportRow) -> tuple[int, int]:
+    mine = {s.seed: s.r2 for s in upper.seeds if math.isfinite(s.r2)}
+    theirs = {s.seed: s.r2 for s in lower.seeds if math.isfinite(s.r2)}
+    common = sorted(set(mine) & set(theirs))
+    return sum(mine[s] > theirs[s] for s in common), len(common)
+
+
+def _interval(pair: Pair, paired: bool) -> Pair:
+    if not paired:
+        pair.why_none = "the rows test on different windows (no pairing)"
+        return pair
+    upper = {s.seed: s.predictions for s in pair.upper.seeds if s.predictions is not None}
+    lower = {s.seed: s.predictions for s in pair.lower.seeds if s.predictions is not None}
+    if not set(upper) & set(lower):
+        pair.why_none = "no seed with the predictions of both rows in the store"
+        return pair
+    try:
+        pair.comparison = compare_rows(pair.upper.key, pair.lower.key, upper, lower)
+    except ValueError as err:
+        pair.why_none = str(err)
+    return pair
+
+
+def pairs(report: ReportTable) -> list[Pair]:
+    """Neighbouring rows in R2 order, then the top row against each row below its
+    neighbour; each with the bootstrap interval where the rows are paired."""
+    rows = ranked(report)
+    chosen = [(u, lo, True) for u, lo in zip(rows, rows[1:])]
+    chosen += [(rows[0], lo, False) for lo in rows[2:]]
+    return [_interval(Pair(u, lo, near, *_order(u, lo)), report.paired)
+            for u, lo, near in chosen]  # fmt: skip
+
+
+def kendall(report: ReportTable) -> tuple[float, int] | None:
+    """Kendall's tau between our mean R2 and the paper's over the rows that have both."""
+    both = [(r.value("r2"), r.value("r2_paper")) for r in report.rows]
+    both = [(a, b) for a, b in both if math.isfinite(a) and math.isfinite(b)]
+    if len(both) < 3:
+        return None
+    tau = stats.kendalltau([a for a, _ in both], [b for _, b in both]).statistic
+    return float(tau), len(both)
+
+
+#: Pairs named in one sentence; the rest are counted (the comparisons table lists them all).
+NAMED = 4
+
+
+def named(row: ReportRow) -> str:
+    """`(b) ResNet-50`, or the label alone where it starts with its key already."""
+    return row.label if row.label.startswith(f"({row.key})") else f"({row.key}) {row.label}"
+
+
+def _names(found: list[Pair]) -> str:
+    texts = []
+    for p in found[:NAMED]:
+        interval = p.comparison.text() if p.comparison else "no interval"
+        texts.append(f"({p.upper.key}) over ({p.lower.key}), {interval}, "
+                     f"{p.holds} of {p.common} seeds")  # fmt: skip
+    more = len(found) - NAMED
+    return "; ".join(texts) + (f"; and {more} more (in the comparisons below)" if more > 0 else "")
+
+
+def sentences(report: ReportTable, found: list[Pair]) -> list[str]:
+    """Two or three sentences from the numbers: the lead, the separated neighbours and
+    the ones that are not, and the order against the paper's."""
+    rows = ranked(report)
+    if not rows:
+        return ["No row of this table has a test R2."]
+    top = rows[0]
+    said = [f"{named(top)} leads with a mean test R2 of {top.value('r2'):.3f} "
+            f"over {len(top.r2s)} seed(s)."]  # fmt: skip
+    near = [p for p in found if p.neighbours]
+    if report.paired:
+        apart = [p for p in near if p.comparison and p.comparison.separated]
+        close = [p for p in near if not (p.comparison and p.comparison.separated)]
+        if apart:
+            said.append("Separated from the next row down (the 95% interval of the paired "
+                        f"bootstrap excludes 0): {_names(apart)}.")  # fmt: skip
+        if close:
+            said.append(f"Not separated (the interval covers 0): {_names(close)}.")
+    else:
+        low = rows[-1]
+        said.append(f"{named(low)} is last at {low.value('r2'):.3f}. The rows test on different "
+                    "windows (each its own subset or held-out condition), so no paired interval "
+                    "is drawn; the per-seed order of neighbours is in the comparisons below.")  # fmt: skip
+    tau = kendall(report)
+    if tau is not None and len(said) < 3:
+        said.append(f"Kendall's tau between our order and the paper's: {tau[0]:+.2f} "
+                    f"over {tau[1]} rows.")  # fmt: skip
+    return said
