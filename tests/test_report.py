@@ -242,3 +242,27 @@ def test_runs_link_to_their_run_json_or_to_the_tracking_ui(tmp_path):
 def test_bench_report_refuses_a_bad_argument_naming_it(argv, named, capsys):
     assert main(["report", *argv]) == 2
     assert named in capsys.readouterr().err
+
+
+def test_the_tables_check_is_read_back_per_file_and_row(monkeypatch, tmp_path):
+    """The paper tables on the random split are checked in one `check("all")` call."""
+    import bench.tables.cli as tables_cli
+    from bench.report.provenance import check_table
+
+    calls = []
+
+    def fake_check(which, *, say, **options):
+        calls.append(which)
+        say(f"{tmp_path}/quick/table1.csv:")
+        say("  a: current")
+        say("  b: stale (seed 0: data hash changed (1 -> 2))")
+        say(f"{tmp_path}/quick/table2.csv: missing (no committed table to check)")
+        return False
+
+    monkeypatch.setattr(tables_cli, "check", fake_check)
+    checker = check_table(tmp_path, "quick")
+    assert checker("1", "random", None) == {"a": "current",
+                                            "b": "stale (seed 0: data hash changed (1 -> 2))"}  # fmt: skip
+    assert checker("2", "random", None)["*"].endswith("missing (no committed table to check)")
+    checker("holdout", "random", 1)
+    assert calls == ["all", "holdout"]

@@ -16,27 +16,51 @@ Checker = Callable[[str, str, int | None], dict[str, str]]
 
 def check_table(results: Path, profile: str) -> Checker:
     """The tables' own check (`bench.tables.cli.check`, which trains nothing), read back per
-    row; a table that cannot be checked gets one entry under "*", saying why."""
+    row; a table that cannot be checked gets one entry under "*", saying why. The paper's
+    tables on the random split are checked in one call (`all`), which resolves the data once
+    for all of them."""
+    from bench.tables.declarations import PAPER_TABLES
+
+    done: dict[tuple, dict[str, dict[str, str]]] = {}
 
     def checker(number: str, split: str, seeds: int | None) -> dict[str, str]:
-        from bench.tables.cli import check
-
-        lines: list[str] = []
-        try:
-            check(number, profile=profile, seeds=seeds, split=split, out_dir=results,
-                  say=lines.append)  # fmt: skip
-        except Exception as err:  # the page still shows the table, marked unchecked
-            return {"*": f"not checked ({type(err).__name__}: {err})"}
-        found = {}
-        for line in lines:
-            match = re.fullmatch(r"  (?P<key>[^:]+): (?P<text>.*)", line)
-            if match:
-                found[match["key"]] = match["text"]
-            elif not line.endswith(":"):
-                found["*"] = line
-        return found
+        together = number in PAPER_TABLES and split == "random" and seeds is None
+        which = "all" if together else number
+        key = (which, split, seeds)
+        if key not in done:
+            done[key] = _run_check(which, results, profile, split, seeds)
+        files = done[key]
+        if "*" in files:
+            return files["*"]
+        stem = next((s for s in files if re.fullmatch(rf"table{number}(_.*)?", s)), None)
+        return files.get(stem, {"*": "not checked (no such file)"})
 
     return checker
+
+
+def _run_check(which: str, results: Path, profile: str, split: str,
+               seeds: int | None) -> dict[str, dict[str, str]]:  # fmt: skip
+    """{file stem: {row key: text}} of one `check` call; {"*": {"*": why}} if it failed."""
+    from bench.tables.cli import check
+
+    lines: list[str] = []
+    try:
+        check(which, profile=profile, seeds=seeds, split=split, out_dir=results,
+              say=lines.append)  # fmt: skip
+    except Exception as err:  # the page still shows the table, marked unchecked
+        return {"*": {"*": f"not checked ({type(err).__name__}: {err})"}}
+    found: dict[str, dict[str, str]] = {}
+    current: dict[str, str] = {}
+    for line in lines:
+        row = re.fullmatch(r"  (?P<key>[^:]+): (?P<text>.*)", line)
+        if row and current is not None:
+            current[row["key"]] = row["text"]
+        elif line.endswith(".csv:"):
+            current = found.setdefault(Path(line[:-1]).stem, {})
+        else:  # `path: missing ...` or `path: unreadable ...`
+            name = Path(line.split(":", 1)[0]).stem
+            found[name] = {"*": line}
+    return found
 
 
 def apply_checks(tables: list[ReportTable], checker: Checker | None) -> None:
