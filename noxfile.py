@@ -84,3 +84,26 @@ def _table_session(which: str, doc: str):
 
 for _name, (_which, _doc) in _TABLE_SESSIONS.items():
     nox.session(name=_name, reuse_venv=True)(_table_session(_which, _doc))
+
+
+@nox.session(venv_backend="none")
+def report(session: nox.Session) -> None:
+    """Regenerate the committed results page of the quick profile (results/quick/report/):
+    results/quick/runs imported into a fresh temporary store outside the work tree, then
+    `bench report --profile quick` (arguments after `--` pass through), in the `tests`
+    virtualenv."""
+    import tempfile
+
+    python = TESTS_VENV / "bin" / "python"
+    if not python.exists():  # made once, by the session that owns it
+        session.run(sys.executable, "-m", "nox", "-s", "tests", "--install-only", external=True)
+    session.run(str(python), "-m", "pip", "install", "-q", "-e", ".", external=True)
+    root = Path.cwd()
+    with tempfile.TemporaryDirectory(prefix="visforce-report-") as store:
+        env = {"MLFLOW_TRACKING_URI": f"sqlite:///{store}/mlflow.db"}
+        bench = [str(root / python), "-m", "bench"]
+        with session.chdir(store):  # the imported runs' artifacts stay in the store's folder
+            session.run(*bench, "runs", "import", str(root / "results" / "quick" / "runs"),
+                        env=env, external=True)  # fmt: skip
+        session.run(*bench, "report", "--profile", "quick", *session.posargs, env=env,
+                    external=True)  # fmt: skip
