@@ -73,10 +73,16 @@ PRECISION_ROW = re.compile(
 
 
 @pytest.fixture(scope="module")
-def smoke_studies(module_store):
+def smoke_studies(module_trained_store):
     """`studies.py precision --seeds 2` and `fidelity --factor 2` on the smoke profile (the
-    least each accepts that still has a std and a longer budget), one store for both."""
-    out = module_store / "results"
+    least each accepts that still has a std and a longer budget), one store for both: a copy
+    of the trained smoke store, whose Table 1 runs at seed 0 (fp32, the smoke budget) are
+    the studies' own short fp32 runs, found and reused by the run cache."""
+    store = module_trained_store
+    out = store / "results"
+    client = MlflowClient()
+    experiment = client.get_experiment_by_name("visforce-smoke")
+    before = {r.info.run_id for r in client.search_runs([experiment.experiment_id])}
     # precision side by side (the default: one job per core), fidelity in this process.
     # resnet50 alone for precision: on a CPU without native bf16 a bf16 step of the 3-D
     # models costs 5-30x its fp32 step, minutes per smoke run.
@@ -84,32 +90,42 @@ def smoke_studies(module_store):
     fidelity = ["fidelity", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
     for argv in (precision, fidelity):
         command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
-        done = subprocess.run(command, cwd=module_store, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        done = subprocess.run(command, cwd=store, env={**os.environ, "OMP_NUM_THREADS": "1"},
                               capture_output=True, text=True, timeout=1800)  # fmt: skip
         assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    client = MlflowClient()
-    experiment = client.get_experiment_by_name("visforce-smoke")
     runs = client.search_runs([experiment.experiment_id])
     return SimpleNamespace(
         precision=(out / "smoke" / "precision.md").read_text(),
         fidelity=(out / "smoke" / "fidelity.md").read_text(),
         runs=runs,
+        new=[r for r in runs if r.info.run_id not in before],
     )
 
 
-def _r2(runs, model: str, **params: str) -> list[float]:
-    """test_r2 of `model`'s runs whose params match, in seed order."""
-    chosen = [r for r in runs if r.data.tags["bench.model"] == model
-              and all(r.data.params[k] == v for k, v in params.items())]  # fmt: skip
-    return [r.data.metrics["test_r2"] for r in sorted(chosen, key=lambda r: r.data.params["seed"])]
+def _r2(model: str, seeds, **sets) -> list[float]:
+    """test_r2 of the FINISHED run of `model` at smoke with `sets`, per seed: found by its
+    configuration, as the studies find theirs (the store holds every smoke table's runs)."""
+    from bench.lifecycle import harness, identity
+
+    configs = [harness.resolve_config(model, profile="smoke", seed=s, sets=sets) for s in seeds]
+    found = [identity.find_run(config) for config in configs]
+    assert all(found), f"{model} {sets}: no FINISHED run for some of seeds {list(seeds)}"
+    return [run.data.metrics["test_r2"] for run in found]
 
 
 @pytest.mark.slow
 def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     assert {r.info.status for r in smoke_studies.runs} == {"FINISHED"}
-    # resnet50 x 2 precisions x 2 seeds, then fidelity's 3 long runs and its 2 budget runs
-    # that precision has not trained (resnet50's fp32 seed 0 is reused).
-    assert len(smoke_studies.runs) == 2 * 2 + 3 + 2
+    # Trained here: resnet50 x 2 precisions x 2 seeds but its fp32 seed 0 (a Table 1 run),
+    # and fidelity's 3 long runs; its 3 runs at the smoke budget are Table 1's, reused.
+    assert len(smoke_studies.new) == 2 * 2 - 1 + 3
+    trained = sorted((r.data.tags["bench.model"], r.data.params["amp"], r.data.params["seed"],
+                      r.data.params["epochs"]) for r in smoke_studies.new)  # fmt: skip
+    long = str(2 * SMOKE_EPOCHS)
+    assert trained == sorted([("resnet50", "off", "1", str(SMOKE_EPOCHS)),
+                              ("resnet50", "bf16", "0", str(SMOKE_EPOCHS)),
+                              ("resnet50", "bf16", "1", str(SMOKE_EPOCHS)),
+                              *((m, "off", "0", long) for m in FIDELITY_MODELS)])  # fmt: skip
     rows = {}
     for line in smoke_studies.precision.splitlines():
         found = PRECISION_ROW.match(line)
@@ -118,9 +134,7 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     assert list(rows) == list(PRECISION_MODELS)
     r2 = {}
     for model, (m32, s32, m16, diff, within) in rows.items():
-        epochs = str(SMOKE_EPOCHS)
-        r2[model] = (_r2(smoke_studies.runs, model, amp="off", epochs=epochs),
-                     _r2(smoke_studies.runs, model, amp="bf16", epochs=epochs))  # fmt: skip
+        r2[model] = (_r2(model, (0, 1), amp="off"), _r2(model, (0, 1), amp="bf16"))
         fp32, bf16 = r2[model]
         assert len(fp32) == len(bf16) == 2
         assert m32 == f"{statistics.fmean(fp32):.4f}" and s32 == f"{statistics.stdev(fp32):.4f}"
@@ -145,10 +159,11 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
 @pytest.mark.slow
 def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies):
     models = FIDELITY_MODELS
-    # Seed 0 at the smoke budget (fp32, the profile's precision) and at twice it.
+    # Seed 0 at the smoke budget (fp32, the profile's precision) and at twice it, without
+    # a stopping rule (the study's settings).
     short, long = (
-        {m: _r2(smoke_studies.runs, m, seed="0", amp="off", epochs=str(epochs)) for m in models}
-        for epochs in (SMOKE_EPOCHS, 2 * SMOKE_EPOCHS)
+        {m: _r2(m, (0,), **sets) for m in models}
+        for sets in ({}, {"epochs": 2 * SMOKE_EPOCHS, "patience": 0})
     )
     assert all(len(short[m]) == len(long[m]) == 1 for m in models)
     rank_short = sorted(models, key=lambda m: -short[m][0])
