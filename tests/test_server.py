@@ -4,6 +4,8 @@ four runs at once, the run cache, the tables, stale-run detection, and the serve
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import signal
 import subprocess
@@ -13,11 +15,15 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
+import stores  # tests/stores.py
 from mlflow.tracking import MlflowClient
 from postgres import free_port, postgres_database_fixture  # noqa: F401  (postgres_database)
+
+from bench.cli import main
 
 pytestmark = [pytest.mark.slow, pytest.mark.postgres, pytest.mark.server]
 
@@ -75,9 +81,11 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.fixture(scope="module")
-def server(postgres_database, tmp_path_factory):
-    """`bench server` on the test database, artifacts and cache in tmp, on a free port."""
+def server(postgres_database, tmp_path_factory, smoke_data):
+    """`bench server` on the test database, artifacts and cache in tmp, on a free port. The
+    clients' cache holds the smoke dataset and frames already (a copy of the data store's)."""
     root = tmp_path_factory.mktemp("server")
+    stores.copy_cache(smoke_data / "cache", root / "cache")
     port = free_port()
     command = [sys.executable, "-m", "bench", "server", "--backend-store-uri",
                postgres_database.uri, "--artifacts-destination", str(root / "artifacts"),
@@ -102,11 +110,17 @@ def server(postgres_database, tmp_path_factory):
                 os.kill(pid, signal.SIGKILL)
 
 
-def _bench(server: TrackingServer, *argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", "bench", *argv], env=server.env(),
-                          cwd=server.cache.parent, capture_output=True, text=True,
-                          timeout=timeout)  # fmt: skip
-    return done
+def _bench(server: TrackingServer, *argv: str) -> SimpleNamespace:
+    """`bench *argv` run in this process as a client of the server (its environment and
+    folder, `TrackingServer.env`): exit status and what it printed."""
+    out, err = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        for name, value in server.env().items():
+            mp.setenv(name, value)
+        mp.chdir(server.cache.parent)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(argv))
+    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def test_four_concurrent_runs_finish_and_are_read_back(server, tmp_path, record_property):

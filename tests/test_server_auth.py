@@ -5,6 +5,7 @@ that refuses the anonymous and the reader what only the writer may do."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import stores  # tests/stores.py
 
 from bench.cli import main
 from bench.store import auth, server
@@ -31,6 +33,7 @@ database_uri = sqlite:///{db}
 admin_username = admin
 admin_password = {password}
 authorization_function = mlflow.server.auth:authenticate_request_basic_auth
+auth_cache_ttl_seconds = 60
 """
 
 
@@ -181,11 +184,13 @@ def _request(url: str, user: str | None = None, password: str | None = None,
 
 
 @pytest.fixture(scope="module")
-def auth_server(tmp_path_factory):
+def auth_server(tmp_path_factory, smoke_data):
     """An authenticated `bench server` on 127.0.0.1 (SQLite backend), its users made by the
-    admin with MLflow's own client: a reader (the default READ) and a writer."""
+    admin with MLflow's own client: a reader (the default READ) and a writer. Its cache
+    holds the smoke dataset and frames already (a copy of the data store's)."""
     root = tmp_path_factory.mktemp("auth-server")
     config = _config(root)
+    stores.copy_cache(smoke_data / "cache", root / "cache")
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
@@ -203,17 +208,14 @@ def auth_server(tmp_path_factory):
             assert process.poll() is None, (root / "server.log").read_text()[-3000:]
             assert time.monotonic() < deadline, (root / "server.log").read_text()[-3000:]
             time.sleep(0.5)
-        admin = {**env, "MLFLOW_TRACKING_USERNAME": "admin",
-                 "MLFLOW_TRACKING_PASSWORD": ADMIN_PASSWORD}  # fmt: skip
-        made = subprocess.run(
-            [sys.executable, "-c", "import sys\nfrom mlflow.server import get_app_client\n"
-             "users = get_app_client('basic-auth', tracking_uri=sys.argv[1])\n"
-             "for name in ('reader', 'writer'):\n"
-             "    users.create_user(name, name + '-password-123')\n", url],
-            env=admin, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert made.returncode == 0, made.stderr[-3000:]
-        yield SimpleNamespace(url=url, env=env, root=root, log=root / "server.log")
+        server = SimpleNamespace(url=url, env=env, root=root, log=root / "server.log")
+        from mlflow.server import get_app_client
+
+        with _acting_as(server, "admin", ADMIN_PASSWORD):
+            users = get_app_client("basic-auth", tracking_uri=url)
+            for name in ("reader", "writer"):
+                users.create_user(name, name + "-password-123")
+        yield server
     finally:
         process.send_signal(signal.SIGTERM)
         try:
@@ -221,6 +223,19 @@ def auth_server(tmp_path_factory):
         except subprocess.TimeoutExpired:
             process.kill()
         log.close()
+
+
+@contextlib.contextmanager
+def _acting_as(server, user: str, password: str | None = None):
+    """This process as a client of `server`, with `user`'s credentials (MLflow reads them
+    from the environment at each request), in the server's folder; everything put back."""
+    with pytest.MonkeyPatch.context() as mp:
+        for name, value in _as(server, user).items():
+            mp.setenv(name, value)
+        if password is not None:
+            mp.setenv("MLFLOW_TRACKING_PASSWORD", password)
+        mp.chdir(server.root)
+        yield
 
 
 def _as(server, user: str | None) -> dict[str, str]:
@@ -234,10 +249,8 @@ def _as(server, user: str | None) -> dict[str, str]:
 @pytest.mark.server
 def test_an_authenticated_server_refuses_anonymous_and_reader_writes(auth_server):
     # The writer regenerates a table through the server: its one smoke run is trained there.
-    done = subprocess.run([sys.executable, "-m", "bench", "table", "3", "--profile", "smoke",
-                           "--jobs", "1"], env=_as(auth_server, "writer"), cwd=auth_server.root,
-                          capture_output=True, text=True, timeout=900)  # fmt: skip
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    with _acting_as(auth_server, "writer"):
+        assert main(["table", "3", "--profile", "smoke", "--jobs", "1"]) == 0
     assert (auth_server.root / "results" / "smoke" / "table3.csv").is_file()
     api = f"{auth_server.url}/api/2.0/mlflow"
     writer = ("writer", "writer-password-123")
@@ -269,14 +282,12 @@ def test_an_authenticated_server_refuses_anonymous_and_reader_writes(auth_server
     for what, (url, body) in writes.items():
         assert _request(url, *reader, body=body) == 403, what
     # Nothing was changed: the run is FINISHED, alive, without the reader's metric.
-    check = subprocess.run([sys.executable, "-c", "import sys\nfrom mlflow import MlflowClient\n"
-                            "run = MlflowClient().get_run(sys.argv[1])\n"
-                            "print(run.info.status, run.info.lifecycle_stage, "
-                            "run.data.metrics['test_rmse_newton'])", run_id],
-                           env=_as(auth_server, "writer"), capture_output=True, text=True,
-                           timeout=120)  # fmt: skip
-    status, stage, value = check.stdout.split()
-    assert (status, stage) == ("FINISHED", "active") and float(value) != 0.001
+    from mlflow import MlflowClient
+
+    with _acting_as(auth_server, "writer"):
+        after = MlflowClient(auth_server.url).get_run(run_id)
+    assert (after.info.status, after.info.lifecycle_stage) == ("FINISHED", "active")
+    assert after.data.metrics["test_rmse_newton"] != 0.001
     # Without credentials `bench` says in one line what to set, and exits 2.
     anonymous = subprocess.run([sys.executable, "-m", "bench", "runs", "--stale"],
                                env=_as(auth_server, None), cwd=auth_server.root,
