@@ -18,6 +18,11 @@ from bench.report.runs import ReportTable
 OURS, PAPER, SEEDS = "#1f5fa8", "#c0392b", "#7f9fc8"
 
 
+def _name(row) -> str:
+    """A row as the page names it: its label, led by its key unless the label has it."""
+    return row.label if row.label.startswith(f"({row.key})") else f"({row.key}) {row.label}"
+
+
 def _figure():
     import plotly.graph_objects as go
 
@@ -38,7 +43,7 @@ def _seed_points(report: ReportTable) -> dict[str, list]:
             if math.isfinite(seed.r2):
                 x.append(i - 0.18 + 0.12 * j / count)
                 y.append(seed.r2)
-                text.append(f"({row.key}) {row.label}<br>seed {seed.seed}: test R2 "
+                text.append(f"{_name(row)}<br>seed {seed.seed}: test R2 "
                             f"{seed.r2:.4f}<br>run {seed.shown_id[:8]}")  # fmt: skip
     return {"x": x, "y": y, "text": text}
 
@@ -56,7 +61,7 @@ def _means(report: ReportTable) -> dict[str, list]:
         up.append(high - mean if math.isfinite(high) else 0.0)
         down.append(mean - low if math.isfinite(low) else 0.0)
         interval = f"[{low:.4f}, {high:.4f}]" if math.isfinite(low) else "(one seed)"
-        text.append(f"({row.key}) {row.label}<br>mean test R2 {mean:.4f}<br>95% interval "
+        text.append(f"{_name(row)}<br>mean test R2 {mean:.4f}<br>95% interval "
                     f"{interval}<br>seeds {len(row.r2s)}")  # fmt: skip
     return {"x": x, "y": y, "up": up, "down": down, "text": text}
 
@@ -65,7 +70,7 @@ def _paper(report: ReportTable) -> dict[str, list]:
     found = [(i, r.value("r2_paper"), r) for i, r in enumerate(report.rows)]
     found = [(i, v, r) for i, v, r in found if math.isfinite(v)]
     return {"x": [i + 0.22 for i, _, _ in found], "y": [v for _, v, _ in found],
-            "text": [f"({r.key}) {r.label}<br>paper's R2 {v:.4f}" for _, v, r in found]}  # fmt: skip
+            "text": [f"{_name(r)}<br>paper's R2 {v:.4f}" for _, v, r in found]}  # fmt: skip
 
 
 def table_figure(report: ReportTable):
