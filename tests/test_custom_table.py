@@ -34,8 +34,10 @@ def workspace(store, toy_model):
 
 @pytest.mark.slow
 def test_a_toml_table_of_a_model_file_renders_from_runs(workspace):
+    # --jobs 1: trained in this process (local jobs are test_parallel_tables').
     argv = ["--model-file", str(workspace / "toy_for_toml.py"), "table", "--rows",
-            str(workspace / "toys.toml"), "--profile", "smoke", "--out", "out"]  # fmt: skip
+            str(workspace / "toys.toml"), "--profile", "smoke", "--out", "out",
+            "--jobs", "1"]  # fmt: skip
     assert main(argv) == 0
     frame = pd.read_csv(workspace / "out" / "smoke" / "toys.csv").set_index("key")
     assert list(frame.index) == ["small", "large", "w16"]

@@ -57,7 +57,6 @@ def test_skipped_rows_exit_0_and_render_as_skipped(store, capsys):
     assert text.count(f"skipped: {ALL_550}") == 3
 
 
-@pytest.mark.slow  # over 5 s (docs/testing.md)
 def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
     toml = _rows_file(
         store / "broken.toml",
@@ -68,7 +67,8 @@ def test_a_failing_row_beside_a_skipped_one_still_fails(store, capsys):
             "settings = { lr = 1e9 } }",
         ],
     )
-    code = main(["table", "--rows", str(toml), "--profile", "smoke", "--out", "out"])
+    # --jobs 1: trained in this process (local jobs are test_parallel_tables').
+    code = main(["table", "--rows", str(toml), "--profile", "smoke", "--out", "out", "--jobs", "1"])
     printed = capsys.readouterr().out
     assert code == 1
     assert "1 row(s) without a FINISHED run" in printed and "broken (nope)" in printed
