@@ -10,7 +10,6 @@ commands themselves.
 from __future__ import annotations
 
 import pandas as pd
-import pytest
 
 from bench.cli import main
 from bench.tables import TABLES, RunBook
