@@ -33,17 +33,17 @@ TRAINED_FIXTURES = frozenset(
 #: The slow tier's files in the order they start (docs/testing.md, "Scheduling"): the
 #: longest first, so the short ones fill in behind (longest processing time first), with
 #: `--dist loadfile --no-loadscope-reorder` keeping this order. The README test comes first:
-#: it builds the trained store. xdist gives the three workers the first three files, then
-#: queues the next three behind them: the fourth, queued behind the README test, is a short
-#: reader of the trained store, which finds the store made (a reader started third would
-#: wait minutes for it). test_serving installs its virtualenv before it asks for the store,
-#: so it can start at once.
+#: it builds the trained store (about 350 s into the tier). xdist gives the three workers
+#: the first three files and queues the next three behind them at once: behind the README
+#: test a short reader of the store (test_stores), behind the other two files that need no
+#: trained store; the readers of the store (test_studies, test_runs_io, test_predict,
+#: test_table_check) come after those, when it is made.
 LONGEST_FIRST = (
-    "test_readme.py", "test_serving.py", "test_reliability.py", "test_stores.py",
-    "test_runs_io.py", "test_server_auth.py", "test_server.py", "test_studies.py",
-    "test_tables.py", "test_distributed.py", "test_parallel_tables.py", "test_custom_table.py",
-    "test_stopping.py", "test_export.py", "test_plugins.py", "test_harness.py",
-    "test_predict.py", "test_table_check.py",
+    "test_readme.py", "test_serving.py", "test_reliability.py",
+    "test_stores.py", "test_server.py", "test_distributed.py",
+    "test_studies.py", "test_tables.py", "test_server_auth.py", "test_runs_io.py",
+    "test_parallel_tables.py", "test_stopping.py", "test_plugins.py", "test_export.py",
+    "test_harness.py", "test_predict.py", "test_table_check.py",
 )  # fmt: skip
 
 

@@ -46,8 +46,8 @@ def _post(url: str, payload: dict) -> dict:
 
 def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(request, tmp_path):
     # A virtualenv of the requirements a logged force model declares, outside the project.
-    # Made first: installing them (torch among them) takes minutes and needs no run, so it
-    # goes on while the trained store is built; the model's own file is compared below.
+    # Made first: installing them (torch among them) takes minutes and needs no run; the
+    # model's own file is compared below.
     outside = tmp_path / "outside"
     outside.mkdir()
     declared = outside / "requirements.txt"
@@ -69,8 +69,9 @@ def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(request
                            capture_output=True, text=True)  # fmt: skip
     assert probe.returncode != 0 and "No module named 'bench'" in probe.stderr
 
-    # The Table 1 (h) run of the trained smoke store, found by its configuration.
-    request.getfixturevalue("trained_store")
+    # One smoke run, trained here in a store of this test's own (the data store's copy): the
+    # test needs one logged model, not the tables' trained store, and waits for no other.
+    request.getfixturevalue("store")
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     outcome = harness.run(config, progress=False)
     assert outcome.status == "FINISHED"
