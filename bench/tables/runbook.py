@@ -141,6 +141,7 @@ class RunBook:
         self._hashes: dict[tuple, tuple[str, str, str]] = {}
         self._predictions: dict[tuple[str, str], pd.DataFrame] = {}
         self._targets: dict[tuple, tuple[pd.DataFrame, Any]] = {}  # dataset -> frames, targets
+        self._prepared: dict[tuple, Any] = {}  # what a configuration hash reads of the data
         self._mlflow = None
 
     def attempt(self, row: Row, seed: int) -> Attempt:
@@ -241,8 +242,22 @@ class RunBook:
 
         key = (*self.key(row, seed), self.threads)
         if key not in self._hashes:
-            self._hashes[key] = run_hash(harness.resolve_config(**self.arguments(row, seed)))
+            config = harness.resolve_config(**self.arguments(row, seed))
+            self._hashes[key] = run_hash(config, self._prepared_data(config))
         return self._hashes[key]
+
+    def _prepared_data(self, config):
+        """`prepare_data` of `config`, read once for every configuration that reads the data
+        alike: the hash takes the dataset's content hash, which the seed and the training
+        settings never change, and the dataset and its split are checked as a run checks
+        them (a configuration whose data does not load raises here, as it would there)."""
+        from bench.train import prepare_data
+
+        key = (config.data, config.allow_gaps, config.target_stride, config.split,
+               config.train_fraction)  # fmt: skip
+        if key not in self._prepared:
+            self._prepared[key] = prepare_data(config, progress=False)
+        return self._prepared[key]
 
     def skip_reason(self, row: Row) -> str | None:
         """Why the book's data cannot hold `row` at all, or None: a held-out condition
@@ -320,13 +335,14 @@ def check_rows(book: RunBook, tables: list[Table], seeds: int) -> None:
                                      "(nothing was trained)") from None  # fmt: skip
 
 
-def run_hash(config) -> tuple[str, str, str]:
+def run_hash(config, data=None) -> tuple[str, str, str]:
     """(configuration hash, data content hash, code version) of `config`, as `harness.run`
     computes them before it trains (`bench.lifecycle.identity.run_identity`), so a committed
-    table can be checked against the current code and data without training."""
+    table can be checked against the current code and data without training. `data`: its
+    prepared data when at hand (prepared here otherwise)."""
     from bench.lifecycle import identity
 
-    found = identity.run_identity(config)
+    found = identity.run_identity(config, data)
     return found.config_hash, found.data_hash, found.code
 
 
