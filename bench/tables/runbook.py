@@ -251,12 +251,12 @@ class RunBook:
         alike: the hash takes the dataset's content hash, which the seed and the training
         settings never change, and the dataset and its split are checked as a run checks
         them (a configuration whose data does not load raises here, as it would there)."""
-        from bench.train import prepare_data
+        from bench.lifecycle import identity  # its `prepare_data`, as `run_identity` calls it
 
         key = (config.data, config.allow_gaps, config.target_stride, config.split,
                config.train_fraction)  # fmt: skip
         if key not in self._prepared:
-            self._prepared[key] = prepare_data(config, progress=False)
+            self._prepared[key] = identity.prepare_data(config, progress=False)
         return self._prepared[key]
 
     def skip_reason(self, row: Row) -> str | None:
