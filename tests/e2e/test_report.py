@@ -25,8 +25,7 @@ if not os.environ.get("VISFORCE_E2E"):
     )
 pytest.importorskip("selenium", reason="selenium is not installed (pip install -e '.[e2e]')")
 
-from selenium import webdriver  # noqa: E402
-from selenium.webdriver.chrome.service import Service  # noqa: E402
+import chromium  # noqa: E402  (tests/e2e/chromium.py)
 from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
@@ -39,15 +38,9 @@ pytestmark = [pytest.mark.browser]
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results" / "quick"
 PAGE = RESULTS / "report" / "index.html"
-CHROMIUM = os.environ.get("E2E_CHROMIUM", "/usr/bin/chromium")
-CHROMEDRIVER = os.environ.get("E2E_CHROMEDRIVER", "/usr/bin/chromedriver")
 PAGE_WAIT = 60
 
-missing = [path for path in (CHROMIUM, CHROMEDRIVER) if not os.access(path, os.X_OK)]
-if missing:
-    pytest.skip(f"headless browser missing: {', '.join(missing)} (Debian: apt-get install "
-                "chromium chromium-driver; or set E2E_CHROMIUM / E2E_CHROMEDRIVER)",
-                allow_module_level=True)  # fmt: skip
+chromium.skip_unless_installed()
 if not PAGE.is_file():
     pytest.skip(f"{PAGE} is missing: `nox -s report` writes it", allow_module_level=True)
 
@@ -61,16 +54,7 @@ def _expected_sections() -> list[str]:
 @pytest.fixture(scope="module")
 def browser():
     profile = tempfile.TemporaryDirectory(prefix="visforce-e2e-report-")
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for argument in ("--headless=new", "--no-sandbox", "--disable-gpu",
-                     "--disable-dev-shm-usage", "--disable-background-networking",
-                     "--disable-component-update", "--disable-sync", "--no-first-run",
-                     "--window-size=1400,1000", f"--user-data-dir={profile.name}"):  # fmt: skip
-        options.add_argument(argument)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(PAGE_WAIT)
+    driver = chromium.driver(profile.name, width=1400, page_wait=PAGE_WAIT, console=True)
     try:
         driver.get(PAGE.as_uri())
         WebDriverWait(driver, PAGE_WAIT).until(

@@ -36,32 +36,24 @@ if not os.environ.get("VISFORCE_E2E"):
     )
 pytest.importorskip("selenium", reason="selenium is not installed (pip install -e '.[e2e]')")
 
+import chromium  # noqa: E402  (tests/e2e/chromium.py)
 import psutil  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 from selenium import webdriver  # noqa: E402
 from selenium.common.exceptions import WebDriverException  # noqa: E402
-from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 from bench.cli import main  # noqa: E402
 
 pytestmark = [pytest.mark.browser, pytest.mark.server]
 
-CHROMIUM = os.environ.get("E2E_CHROMIUM", "/usr/bin/chromium")
-CHROMEDRIVER = os.environ.get("E2E_CHROMEDRIVER", "/usr/bin/chromedriver")
 #: Seconds for the server to answer /health, and for one page to show what is checked.
 SERVER_WAIT, PAGE_WAIT = 300, 120
 #: `bench ui` opens `visforce-<--profile>`, quick by default: the runs are logged there so
 #: that the URL it prints leads straight to them.
 EXPERIMENT = "visforce-quick"
 
-missing = [path for path in (CHROMIUM, CHROMEDRIVER) if not os.access(path, os.X_OK)]
-if missing:
-    pytest.skip(
-        f"headless browser missing: {', '.join(missing)} (Debian: apt-get install "
-        "chromium chromium-driver; or set E2E_CHROMIUM / E2E_CHROMEDRIVER)",
-        allow_module_level=True,
-    )
+chromium.skip_unless_installed()
 
 
 @pytest.fixture(scope="module")
@@ -132,16 +124,7 @@ def ui(two_runs):
 
 def _browser(profile: Path) -> webdriver.Chrome:
     """Headless Chromium with a fresh profile: nothing from an earlier attempt is reused."""
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for argument in ("--headless=new", "--no-sandbox", "--disable-gpu",
-                     "--disable-dev-shm-usage", "--disable-background-networking",
-                     "--disable-component-update", "--disable-sync", "--no-first-run",
-                     "--window-size=1600,1000", f"--user-data-dir={profile}"):  # fmt: skip
-        options.add_argument(argument)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(PAGE_WAIT)
-    return driver
+    return chromium.driver(profile, width=1600, page_wait=PAGE_WAIT)
 
 
 def _show(driver, url: str, *texts: str) -> None:
