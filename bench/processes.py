@@ -42,16 +42,29 @@ def signals_as_interrupt():
             signal.signal(sig, handler)
 
 
+#: What an MLflow server started here runs without unless its environment asks for it:
+#: MLflow 3's job runner (huey consumer processes, each importing MLflow, for GenAI scorers
+#: and judges, which no bench command submits) costs a server about 4 s of CPU and of
+#: start-up. A value already in the environment (or in `env`) wins.
+SERVER_DEFAULTS = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
+def server_environment(env: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment a server starts with: `SERVER_DEFAULTS`, this process's environment
+    over them, and `env` over that."""
+    return {**SERVER_DEFAULTS, **os.environ, **(env or {})}
+
+
 @contextlib.contextmanager
 def server_process_group(command: list[str], env: dict[str, str] | None = None):
-    """`command` started as a server in its own process group (with this environment and
-    `env` over it), stopped (the whole group) however the `with` block ends. SIGTERM and
-    SIGHUP arrive as `Terminated`; the handlers are installed before the server starts, so
-    a signal during its start still stops it."""
+    """`command` started as a server in its own process group (with `server_environment(env)`),
+    stopped (the whole group) however the `with` block ends. SIGTERM and SIGHUP arrive as
+    `Terminated`; the handlers are installed before the server starts, so a signal during
+    its start still stops it."""
     with signals_as_interrupt():
         server = None
         try:
-            server = subprocess.Popen(command, env={**os.environ, **(env or {})},
+            server = subprocess.Popen(command, env=server_environment(env),
                                       start_new_session=True)  # fmt: skip
             yield server
         finally:

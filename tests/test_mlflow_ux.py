@@ -210,3 +210,29 @@ def test_bench_ui_passes_its_workers_to_mlflow_and_refuses_zero(store, monkeypat
     assert "--workers" not in started[1]  # MLflow's own default
     assert main(["ui", "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_bench_ui_starts_mlflow_without_its_job_runner_unless_the_environment_asks(
+    store, monkeypatch
+):
+    environments = []
+
+    class Finished:  # the server, as `server_process_group` sees it: exits at once
+        pid = 0
+
+        def __init__(self, command, env=None, **kwargs):
+            environments.append(env)
+
+        def wait(self, timeout=None):
+            return 0
+
+    monkeypatch.setattr("subprocess.Popen", Finished)
+    monkeypatch.setattr("os.killpg", lambda pid, sig: None)
+    monkeypatch.delenv("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", raising=False)
+    monkeypatch.setenv("VISFORCE_MARK", "kept")
+    assert main(["ui", "--port", "5998"]) == 0
+    assert environments[0]["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "false"
+    assert environments[0]["VISFORCE_MARK"] == "kept"  # the rest of the environment passes
+    monkeypatch.setenv("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", "true")  # the user's own wins
+    assert main(["ui", "--port", "5998"]) == 0
+    assert environments[1]["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "true"
