@@ -7,7 +7,11 @@ a group, with brightness, flicker and sensor noise (docs/architecture.md "Synthe
 Determinism: the scene of condition `index` draws from a numpy Generator seeded with
 (seed, index, 1), its object's texture or colour from (seed, index, 3), and the frames of
 group `group` from (seed, index, 2, group), so a process pool over groups gives the same
-bytes as one process.
+bytes as one process. The same bytes on every x86-64 CPU as well: numpy's array `power`
+has AVX-512 kernels that round the last bit differently from its other paths (its exp,
+log and arctan2 too, none of which is used on arrays here), so the frames raise arrays to
+a power only through `_power`, numpy's scalar path, which is the same with or without
+AVX-512 (docs/architecture.md "Synthetic data").
 """
 
 from __future__ import annotations
@@ -26,6 +30,16 @@ _ONE = 1 << _SHIFT
 
 def _fx(value: float) -> int:
     return int(round(value * _ONE))
+
+
+def _power(base: np.ndarray, exponent: float) -> np.ndarray:
+    """`base ** exponent` element by element in `base`'s dtype, through numpy's scalar path
+    (the C library's pow): equal, bit for bit, to the array power of a CPU without AVX-512,
+    whichever CPU runs it (see the module's docstring)."""
+    base = np.asarray(base)
+    power = base.dtype.type(exponent)
+    values = [value**power for value in base.ravel()]
+    return np.array(values, dtype=base.dtype).reshape(base.shape)
 
 
 def _pts(points) -> np.ndarray:
@@ -187,7 +201,7 @@ class _BlockScene(_Scene):
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(0, 0, 0, 0),
         )
-        shade = (1.0 / scale) ** 0.8  # compressed material looks darker
+        shade = _power(1.0 / scale, 0.8)  # compressed material looks darker
         alpha = warped[..., 3:4]
         rows = slice(self.y0, self.y0 + self.h)
         cols = slice(self.x0 + c0, self.x0 + c1)
@@ -235,7 +249,11 @@ class _TubeScene(_BlockScene):
     def _texture(self, rng):
         cv2, h, w = self.cv2, self.h, self.w
         y = (np.arange(h, dtype=np.float32) + 0.5) / h
-        shade = 0.45 + 0.55 * np.sin(np.pi * y) ** 0.7 + 0.35 * np.exp(-(((y - 0.28) / 0.08) ** 2))
+        shade = (
+            0.45
+            + 0.55 * _power(np.sin(np.pi * y), 0.7)
+            + 0.35 * np.exp(-(((y - 0.28) / 0.08) ** 2))
+        )
         tex = np.array([165, 140, 45], np.float32)[None, None, :] * shade[:, None, None]
         tex = np.broadcast_to(tex, (h, w, 3)).copy()
         tex += rng.normal(0, 2.0, size=(1, w, 1)).astype(np.float32)

@@ -25,7 +25,7 @@ from bench.data.synth.spec import CODE_BY_LUX, SYNTH_PROFILES, SynthSpec, valida
 from bench.paths import cache_root
 
 GENERATOR_NAME = "visforce-bench synthetic"
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 META_FILE = "meta.json"
 
 NOISE_FLOOR_FORMULA = (
