@@ -270,3 +270,62 @@ def test_spec_validation_names_the_parameter():
         synth.validate_spec(replace(TINY, lux_levels=(400,)))
     with pytest.raises(ValueError, match="SynthSpec.objects"):
         synth.validate_spec(replace(TINY, objects=("rock",)))
+
+
+# --------------------------------------------------------------------------- the same bytes on every CPU
+
+
+def _avx512_features() -> list[str]:
+    """numpy's AVX-512 dispatch targets that this CPU has (empty without AVX-512)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy 1.x
+        from numpy.core._multiarray_umath import __cpu_features__ as features
+    return [name for name, found in features.items()
+            if found and (name.startswith("AVX512") or name == "X86_V4")]  # fmt: skip
+
+
+def test_power_is_numpys_scalar_power_in_the_arrays_dtype():
+    from bench.data.synth.render import _power
+
+    base = np.array([[0.25, 16.0, 1.0], [0.0, 4.0, 2.25]], np.float32)
+    got = _power(base, 0.5)
+    assert got.dtype == np.float32 and got.shape == (2, 3)
+    assert got.tolist() == [[0.5, 4.0, 1.0], [0.0, 2.0, 1.5]]  # square roots, exact
+    x = np.random.default_rng(0).uniform(0.5, 1.5, 500).astype(np.float32)
+    scalar = [np.float32(v) ** np.float32(0.8) for v in x]
+    assert _power(x, 0.8).tobytes() == np.array(scalar, np.float32).tobytes()
+
+
+@pytest.mark.skipif(not _avx512_features(), reason="this CPU has no AVX-512: nothing to differ")
+def test_the_renderers_power_equals_the_array_power_of_a_cpu_without_avx512():
+    """numpy's array power on a CPU without AVX-512 (here: its AVX-512 kernels turned off in
+    a subprocess) is what `_power` gives in this process, kernels on, for the same values."""
+    import os
+    import subprocess
+    import sys
+
+    from bench.data.synth.render import _power
+
+    x = np.random.default_rng(1).uniform(0.5, 1.5, 20000).astype(np.float32)
+    code = ("import sys, numpy as np; x = np.frombuffer(sys.stdin.buffer.read(), np.float32); "
+            "sys.stdout.buffer.write((x ** 0.8).tobytes() + (x ** 0.7).tobytes())")  # fmt: skip
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_avx512_features())}
+    done = subprocess.run([sys.executable, "-c", code], input=x.tobytes(), env=env,
+                          capture_output=True, check=True)  # fmt: skip
+    assert done.stdout == _power(x, 0.8).tobytes() + _power(x, 0.7).tobytes()
+    assert done.stdout != (x**0.8).tobytes() + (x**0.7).tobytes()  # the kernels do differ here
+
+
+@pytest.mark.slow
+def test_the_quick_dataset_is_the_one_the_committed_quick_runs_trained_on(tmp_path):
+    """The quick profile's dataset, generated here, hashes to the data hash that every
+    committed quick run records (results/quick/runs/*/run.json)."""
+    from bench.data.layout import scan_dataset
+
+    runs = Path(__file__).resolve().parent.parent / "results" / "quick" / "runs"
+    recorded = {json.loads(p.read_text())["tags"]["bench.data_hash"]
+                for p in runs.glob("*/run.json")}  # fmt: skip
+    assert len(recorded) == 1, recorded
+    generate(tmp_path / "quick", SYNTH_PROFILES["quick"], progress=False)
+    assert scan_dataset(tmp_path / "quick").content_hash() == recorded.pop()
