@@ -43,8 +43,14 @@ def test_run_logs_everything_and_metrics_match_predictions(module_store, capsys)
         "bench.git_commit",
         "bench.device",
         "bench.torch_version",
+        "bench.cpu_kernels",
+        "bench.libraries",
     ):
         assert tags.get(tag), tag
+    assert (
+        tags["bench.cpu_kernels"].startswith("aten ") and "; onednn " in tags["bench.cpu_kernels"]
+    )
+    assert tags["bench.libraries"].startswith("python ") and "; torch " in tags["bench.libraries"]
     assert tags["bench.model"] == "tdl_simplified" and tags["bench.profile"] == "smoke"
     assert params["window"] == "32" and params["batch_size"] == "8" and params["epochs"] == "2"
     for name in (

@@ -1,7 +1,9 @@
-"""Facts of the machine a run is timed on: its cores, processor, load and device type.
+"""Facts of the machine a run is timed on: its cores, processor, load and device type, and
+what a run's numbers depend on beyond its configuration: the CPU kernels and the libraries.
 
 A timing is filed under them (`bench.lifecycle.speed`), and the cost model names them
-(`bench.tables.cost`). Nothing here imports torch at module level.
+(`bench.tables.cost`); every run records `cpu_kernels` and `library_versions` as tags
+(`bench.lifecycle.harness`). Nothing here imports torch at module level.
 """
 
 from __future__ import annotations
@@ -38,6 +40,36 @@ def load_average() -> float:
         return 0.0
 
 
+#: The distributions whose versions a run records: what computes, reads and writes its numbers.
+LIBRARIES = ("torch", "torchvision", "numpy", "opencv-python-headless", "mlflow")
+
+
+def cpu_kernels() -> str:
+    """Which CPU kernels compute a run on this machine: ATen's CPU capability (AVX512, AVX2,
+    ...) and oneDNN's ISA limit, `ONEDNN_MAX_CPU_ISA` (its default: the best the CPU has).
+
+    The same seeded run gives the same numbers to the last digit only with the same kernels:
+    a CPU with AVX-512 reproduces the runs of one without under ATEN_CPU_CAPABILITY=avx2
+    ONEDNN_MAX_CPU_ISA=AVX2 (docs/architecture.md "Reproducing a run")."""
+    import torch
+
+    onednn = os.environ.get("ONEDNN_MAX_CPU_ISA") or "default"
+    return f"aten {torch.backends.cpu.get_cpu_capability()}; onednn {onednn}"
+
+
+def library_versions() -> str:
+    """`python X; name version; ...` of `LIBRARIES` (a missing one as "absent")."""
+    from importlib import metadata
+
+    found = [f"python {platform.python_version()}"]
+    for name in LIBRARIES:
+        try:
+            found.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            found.append(f"{name} absent")
+    return "; ".join(found)
+
+
 def resolve_device_type(device: str) -> str:
     """ "cpu" or "cuda": the device type that `device` ("auto", "cpu", "cuda", "cuda:1")
     resolves to on this machine."""
@@ -46,4 +78,7 @@ def resolve_device_type(device: str) -> str:
     return resolve_device(device).type
 
 
-__all__ = ["available_cores", "cpu_model", "load_average", "resolve_device_type"]
+__all__ = [
+    "LIBRARIES", "available_cores", "cpu_kernels", "cpu_model", "library_versions",
+    "load_average", "resolve_device_type",
+]  # fmt: skip
