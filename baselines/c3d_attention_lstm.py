@@ -97,9 +97,13 @@ class C3DBackbone(nn.Module):
 class SequentialChannelAttention(nn.Module):
     """Per-frame channel weights from average and weighted-average pooled features."""
 
-    def __init__(self, channels: int, reduction: int = ATTENTION_REDUCTION) -> None:
+    def __init__(
+        self, channels: int, reduction: int = ATTENTION_REDUCTION, hidden: int | None = None
+    ) -> None:
+        """`hidden`: the MLP's width; by default `channels // reduction` (the published
+        network's, where `channels` is its width)."""
         super().__init__()
-        hidden = max(1, channels // reduction)
+        hidden = max(1, channels // reduction) if hidden is None else hidden
         # Scores of the H x W positions for the weighted average (no bias: softmax ignores it).
         self.position_scores = nn.Conv3d(channels, 1, kernel_size=1, bias=False)
         self.mlp = nn.Sequential(
@@ -147,7 +151,11 @@ class C3DAttentionLSTM(nn.Module):
         self.image_size = image_size
         self.backbone = C3DBackbone(width)
         channels = self.backbone.out_channels
-        self.channel_attention = SequentialChannelAttention(channels)
+        # The MLP's reduction is of the published width, then scaled as a layer of its own.
+        published = max(1, C3D_BLOCKS[-1][0] // ATTENTION_REDUCTION)
+        self.channel_attention = SequentialChannelAttention(
+            channels, hidden=scale_channels(published, width)
+        )
         self.spatial_attention = SequentialSpatialAttention(channels)
         hidden = scale_channels(LSTM_HIDDEN, width)
         self.lstm = nn.LSTM(

@@ -183,9 +183,13 @@ class MBConv3d(nn.Module):
         expand_ratio: int,
         kernel_size: int,
         stochastic_depth: float,
+        squeeze_channels: int | None = None,
+        residual: bool | None = None,
     ) -> None:
         super().__init__()
         hidden = in_channels * expand_ratio
+        if squeeze_channels is None:  # the published reduction: a quarter of the block's input
+            squeeze_channels = max(1, in_channels // 4)
         layers: list[nn.Module] = []
         if expand_ratio != 1:
             layers += [
@@ -204,12 +208,17 @@ class MBConv3d(nn.Module):
             ),
             nn.BatchNorm3d(hidden),
             nn.SiLU(inplace=True),
-            SqueezeExcitation3d(hidden, max(1, in_channels // 4)),
+            SqueezeExcitation3d(hidden, squeeze_channels),
             nn.Conv3d(hidden, out_channels, kernel_size=1, bias=False),
             nn.BatchNorm3d(out_channels),
         ]
         self.block = nn.Sequential(*layers)
-        self.residual = in_channels == out_channels
+        # Whether the block adds its input: where the published block keeps its width (a
+        # reduced width can make a published widening block's widths equal: it stays plain).
+        self.residual = in_channels == out_channels if residual is None else residual
+        if self.residual and in_channels != out_channels:
+            raise ValueError(f"MBConv3d: a residual block needs equal widths, got "
+                             f"{in_channels} -> {out_channels}")  # fmt: skip
         self.stochastic_depth = StochasticDepth(stochastic_depth, "row")
 
     def final_norm(self) -> nn.Module | None:
@@ -264,7 +273,10 @@ def resnet50_3d(width: float, stochastic_depth: float) -> Backbone:
 
 
 def efficientnet_b0_3d(width: float, stochastic_depth: float) -> Backbone:
-    """3D EfficientNet-B0 without its strides: TTLs downsample instead."""
+    """3D EfficientNet-B0 without its strides: TTLs downsample instead. Each block's
+    squeeze-excitation reduction is a quarter of its published input width, scaled as a
+    layer of its own (`scale_channels`: a reduction of 4 or 6 channels keeps them)."""
+    published = EFFICIENTNET_STEM_CHANNELS  # the block input's width at width 1.0
     channels = scale_channels(EFFICIENTNET_STEM_CHANNELS, width)
     stem = nn.Sequential(
         nn.Conv3d(3, channels, kernel_size=3, stride=(1, 2, 2), padding=1, bias=False),
@@ -290,9 +302,11 @@ def efficientnet_b0_3d(width: float, stochastic_depth: float) -> Backbone:
                     expand_ratio=expand,
                     kernel_size=kernel,
                     stochastic_depth=drop,
+                    squeeze_channels=scale_channels(max(1, published // 4), width),
+                    residual=published == base,
                 )
             )
-            channels = out_channels
+            channels, published = out_channels, base
             block_index += 1
         stages.append(nn.Sequential(*blocks))
     head_channels = scale_channels(EFFICIENTNET_HEAD_CHANNELS, width)

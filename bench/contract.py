@@ -34,13 +34,34 @@ FinalNorm = str | Callable[[nn.Module], "nn.Module | None"]
 # ---- width -> channels -------------------------------------------------------------------
 
 
-def scale_channels(channels: float, width: float) -> int:
-    """`channels` of the published network scaled by `width`, rounded, at least 1.
+#: The narrowest a layer is scaled down to: a layer of the published network that has at
+#: least this many channels keeps at least this many at any width.
+MIN_CHANNELS = 8
 
-    Plain rounding (no rounding to a multiple of 8 as in EfficientNet's own code) so that a
-    parameter count moves with `width` the same way in every family.
+
+def scale_channels(channels: float, width: float) -> int:
+    """`channels` of a layer of the published network (width 1.0) at `width`: rounded, and
+    never below ``min(channels, MIN_CHANNELS)``.
+
+    The floor is the width-multiplier convention of MobileNet, EfficientNet and timm: a
+    network scaled down keeps at least 8 channels in every layer, except a layer that is
+    narrower in the published network by design (an attention score, a squeeze-excitation
+    reduction), which keeps its own width. Without it a small width leaves layers of 1-4
+    channels that no longer compute what the architecture does. `channels` must be the
+    published layer's width, never one already scaled. Plain rounding above the floor (no
+    rounding to a multiple of 8 as in EfficientNet's own code), so that a parameter count
+    moves with `width` the same way in every family; at width 1.0 every layer is as
+    published.
     """
-    return max(1, round(channels * width))
+    floor = min(max(1, round(channels)), MIN_CHANNELS)
+    return max(floor, round(channels * width))
+
+
+def ratio_channels(channels: float, ratio: float) -> int:
+    """A layer of the published network whose width is `ratio` times another's (TDL's action
+    pathway, a squeeze-excitation reduction): rounded, at least 1. A design ratio, applied at
+    full width; `scale_channels` then scales the result like any other layer."""
+    return max(1, round(channels * ratio))
 
 
 # ---- extents through downsampling --------------------------------------------------------

@@ -31,9 +31,10 @@ What the paper leaves open, and what this module chooses:
   network predicts 0.5 everywhere.
 - ``tdl_simplified`` halves every channel count (Sec. 3.2.2): stem 32, inner widths
   32/64/128/256 on the scene pathway; the action pathway follows through ``gamma``.
-- ``width`` multiplies every channel count for reduced-scale profiles; channels are
-  rounded to the nearest whole number and never fall below 1 (``bench.contract``'s
-  ``scale_channels``, as in every model).
+- ``width`` multiplies every channel count for reduced-scale profiles: each layer's
+  published width (the action pathway's already times ``gamma``) is rounded and kept at
+  no fewer than min(published, 8) channels (``bench.contract``'s ``scale_channels``, as in
+  every model).
 - Arguments are checked as every model's are (docs/architecture.md, "The model contract"):
   a ValueError naming the model and the argument, a wrong type before a wrong range.
 """
@@ -56,6 +57,7 @@ from bench.contract import (
     check_positive_ints,
     check_positive_number,
     initialise_weights,
+    ratio_channels,
     reduced_extent,
     scale_channels,
 )
@@ -145,7 +147,9 @@ class Bottleneck(nn.Module):
     """ResNet bottleneck: Tx1x1 conv, 1x3x3 conv (spatial stride here), 1x1x1 conv, + shortcut.
 
     The shortcut is a strided 1x1x1 conv with BatchNorm when the channel count or the
-    resolution changes, the identity otherwise. No temporal stride anywhere (SlowFast).
+    resolution changes, or `project` asks for one (a stage's first block, which changes the
+    channel count in the published network even where a reduced width leaves it equal), the
+    identity otherwise. No temporal stride anywhere (SlowFast).
     """
 
     def __init__(
@@ -155,6 +159,7 @@ class Bottleneck(nn.Module):
         out_channels: int,
         temporal_kernel: int,
         spatial_stride: int,
+        project: bool = False,
     ) -> None:
         super().__init__()
         self.conv_a = nn.Conv3d(
@@ -178,7 +183,7 @@ class Bottleneck(nn.Module):
         self.norm_c = nn.BatchNorm3d(out_channels)
         self.act = nn.ReLU(inplace=True)
         self.shortcut: nn.Module
-        if in_channels != out_channels or spatial_stride != 1:
+        if project or in_channels != out_channels or spatial_stride != 1:
             self.shortcut = nn.Sequential(
                 nn.Conv3d(
                     in_channels,
@@ -200,7 +205,8 @@ class Bottleneck(nn.Module):
 
 
 class ResStage(nn.Sequential):
-    """``depth`` bottlenecks; the first changes channels and resolution, the rest keep them."""
+    """``depth`` bottlenecks; the first changes channels and resolution (and projects its
+    shortcut, as in the published network, at any width), the rest keep them."""
 
     def __init__(
         self,
@@ -219,6 +225,7 @@ class ResStage(nn.Sequential):
                     out_channels,
                     temporal_kernel,
                     spatial_stride if index == 0 else 1,
+                    project=index == 0,
                 )
                 for index in range(depth)
             )
@@ -386,12 +393,24 @@ def pathway_settings(args: Mapping[str, Any]) -> list[PathwaySettings]:
     """The settings of the pathways that ``args["pathways"]`` names, scene first, from
     `create_tdl`'s checked arguments: the action pathway has the scene's channels times
     ``gamma``; with both pathways, each lateral adds ``lateral_ratio * gamma`` times the
-    channels of the scene features it joins."""
+    channels of the scene features it joins. Every width is worked out for the published
+    network first and then scaled by ``width`` (`scale_channels`), so that a layer keeps
+    at least min(its published width, 8) channels at any width: the action pathway is not
+    scaled twice."""
     base_width, width, gamma = args["base_width"], args["width"], args["gamma"]
+    inner_full = tuple(base_width * 2**stage for stage in range(4))
+    out_full = tuple(4 * channels for channels in inner_full)
+    lateral_full = tuple(ratio_channels(c, args["lateral_ratio"] * gamma)
+                         for c in (base_width, *out_full[:3]))  # fmt: skip
+
+    def scaled(channels: tuple[int, ...]) -> tuple[int, ...]:
+        return tuple(scale_channels(c, width) for c in channels)
+
+    def of_action(channels: tuple[int, ...]) -> tuple[int, ...]:
+        return tuple(ratio_channels(c, gamma) for c in channels)
+
     stem = scale_channels(base_width, width)
-    inner = tuple(scale_channels(base_width * 2**stage, width) for stage in range(4))
-    out = tuple(4 * channels for channels in inner)
-    lateral = tuple(scale_channels(c, args["lateral_ratio"] * gamma) for c in (stem, *out[:3]))
+    inner, out, lateral = scaled(inner_full), scaled(out_full), scaled(lateral_full)
     shared = dict(depths=args["depths"], spatial_strides=args["spatial_strides"])
     scene = PathwaySettings(
         name="scene",
@@ -406,10 +425,10 @@ def pathway_settings(args: Mapping[str, Any]) -> list[PathwaySettings]:
     action = PathwaySettings(
         name="action",
         stem_kernel=args["action_stem_kernel"],
-        stem_channels=scale_channels(stem, gamma),
+        stem_channels=scale_channels(ratio_channels(base_width, gamma), width),
         temporal_kernels=args["action_temporal_kernels"],
-        inner_channels=tuple(scale_channels(c, gamma) for c in inner),
-        out_channels=tuple(scale_channels(c, gamma) for c in out),
+        inner_channels=scaled(of_action(inner_full)),
+        out_channels=scaled(of_action(out_full)),
         **shared,
     )
     return [pathway for pathway in (scene, action) if args["pathways"] in ("both", pathway.name)]

@@ -149,16 +149,21 @@ WIDTH_FREE["c3d_attention_lstm"] = 1 + (2 * math.prod(SPATIAL_ATTENTION_KERNEL) 
 @pytest.mark.parametrize("name", list(FACTORIES))
 def test_width_scales_parameters_quadratically(name):
     """Every weight is (channels in) x (channels out) or (channels), so the count is
-    P(w) = a w^2 + b w + c, c = the width-free parameters; at widths 1/2, 1, 2 every scaled
-    size is a whole number, so the fit through those three counts must be exact."""
-    p_half, p_one, p_two = (Fraction(meta_parameter_count(name, width=w)) for w in (0.5, 1, 2))
-    a = ((p_two - p_one) - 2 * (p_one - p_half)) / Fraction(3, 2)
+    P(w) = a w^2 + b w + c, c = the width-free parameters; at widths 1, 2, 4 every scaled
+    size is a whole number and no layer is held at its floor of min(published, 8) channels
+    (`bench.contract.scale_channels`), so the fit through those three counts must be exact."""
+    p_one, p_two, p_four = (Fraction(meta_parameter_count(name, width=w)) for w in (1, 2, 4))
+    a = ((p_four - p_two) - 2 * (p_two - p_one)) / 6
     b = (p_two - p_one) - 3 * a
     c = p_one - a - b
     assert c == WIDTH_FREE[name]
     assert a > 0 and b > 0
-    # Hence width 1/2 keeps more than a quarter and at most half (plus the bias) of width 1.
-    assert p_one / 4 < p_half <= p_one / 2 + 1
+    # Width 1/2 keeps more than a quarter of width 1, and at most half (plus the bias) where
+    # no layer of the published network is narrower than 16 channels (none is held at 8).
+    p_half = meta_parameter_count(name, width=0.5)
+    assert p_one / 4 < p_half
+    if name != "t3d_efficientnet_b0":  # its squeeze-excitation reductions of 4 and 6 stay
+        assert p_half <= p_one / 2 + 1
 
 
 def test_lstm_hidden_size_is_512_times_width():

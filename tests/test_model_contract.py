@@ -158,10 +158,81 @@ def test_an_unknown_argument_is_pythons_type_error(name):
 # ---- bench.contract's helpers -------------------------------------------------------------------
 
 
-def test_scale_channels_rounds_and_keeps_one_channel():
+def test_scale_channels_rounds_and_keeps_min_of_the_published_width_and_8():
     assert contract.scale_channels(64, 0.125) == 8
-    assert contract.scale_channels(20, 0.125) == 2  # 2.5 rounds to even
-    assert contract.scale_channels(3, 0.01) == 1
+    assert contract.scale_channels(160, 0.125) == 20
+    assert contract.scale_channels(180, 0.125) == 22  # 22.5 rounds to even
+    assert contract.scale_channels(20, 0.125) == 8  # 2.5 would be: the floor holds
+    assert contract.scale_channels(32, 0.01) == 8
+    assert contract.scale_channels(4, 0.125) == 4  # narrower than 8 as published: kept
+    assert contract.scale_channels(1, 0.125) == 1  # an attention score
+    assert contract.scale_channels(6, 2.0) == 12
+    assert [contract.scale_channels(c, 1.0) for c in (1, 4, 8, 20, 2048)] == [1, 4, 8, 20, 2048]
+    assert contract.MIN_CHANNELS == 8
+
+
+def test_ratio_channels_rounds_and_keeps_one_channel():
+    assert contract.ratio_channels(64, 1 / 8) == 8
+    assert contract.ratio_channels(20, 1 / 8) == 2  # 2.5 rounds to even
+    assert contract.ratio_channels(3, 0.01) == 1
+
+
+#: Parameters of each model at the paper's size (window 32, 112 px, width 1.0), as
+#: `bench list` reported them before the width floor: scaling down never changes them.
+PAPER_SIZE_PARAMETERS = {
+    "vgg19": 139_574_337, "resnet50": 23_510_081, "vgg19_lstm": 22_126_145,
+    "resnet50_lstm": 28_755_521, "c3d_attention_lstm": 29_795_080,
+    "c3d_densenet3d": 11_287_553, "t3d_efficientnet_b0": 5_964_733,
+    "t3d_resnet50": 65_701_569, "tdl_full": 33_560_521, "tdl_simplified": 8_409_701,
+}  # fmt: skip
+#: The Table 4 and 5 ablations whose size differs from their model's (only the channel ratio
+#: gamma and the pathways change a parameter): (model, arguments) -> parameters at the paper's size.
+ABLATION_PARAMETERS = {
+    ("tdl_simplified", (("gamma", 1 / 4),)): 9_252_777,
+    ("tdl_simplified", (("gamma", 1 / 2),)): 12_014_897,
+    ("tdl_simplified", (("gamma", 1 / 16),)): 8_122_659,
+    ("tdl_full", (("pathways", "scene"),)): 31_636_545,
+    ("tdl_full", (("pathways", "action"),)): 514_409,
+}
+
+
+def _convolutions(model: nn.Module) -> dict[str, nn.Module]:
+    return {n: m for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Conv3d))}
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_the_paper_size_parameter_count_is_the_published_networks(name):
+    if name not in PAPER_SIZE_PARAMETERS:
+        pytest.skip(f"{name}: a model of a plug-in, with no published count here")
+    with torch.device("meta"):
+        model = registry.create_model(name, window=32, image_size=112, width=1.0)
+    assert sum(p.numel() for p in model.parameters()) == PAPER_SIZE_PARAMETERS[name]
+
+
+@pytest.mark.parametrize(("name", "arguments"), list(ABLATION_PARAMETERS))
+def test_the_paper_size_parameter_count_of_an_ablation_is_unchanged(name, arguments):
+    with torch.device("meta"):
+        model = registry.create_model(name, window=32, image_size=112, width=1.0,
+                                      **dict(arguments))  # fmt: skip
+    assert sum(p.numel() for p in model.parameters()) == ABLATION_PARAMETERS[(name, arguments)]
+
+
+@pytest.mark.parametrize("width", [0.125, 0.25, 0.5, 1.0])
+@pytest.mark.parametrize("name", MODELS)
+def test_no_convolution_is_narrower_than_min_of_its_published_width_and_8(name, width):
+    """Every convolution of the model at `width` against the same-named one of the published
+    network (width 1.0): at least min(its published width, 8) channels, in and out; and the
+    same convolutions (a block whose widths a reduced width makes equal keeps its projection
+    shortcut, as published)."""
+    with torch.device("meta"):
+        published = _convolutions(registry.create_model(name, window=32, image_size=32))
+        scaled = _convolutions(registry.create_model(name, window=32, image_size=32, width=width))
+    assert scaled.keys() == published.keys()
+    for layer, conv in scaled.items():
+        full = published[layer]
+        for side in ("out_channels", "in_channels"):
+            floor = min(getattr(full, side), contract.MIN_CHANNELS)
+            assert getattr(conv, side) >= floor, (layer, side, getattr(conv, side), floor)
 
 
 def test_reduced_extent_and_check_extent():

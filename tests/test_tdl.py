@@ -114,35 +114,48 @@ def test_parameter_counts_match_the_reference_slowfast():
     assert n_params(tdl_simplified()) == 8_409_701
 
 
+def _conv_widths(model: nn.Module) -> dict[str, tuple[int, int]]:
+    return {n: (m.in_channels, m.out_channels) for n, m in model.named_modules()
+            if isinstance(m, nn.Conv3d)}  # fmt: skip
+
+
 def test_simplified_halves_every_channel_of_full():
-    assert n_params(tdl_full(width=0.5)) == n_params(tdl_simplified())
+    full, simplified = _conv_widths(tdl_full()), _conv_widths(tdl_simplified())
+    assert full.keys() == simplified.keys()
+    for layer, (c_in, c_out) in full.items():
+        expected_in = 3 if c_in == 3 else c_in // 2  # the stems read the RGB frames
+        assert simplified[layer] == (expected_in, c_out // 2), layer
     simplified = tdl_simplified()
     assert simplified.scene_stem.conv.out_channels == 32
     assert simplified.action_stem.conv.out_channels == 4
     assert simplified.proj.in_features == 1024 + 128
+    # tdl_full at width 0.5 is not tdl_simplified: its 8-channel action layers keep 8
+    # (scale_channels keeps min(published, 8)), where the simplified network has 4.
+    assert tdl_full(width=0.5).action_stem.conv.out_channels == 8
 
 
 def test_width_scales_parameters_quadratically_except_the_linear_parts():
-    full, half = tdl_full(), tdl_full(width=0.5)
-    # At width 0.5 every channel count halves exactly. Parameters that join two channel
-    # counts (all convs but the stems) scale by 1/4; those on one channel count (stem convs
-    # fed by the 3 RGB channels, BatchNorm weights and biases, the linear weights) by 1/2;
-    # the linear bias stays.
+    full, double = tdl_full(), tdl_full(width=2.0)
+    # At width 2 every channel count doubles exactly (the floor of 8 channels binds only
+    # below width 1). Parameters that join two channel counts (all convs but the stems)
+    # scale by 4; those on one channel count (stem convs fed by the 3 RGB channels,
+    # BatchNorm weights and biases, the linear weights) by 2; the linear bias stays.
     linear = sum(
         p.numel() for m in full.modules() if isinstance(m, nn.BatchNorm3d) for p in m.parameters()
     )
     linear += full.scene_stem.conv.weight.numel() + full.action_stem.conv.weight.numel()
     linear += full.proj.weight.numel()
     quadratic = n_params(full) - linear - 1
-    assert quadratic % 4 == 0 and linear % 2 == 0
-    assert n_params(half) == quadratic // 4 + linear // 2 + 1
-    ratio = n_params(half) / n_params(full)
-    assert 0.25 < ratio < 0.252  # the linear parts are about 0.2 % of the network
+    assert n_params(double) == 4 * quadratic + 2 * linear + 1
+    ratio = n_params(double) / n_params(full)
+    assert 3.99 < ratio < 4.0  # the linear parts are about 0.2 % of the network
 
 
-def test_small_widths_keep_at_least_one_action_channel():
+def test_small_widths_keep_min_of_the_published_width_and_8_channels():
     model = tdl_simplified(width=0.05, window=16, image_size=32)
-    assert model.action_stem.conv.out_channels == 1
+    assert model.scene_stem.conv.out_channels == 8  # 32 published: 1.6 would be, 8 kept
+    assert model.action_stem.conv.out_channels == 4  # 4 published (32 * 1/8): kept
+    assert [s[0].conv_a.out_channels for s in model.action_stages] == [4, 8, 8, 8]
     assert model(torch.randn(2, 3, 16, 32, 32)).shape == (2,)
 
 
