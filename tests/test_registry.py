@@ -45,7 +45,8 @@ def test_registry_builds_tdl_by_name(tdl_only):
     assert entry.description.startswith("TDL simplified")
     model = registry.create_model("tdl_simplified", window=16, image_size=32, width=0.125)
     assert model.window == 16
-    assert model.scene_stem.conv.out_channels == 4  # 64 / 2 * 0.125
+    assert model.scene_stem.conv.out_channels == 8  # 64 / 2 * 0.125 = 4, held at 8
+    assert model.action_stem.conv.out_channels == 4  # 64 / 2 / 8 = 4 as published, kept
 
 
 def test_unknown_model_names_the_known_ones(tdl_only):
