@@ -63,16 +63,12 @@ def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
     """Load and check the dataset, pick the targets and the split (cheap: no decoding)."""
     from bench.data.layout import load_dataset
     from bench.data.splits import load_or_make_split
-    from bench.data.synth import ensure_synthetic
+    from bench.data.synth.reference import dataset_path, parse_reference
     from bench.data.windows import target_rows
 
-    if config.data.startswith("synthetic:"):
-        _, synth_profile, seed_text = config.data.split(":")
-        path = ensure_synthetic(synth_profile, seed=int(seed_text[4:]), progress=progress)
-        name = f"synthetic-{synth_profile}"
-    else:
-        path = Path(config.data)
-        name = path.name
+    synthetic = parse_reference(config.data)  # (profile, seed), or None for a folder
+    path = dataset_path(config.data, progress=progress)
+    name = f"synthetic-{synthetic[0]}" if synthetic else path.name
     index = load_dataset(path, allow_gaps=config.allow_gaps)
     content_hash = index.content_hash()
     targets = target_rows(index.frames, max_window=MAX_WINDOW, stride=config.target_stride)

@@ -329,3 +329,27 @@ def test_the_quick_dataset_is_the_one_the_committed_quick_runs_trained_on(tmp_pa
     assert len(recorded) == 1, recorded
     generate(tmp_path / "quick", SYNTH_PROFILES["quick"], progress=False)
     assert scan_dataset(tmp_path / "quick").content_hash() == recorded.pop()
+
+
+@pytest.mark.parametrize("data", ["synthetic:smoke", "synthetic:smoke:0", "synthetic:smoke:seedx",
+                                  "synthetic:smoke:seed1:extra"])  # fmt: skip
+def test_a_malformed_synthetic_reference_is_named_before_anything_is_made(data, tmp_path,
+                                                                       monkeypatch):  # fmt: skip
+    import dataclasses
+
+    from bench.lifecycle import harness
+    from bench.train import prepare_data
+
+    monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
+    config = dataclasses.replace(harness.resolve_config("resnet50", profile="smoke"), data=data)
+    with pytest.raises(ValueError, match=rf"data '{data}': expected synthetic:<profile>:seed<N>"):
+        prepare_data(config, progress=False)
+    assert not (tmp_path / "cache").exists()  # nothing generated
+
+
+def test_the_synthetic_reference_round_trips():
+    from bench.data.synth.reference import parse_reference, synthetic_reference
+
+    assert synthetic_reference("quick", 3) == "synthetic:quick:seed3"
+    assert parse_reference("synthetic:quick:seed3") == ("quick", 3)
+    assert parse_reference("my_dataset") is None
