@@ -111,7 +111,10 @@ def make_split(
                 f"block_length: expected an integer larger than window={window}, got "
                 f"{block_length!r}"
             )
-        train, val, test = _grouped_roles(frames, targets, n_folds, seed, window, block_length)
+        roles, problem = _grouped_assignment(frames, targets, n_folds, seed, window, block_length)
+        if problem is not None:
+            raise ValueError(f"{problem}; use a shorter block_length or more data")
+        train, val, test = roles
         return Split(
             protocol,
             seed,
@@ -310,20 +313,6 @@ def default_block_length(
         f"block_length down to {window + 1} (window + 1) does better; use more data or fewer "
         "folds"
     )
-
-
-def _grouped_roles(
-    frames: pd.DataFrame,
-    targets: np.ndarray,
-    n_folds: int,
-    seed: int,
-    window: int,
-    block_length: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    roles, problem = _grouped_assignment(frames, targets, n_folds, seed, window, block_length)
-    if problem is not None:
-        raise ValueError(f"{problem}; use a shorter block_length or more data")
-    return roles
 
 
 def _grouped_assignment(
