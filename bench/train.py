@@ -22,6 +22,8 @@ on the device, as late as possible.
 from __future__ import annotations
 
 import copy
+import hashlib
+import io
 import random
 import time
 from collections.abc import Callable
@@ -215,9 +217,19 @@ class TrainState:
         return self.stopped_by is not None
 
 
+#: A checkpoint written since it carries its own checksum: {"format": 2, "sha256": hex,
+#: "payload": the torch.save bytes of {model, optimizer, schedule, state, torch_rng}}.
+CHECKPOINT_FORMAT = 2
+
+
+class CheckpointError(ValueError):
+    """A checkpoint whose contents are not what was written (its checksum differs)."""
+
+
 def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState, schedule=None):
+    """Write the run's state to `path`, with the sha256 of its contents inside the file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    buffer = io.BytesIO()
     torch.save(
         {
             "model": model.state_dict(),
@@ -226,13 +238,32 @@ def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState, 
             "state": state.__dict__,
             "torch_rng": torch.get_rng_state(),
         },
-        tmp,
+        buffer,
     )
+    payload = buffer.getvalue()
+    tmp = path.with_suffix(".tmp")
+    torch.save({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
+                "payload": payload}, tmp)  # fmt: skip
     tmp.replace(path)  # a crash mid-write never leaves a torn checkpoint
 
 
+def read_checkpoint(path: Path) -> dict:
+    """The contents of the checkpoint at `path`, checked against the checksum written inside
+    it (CheckpointError naming the file when they differ). A checkpoint from before the
+    checksum is read as it is."""
+    stored = torch.load(path, map_location="cpu", weights_only=False)
+    if not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
+        return stored
+    payload = stored.get("payload")
+    if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != stored.get(
+        "sha256"
+    ):
+        raise CheckpointError(f"{path}: its contents differ from the sha256 written inside it")
+    return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
+
+
 def load_checkpoint(path: Path, model: nn.Module, optimizer, schedule=None) -> TrainState:
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+    payload = read_checkpoint(path)
     model.load_state_dict(payload["model"])
     optimizer.load_state_dict(payload["optimizer"])
     if schedule is not None and payload.get("schedule") is not None:

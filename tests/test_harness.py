@@ -211,7 +211,7 @@ def test_bench_time_logs_a_timing_run(module_store, capsys):
     assert run.info.run_id in out and run.data.tags["bench.kind"] == "timing"
     assert run.data.metrics["infer_ms_per_sample_b1"] > 0
     assert run.data.metrics["infer_ms_per_sample_b2"] > 0
-    assert run.data.metrics["params"] == 136093  # tdl_simplified at width 0.125
+    assert run.data.metrics["params"] == 152509  # tdl_simplified at width 0.125, 8-channel floor
     assert (run.data.params["amp"], run.data.params["channels_last"]) == ("off", "False")
     assert main([*argv, "--set", "alpha=64"]) == 2  # impossible setting: refused, nothing logged
     assert "64" in capsys.readouterr().err and len(_runs("t")) == 1

@@ -39,8 +39,10 @@ def record_checkpoint_digest(checkpoint: Path) -> None:
 def verify_checkpoint(checkpoint: Path, run_id: str, state: str) -> None:
     """Refuse, in one line, a checkpoint that `--resume` could not continue from: its bytes
     differ from the digest recorded when its epoch ended (overwritten, truncated), or it
-    does not load as a checkpoint. The run keeps its state (`state`)."""
-    import torch
+    does not load as a checkpoint, or its contents differ from the checksum written inside
+    it (which guards every checkpoint, a digest beside it or not). The run keeps its state
+    (`state`)."""
+    from bench.train import CheckpointError, read_checkpoint
 
     def refuse(why: str) -> None:
         raise ValueError(f"--resume {run_id}: the checkpoint {checkpoint} {why}; the run stays "
@@ -50,7 +52,9 @@ def verify_checkpoint(checkpoint: Path, run_id: str, state: str) -> None:
     if recorded.exists() and recorded.read_text().strip() != _sha256(checkpoint):
         refuse("has changed since its epoch was recorded (its sha256 differs)")
     try:
-        payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        payload = read_checkpoint(checkpoint)
+    except CheckpointError:
+        refuse("differs from the sha256 written inside it when it was saved")
     except Exception as err:  # truncated or not a torch file: any loader error
         refuse(f"does not load ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
     if not isinstance(payload, dict) or not set(CHECKPOINT_KEYS) <= set(payload):
