@@ -120,6 +120,19 @@ def merge_short_tail(global_batches: list[list[int]], world: int) -> list[list[i
     return batches
 
 
+def steps_per_epoch(n_samples: int, batch_size: int, world: int = 1) -> int:
+    """How many optimiser steps an epoch of `n_samples` in global batches of `batch_size`
+    takes on `world` processes: one per batch, less one where `merge_short_tail` merges a
+    last batch of fewer than `world` samples into the one before it. What a per-batch
+    learning-rate schedule (one-cycle) must plan for, so that it ends where training does."""
+    if n_samples < 1 or batch_size < 1:
+        raise ValueError(f"expected positive sample and batch counts, got {n_samples} and "
+                         f"{batch_size}")  # fmt: skip
+    batches, tail = -(-n_samples // batch_size), n_samples % batch_size
+    merged = batches > 1 and 0 < tail < world
+    return batches - 1 if merged else batches
+
+
 def loss_weight(shard_size: int, batch_size: int, world: int) -> float:
     """The factor on a rank's mean loss over its `shard_size` samples of a global batch of
     `batch_size`: `shard_size * world / batch_size`.

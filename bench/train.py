@@ -40,7 +40,7 @@ from bench.config import MAX_WINDOW, RunConfig
 from bench.data.augment import HybridAugment, affine_warp
 from bench.data.loader import prefetched
 from bench.data.normalize import ForceScaler, ImageStats, standardize
-from bench.distributed import Distributed, loss_weight
+from bench.distributed import Distributed, loss_weight, steps_per_epoch
 from bench.evaluate import final_metrics, regression_metrics, trace_lag
 from bench.runtime import Runtime
 
@@ -645,7 +645,8 @@ def train_and_test(
     model = build_model(config, runtime)
     trainer = _data_parallel(model, runtime) if dist.active else None
     optimizer = build_optimizer(config, model)
-    batches_per_epoch = -(-len(data.split.train) // config.batch_size)
+    # The steps an epoch takes (one fewer under DDP where a short last batch is merged).
+    batches_per_epoch = steps_per_epoch(len(data.split.train), config.batch_size, dist.world)
     schedule = build_schedule(config, optimizer, batches_per_epoch)
     state = load_checkpoint(checkpoint, model, optimizer, schedule) if resume else TrainState()
     start = time.perf_counter()

@@ -65,6 +65,50 @@ def test_fewer_samples_than_ranks_is_refused():
         merge_short_tail([[0, 1]], 0)
 
 
+def test_steps_per_epoch_counts_the_merged_tail_by_hand():
+    from bench.distributed import steps_per_epoch
+
+    assert steps_per_epoch(17, 8, world=1) == 3  # 8 + 8 + 1
+    assert steps_per_epoch(17, 8, world=2) == 2  # the tail of 1 joins the second batch
+    assert steps_per_epoch(18, 8, world=2) == 3  # a tail of 2 feeds both ranks
+    assert steps_per_epoch(16, 8, world=4) == 2  # no tail
+    assert steps_per_epoch(5, 8, world=2) == 1  # one batch: nothing to merge into
+
+
+@pytest.mark.parametrize("world", [1, 2, 3, 4])
+def test_steps_per_epoch_is_the_number_of_batches_the_shards_train(world):
+    from bench.distributed import steps_per_epoch
+
+    for n in range(world, 60):
+        for batch_size in (4, 5, 8):
+            batches = [list(range(i, min(i + batch_size, n))) for i in range(0, n, batch_size)]
+            assert steps_per_epoch(n, batch_size, world) == len(merge_short_tail(batches, world))
+
+
+def test_a_one_cycle_schedule_planned_for_a_merged_tail_ends_on_the_last_step():
+    """Two ranks, 17 training clips in batches of 8: two steps an epoch, not three; the
+    one-cycle schedule of 3 epochs reaches its final learning rate on the 6th step."""
+    from bench.distributed import steps_per_epoch
+    from bench.lifecycle import harness
+    from bench.train import build_schedule
+
+    config = harness.resolve_config("resnet50", profile="smoke",
+                                    sets={"schedule": "onecycle", "epochs": 3})  # fmt: skip
+    optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=config.lr)
+    schedule = build_schedule(config, optimizer, steps_per_epoch(17, 8, world=2))
+    assert schedule.per_batch
+    used = []  # the learning rate of each of the 6 steps, stepped after each as the loop does
+    for _ in range(3 * 2):
+        used.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        schedule.scheduler.step()
+    assert used[0] == pytest.approx(config.lr / 25)  # OneCycleLR's initial division factor
+    assert max(used) == pytest.approx(config.lr, rel=0.05)
+    assert used[-1] == pytest.approx(config.lr / 25 / 1e4)  # the final one, on the last step
+    # Planned for three batches an epoch (the merged tail not counted), it would end at 9.
+    assert build_schedule(config, optimizer, 3).scheduler.total_steps == 9
+
+
 def test_loss_weight_by_hand():
     assert loss_weight(3, 4, 2) == 1.5 and loss_weight(1, 4, 2) == 0.5
     assert loss_weight(2, 4, 2) == 1.0  # an even split: DDP's plain average is already right
