@@ -188,6 +188,9 @@ def build_frame_network(
 class LastFrameRegressor(nn.Module):
     """Regress the force of a clip from its last frame alone: `(B, 3, T, H, W) -> (B,)`."""
 
+    #: The one frame read (`bench.contract.frames_read`): the recipe prepares no other.
+    frames_read = (-1,)
+
     def __init__(self, name: str, frame_network: nn.Module, *, window: int, image_size: int):
         super().__init__()
         self.name = name

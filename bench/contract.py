@@ -183,6 +183,31 @@ def check_clip(model: str, clip: torch.Tensor, *, window: int, image_size: int) 
         )
 
 
+# ---- which frames a model reads ------------------------------------------------------------
+
+
+def frames_read(model: nn.Module, window: int) -> list[int] | None:
+    """The positions (0-based, ascending) of a window's frames that `model`'s forward reads,
+    or None when it reads them all.
+
+    A model declares them as its attribute `frames_read`: a sequence of positions, negative
+    ones counting from the window's end (a single-frame model: ``(-1,)``); a model without
+    the attribute reads every frame. The recipe standardises and augments only these frames
+    and hands the model zeros in the others (`bench.train`), so a declaration must be exact:
+    the contract test checks that the model's output ignores every other frame. A DDP or
+    compiled wrapper is looked through."""
+    for wrapped in ("module", "_orig_mod"):
+        model = getattr(model, wrapped, model)
+    declared = getattr(model, "frames_read", None)
+    if declared is None:
+        return None
+    positions = sorted({int(p) % window for p in declared if -window <= int(p) < window})
+    if len(positions) != len(set(declared)) or not positions:
+        raise ValueError(f"{type(model).__name__}.frames_read = {tuple(declared)!r}: expected "
+                         f"distinct positions in a window of {window} frames")  # fmt: skip
+    return positions if len(positions) < window else None
+
+
 # ---- how weights start -------------------------------------------------------------------
 
 _NORMS = (nn.BatchNorm2d, nn.BatchNorm3d)

@@ -37,6 +37,7 @@ import torch.nn as nn
 from tqdm.auto import tqdm
 
 from bench.config import MAX_WINDOW, RunConfig
+from bench.contract import frames_read
 from bench.data.augment import HybridAugment, affine_warp
 from bench.data.loader import prefetched
 from bench.data.normalize import ForceScaler, ImageStats, standardize
@@ -344,13 +345,21 @@ def _as_is(batch):
     return batch
 
 
-def _prepare(batch: dict, runtime: Runtime, stats: ImageStats, augment=None, generator=None):
+def _prepare(
+    batch: dict, runtime: Runtime, stats: ImageStats, augment=None, generator=None, frames=None
+):
     """uint8 clips -> standardised (augmented) float clips on the device, in the model's layout.
 
-    A DDP shard draws the transforms of its whole global batch and keeps its own rows, so
-    every clip gets the transform it gets in a single process.
+    `frames`: the window positions the model reads (`bench.contract.frames_read`); only
+    those are standardised and warped, the others are zeros. The draws and the values of
+    the frames read are the same as with every frame prepared (one transform per clip, each
+    frame warped on its own). A DDP shard draws the transforms of its whole global batch and
+    keeps its own rows, so every clip gets the transform it gets in a single process.
     """
-    clips = standardize(batch["clip"].to(runtime.device, non_blocking=True), stats)
+    uint8 = batch["clip"]
+    if frames is not None:
+        uint8 = uint8[:, :, frames]
+    clips = standardize(uint8.to(runtime.device, non_blocking=True), stats)
     if augment is not None and "shard" in batch and (augment.rotation_deg or augment.shift):
         offset, size = batch["shard"]
         angle, shift = augment.sample(size, generator)
@@ -358,7 +367,16 @@ def _prepare(batch: dict, runtime: Runtime, stats: ImageStats, augment=None, gen
         clips = affine_warp(clips, angle[rows].to(clips.device), shift[rows].to(clips.device))
     elif augment is not None:
         clips = augment(clips, generator)
+    if frames is not None:
+        full = clips.new_zeros(batch["clip"].shape)
+        full[:, :, frames] = clips
+        clips = full
     return runtime.inputs(clips), batch["target"].to(runtime.device).float()
+
+
+def _frames(model: nn.Module, batch: dict) -> list[int] | None:
+    """The positions of the batch's window that `model` reads (None: all of them)."""
+    return frames_read(model, batch["clip"].shape[2])
 
 
 class TrainingDiverged(FloatingPointError):
@@ -402,7 +420,7 @@ def train_one_epoch(
     bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
 
     def prepare(batch: dict) -> tuple:
-        return batch, *_prepare(batch, runtime, stats, augment, generator)
+        return batch, *_prepare(batch, runtime, stats, augment, generator, _frames(model, batch))
 
     # Loading and augmentation of the next batches run beside this step (one thread, in
     # order, so the augmentation draws are those of a plain loop).
@@ -444,7 +462,11 @@ def predict(
     model.eval()
     rows, y_true, y_pred = [], [], []
     bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
-    for batch, clips, targets in prefetched(bar, lambda b: (b, *_prepare(b, runtime, stats))):
+
+    def prepare(batch: dict) -> tuple:
+        return batch, *_prepare(batch, runtime, stats, frames=_frames(model, batch))
+
+    for batch, clips, targets in prefetched(bar, prepare):
         with runtime.autocast():
             pred = model(clips)
         rows.append(batch["row"].numpy())

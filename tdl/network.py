@@ -327,6 +327,16 @@ class TDLNetwork(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.proj = nn.Linear(head_features, 1)
 
+    @property
+    def frames_read(self) -> tuple[int, ...]:
+        """The window positions the pathways sample (Eq. 4-5; `bench.contract.frames_read`):
+        the recipe prepares no other frame."""
+        scene = range(self.scene_offset, self.window, self.scene_interval)
+        action = range(self.action_offset, self.window, self.action_interval)
+        taken = set(scene if self.scene_stem is not None else ())
+        taken |= set(action if self.action_stem is not None else ())
+        return tuple(sorted(taken))
+
     def sample_pathways(self, clip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Dual-resolution sampling, Eq. 4-5: (scene frames, action frames), as strided views."""
         if clip.dim() != 5 or clip.shape[1] != self.in_channels or clip.shape[2] != self.window:
