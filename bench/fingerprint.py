@@ -27,7 +27,8 @@ from pathlib import Path
 
 #: Where the fingerprint starts; everything of the project they import follows.
 RECIPE_MODULES = ("bench.train", "bench.runtime", "bench.timing", "bench.evaluate")
-#: Never followed: their effect on a run is hashed another way (the dataset content hash).
+#: Never followed, nor their submodules: their effect on a run is hashed another way (the
+#: dataset content hash).
 NOT_FOLLOWED = frozenset({"bench.data.synth"})
 #: Top-level packages of this project.
 PROJECT_PACKAGES = ("bench", "tdl", "baselines")
@@ -135,7 +136,7 @@ def _covered(model: str | None, root: Path | None) -> tuple[_Sources, list[Path]
     files: dict[Path, None] = {}
     while pending:
         name = pending.pop()
-        if name in seen or name in NOT_FOLLOWED:
+        if name in seen or any(name == n or name.startswith(n + ".") for n in NOT_FOLLOWED):
             continue
         seen.add(name)
         path = sources.file(name)

@@ -104,27 +104,7 @@ def make_split(
         train, val, test = _random_roles(targets, n_folds, seed)
         return Split(protocol, seed, train, val, test, n_folds=n_folds)
     if protocol == "grouped":
-        if block_length is None:
-            block_length = default_block_length(frames, targets, n_folds, window, seed=seed)
-        if not isinstance(block_length, int) or block_length <= window:
-            raise ValueError(
-                f"block_length: expected an integer larger than window={window}, got "
-                f"{block_length!r}"
-            )
-        roles, problem = _grouped_assignment(frames, targets, n_folds, seed, window, block_length)
-        if problem is not None:
-            raise ValueError(f"{problem}; use a shorter block_length or more data")
-        train, val, test = roles
-        return Split(
-            protocol,
-            seed,
-            train,
-            val,
-            test,
-            n_folds=n_folds,
-            window=window,
-            block_length=block_length,
-        )
+        return _grouped_split(frames, targets, n_folds, seed, window, block_length)
     if protocol.startswith("condition:"):
         problem = condition_split_problem(frames, targets, protocol, n_folds=n_folds)
         if problem is not None:
@@ -313,6 +293,29 @@ def default_block_length(
         f"block_length down to {window + 1} (window + 1) does better; use more data or fewer "
         "folds"
     )
+
+
+def _grouped_split(
+    frames: pd.DataFrame,
+    targets: np.ndarray,
+    n_folds: int,
+    seed: int,
+    window: int,
+    block_length: int | None,
+) -> Split:
+    """`make_split`'s ``grouped`` protocol (`block_length` None: `default_block_length`)."""
+    if block_length is None:
+        block_length = default_block_length(frames, targets, n_folds, window, seed=seed)
+    if not isinstance(block_length, int) or block_length <= window:
+        raise ValueError(
+            f"block_length: expected an integer larger than window={window}, got {block_length!r}"
+        )
+    roles, problem = _grouped_assignment(frames, targets, n_folds, seed, window, block_length)
+    if problem is not None:
+        raise ValueError(f"{problem}; use a shorter block_length or more data")
+    train, val, test = roles
+    return Split("grouped", seed, train, val, test, n_folds=n_folds, window=window,
+                 block_length=block_length)  # fmt: skip
 
 
 def _grouped_assignment(
