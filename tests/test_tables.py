@@ -286,6 +286,8 @@ class FakeHarness:
             "bench.git_commit": "c0ffee",
             "bench.device": "cpu:x86_64",
             "bench.torch_version": "2.x",
+            "bench.cpu_kernels": "aten AVX2; onednn AVX2",
+            "bench.libraries": "python 3.x; torch 2.x",
         }
 
     @staticmethod
@@ -367,6 +369,7 @@ def test_table1_csv_equals_the_logged_metrics(fake, store):
     assert "synthetic-smoke (hash data4567)" in text
     assert "split hash split0123" in text
     assert "c0ffee" in text and "cpu:x86_64" in text
+    assert "- CPU kernels: aten AVX2; onednn AVX2; libraries: python 3.x; torch 2.x" in text
     for run_id in frame["run_ids"]:
         assert run_id in text
     # The paper has no batch-1 time: the column stands alone, without paper and Diff cells.
