@@ -23,7 +23,6 @@ process. The inference times are then measured alone (`bench.lifecycle.speed`).
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import statistics
 import sys
@@ -127,11 +126,17 @@ def _train_side_by_side(profile: str, arguments: list[dict], configs: list, coun
 
 
 def kendall_tau(first: list[str], second: list[str]) -> float:
-    """Kendall's tau-a between two rankings of the same items (1: same order, -1: reversed)."""
+    """Kendall's tau between two rankings of the same items (1: same order, -1: reversed),
+    by `scipy.stats.kendalltau` (rankings have no ties, so its tau-b is tau-a)."""
+    from scipy.stats import kendalltau
+
+    if sorted(first) != sorted(second) or len(set(first)) != len(first):
+        raise ValueError(f"two rankings of the same distinct items expected, got {first} and "
+                         f"{second}")  # fmt: skip
+    if len(first) < 2:
+        return float("nan")
     position = {item: i for i, item in enumerate(second)}
-    pairs = list(itertools.combinations(first, 2))
-    concordant = sum(position[a] < position[b] for a, b in pairs)
-    return (2 * concordant - len(pairs)) / len(pairs) if pairs else float("nan")
+    return float(kendalltau(range(len(first)), [position[item] for item in first]).statistic)
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:

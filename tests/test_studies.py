@@ -4,6 +4,7 @@ hand, and both studies run at smoke scale into a temporary results folder (slow)
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import re
 import statistics
@@ -28,6 +29,9 @@ def test_kendall_tau_by_hand():
     assert studies.kendall_tau(["a", "b", "c"], ["b", "a", "c"]) == pytest.approx(1 / 3)
     # four items, one adjacent swap: 5 concordant of 6 pairs -> (5 - 1) / 6
     assert studies.kendall_tau(list("abcd"), list("abdc")) == pytest.approx(4 / 6)
+    assert math.isnan(studies.kendall_tau(["a"], ["a"]))  # one item: no pair to order
+    with pytest.raises(ValueError, match="two rankings of the same distinct items"):
+        studies.kendall_tau(["a", "b"], ["a", "c"])
 
 
 def test_precision_rule_by_hand():
