@@ -1,7 +1,8 @@
-"""Two studies that say how far the reduced quick profile can be believed.
+"""Three studies that say how far the reduced quick profile can be believed.
 
-    python benchmarks/studies.py precision [--profile quick] [--seeds 3] [--models a,b]
-    python benchmarks/studies.py fidelity  [--profile quick] [--factor 4] [--models a,b]
+    python benchmarks/studies.py precision   [--profile quick] [--seeds 3] [--models a,b]
+    python benchmarks/studies.py fidelity    [--profile quick] [--factor 4] [--models a,b]
+    python benchmarks/studies.py convergence [--profile quick] [--seeds 2] [--models a,b]
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
   the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
@@ -12,6 +13,13 @@ precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_atten
 fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at the profile's
   budget and at `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
   the two rankings. Writes `results/<profile>/fidelity.md`.
+convergence: resnet50, c3d_densenet3d, t3d_resnet50, tdl_full and tdl_simplified (or --models)
+  on seeds 0..--seeds-1 (default 2) at the profile's settings, against two references: trained
+  to convergence (the stopping rule with patience 5, a budget of 60 epochs) and at twice the
+  width (0.25) with the profile's budget. Per reference: Kendall's tau (scipy) of the
+  rankings by test R2 per seed and on the seeds' means, each model's R2 gap to it, and the
+  pairs whose order flips with their distance in seed spreads. Writes
+  `results/<profile>/convergence.md`.
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
 each report lists its run ids. A study first resolves all its configurations; those without a
@@ -23,6 +31,7 @@ process. The inference times are then measured alone (`bench.lifecycle.speed`).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import statistics
 import sys
@@ -38,6 +47,14 @@ from bench.tables import parallel
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
+CONVERGENCE_MODELS = ("resnet50", "c3d_densenet3d", "t3d_resnet50", "tdl_full", "tdl_simplified")
+#: What the profile's ranking is judged against: `--set` overrides of each reference.
+REFERENCES = {
+    "converged": {"epochs": 60, "patience": 5},  # the stopping rule ends a run, not the budget
+    "width 0.25": {"width": 0.25},  # twice the quick width, the quick budget
+}
+#: The agreement asked of the profile's ranking with each reference.
+TAU_GOAL = 0.67
 
 
 def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | None) -> list[dict]:
@@ -137,6 +154,112 @@ def kendall_tau(first: list[str], second: list[str]) -> float:
         return float("nan")
     position = {item: i for i, item in enumerate(second)}
     return float(kendalltau(range(len(first)), [position[item] for item in first]).statistic)
+
+
+def scores_tau(first: dict[str, float], second: dict[str, float]) -> float:
+    """Kendall's tau (`scipy.stats.kendalltau`, tau-b: ties counted as neither) between two
+    scorings of the same models, higher scores ranked first."""
+    from scipy.stats import kendalltau
+
+    models = sorted(first)
+    if sorted(second) != models:
+        raise ValueError(f"two scorings of the same models expected, got {models} and "
+                         f"{sorted(second)}")  # fmt: skip
+    return float(kendalltau([first[m] for m in models], [second[m] for m in models]).statistic)
+
+
+def compare_rankings(quick: dict[str, list[float]], reference: dict[str, list[float]]) -> dict:
+    """How a reference ranks the models against the profile's ranking; `quick` and
+    `reference` map each model to its test R2 per seed (the same seeds in the same order).
+
+    Returns per_seed (tau per seed), means (tau of the seeds' means), gaps (reference mean -
+    quick mean per model), spread (the quick side's seed std per model; NaN for one seed) and
+    flips: (above, below, distance) for each pair that the quick means order one way and the
+    reference means the other, `distance` the quick means' difference in the pair's mean
+    seed spread."""
+    models = list(quick)
+    seeds = len(quick[models[0]])
+    if any(len(quick[m]) != seeds or len(reference[m]) != seeds for m in models):
+        raise ValueError("every model needs one test R2 per seed on both sides")
+    per_seed = [scores_tau({m: quick[m][s] for m in models}, {m: reference[m][s] for m in models})
+                for s in range(seeds)]  # fmt: skip
+    q_mean = {m: statistics.fmean(quick[m]) for m in models}
+    r_mean = {m: statistics.fmean(reference[m]) for m in models}
+    spread = {m: statistics.stdev(quick[m]) if seeds > 1 else float("nan") for m in models}
+    flips = []
+    for a, b in itertools.combinations(models, 2):
+        above, below = (a, b) if q_mean[a] > q_mean[b] else (b, a)
+        if r_mean[below] > r_mean[above]:
+            pair_spread = (spread[above] + spread[below]) / 2
+            distance = (
+                abs(q_mean[above] - q_mean[below]) / pair_spread if pair_spread else float("inf")
+            )
+            flips.append((above, below, distance))
+    return {"per_seed": per_seed, "means": scores_tau(q_mean, r_mean),
+            "gaps": {m: r_mean[m] - q_mean[m] for m in models}, "spread": spread,
+            "flips": flips, "quick_mean": q_mean, "reference_mean": r_mean}  # fmt: skip
+
+
+def convergence_lines(profile: str, quick: dict[str, list[float]],
+                      references: dict[str, dict[str, list[float]]]) -> list[str]:  # fmt: skip
+    """The report's comparison: a table of means per model and side, then per reference its
+    taus, the goal and the flipped pairs."""
+    models = list(quick)
+    compared = {name: compare_rankings(quick, scores) for name, scores in references.items()}
+    header = f"| Model | R2 {profile} (mean ± std) |" + "".join(
+        f" R2 {name} | gap |" for name in references
+    )
+    lines = [header, "|---|---|" + "---|---|" * len(references)]
+    for m in models:
+        mean, std = _mean_std(quick[m])
+        row = f"| {m} | {mean:.4f} ± {std:.4f} |"
+        for name in references:
+            c = compared[name]
+            row += f" {c['reference_mean'][m]:.4f} | {c['gaps'][m]:+.4f} |"
+        lines.append(row)
+    for name, c in compared.items():
+        seeds = ", ".join(f"seed {s} {t:+.3f}" for s, t in enumerate(c["per_seed"]))
+        met = all(t >= TAU_GOAL for t in (*c["per_seed"], c["means"]))
+        lines += ["", f"Against {name}: Kendall's tau (scipy.stats.kendalltau) {seeds}; on the "
+                  f"seeds' means **{c['means']:+.3f}**; goal tau >= {TAU_GOAL}: "
+                  f"{'met' if met else 'not met'}."]  # fmt: skip
+        if c["flips"]:
+            lines.append("Pairs whose order flips (the profile's order first; distance of the "
+                         "profile's means in seed spreads): " + "; ".join(
+                             f"{a} > {b} ({d:.2f})" for a, b, d in c["flips"]) + ".")  # fmt: skip
+        else:
+            lines.append("No pair's order flips on the seeds' means.")
+    return lines
+
+
+def convergence(profile: str, seeds: int, jobs: int | None = None,
+                models: tuple[str, ...] = CONVERGENCE_MODELS) -> list[str]:  # fmt: skip
+    """Train (or find) every run of the profile and its references, and report them."""
+    sides = {profile: {}, **REFERENCES}
+    wanted = [(m, s, sets) for sets in sides.values() for s in range(seeds) for m in models]
+    found = iter(train_all(profile, wanted, jobs))
+    runs = {side: {m: [] for m in models} for side in sides}
+    for side in sides:
+        for _ in range(seeds):
+            for m in models:
+                runs[side][m].append(next(found))
+    r2 = {side: {m: [r["test_r2"] for r in runs[side][m]] for m in models} for side in sides}
+    converged = [r for m in models for r in runs["converged"][m]]
+    by_rule = sum(r["tags"].get("bench.stopped_by") == "rule" for r in converged)
+    lines = [
+        f"# Convergence of the {profile} profile's ranking: {', '.join(REFERENCES)}",
+        "",
+        f"Seeds 0..{seeds - 1}. `{profile}`: the profile's own settings; converged: "
+        f"{REFERENCES['converged']} (stopped by the rule: {by_rule} of {len(converged)} "
+        f"runs, the others by the budget); width 0.25: {REFERENCES['width 0.25']}.",
+        "",
+    ]
+    lines += convergence_lines(profile, r2[profile], {k: r2[k] for k in REFERENCES})
+    every = [r for side in sides for m in models for r in runs[side][m]]
+    lines += ["", *runs_section(every, lambda r: f"{r['tags'].get('bench.model')} epochs="
+                                f"{r['params']['epochs']} width={r['params']['width']}")]  # fmt: skip
+    lines[2:2] = [*identity(profile, every), ""]
+    return lines
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -283,9 +406,11 @@ def _models(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("study", choices=("precision", "fidelity"))
+    parser.add_argument("study", choices=("precision", "fidelity", "convergence"))
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--seeds", type=int, default=None, help="seeds 0..N-1 (default: precision 3, convergence 2)"
+    )
     parser.add_argument("--factor", type=int, default=4)
     parser.add_argument("--models", default=None,
                         help="comma-separated models (default: precision "
@@ -299,10 +424,17 @@ def main() -> None:
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
     started = time.monotonic()
-    default = PRECISION_MODELS if args.study == "precision" else FIDELITY_MODELS
+    default = {"precision": PRECISION_MODELS, "fidelity": FIDELITY_MODELS,
+               "convergence": CONVERGENCE_MODELS}[args.study]  # fmt: skip
     models = default if args.models is None else _models(parser, args.models)
+    if args.seeds is not None and args.seeds < 1:
+        parser.error(f"--seeds: expected at least 1, got {args.seeds}")
     if args.study == "precision":
-        lines = precision(args.profile, args.seeds, args.jobs, models, args.max_run_min)
+        lines = precision(args.profile, args.seeds or 3, args.jobs, models, args.max_run_min)
+    elif args.study == "convergence":
+        if len(models) < 2:
+            parser.error("--models: convergence ranks models, it needs at least two")
+        lines = convergence(args.profile, args.seeds or 2, args.jobs, models)
     else:
         if len(models) < 2:
             parser.error("--models: fidelity ranks models, it needs at least two")

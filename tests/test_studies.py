@@ -178,3 +178,86 @@ def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies)
         assert row in smoke_studies.fidelity
     tau = studies.kendall_tau(rank_short, rank_long)
     assert f"Kendall's tau between the two rankings: **{tau:+.3f}**" in smoke_studies.fidelity
+
+
+# --------------------------------------------------------------------------- convergence
+
+#: Test R2 per seed (0, 1) of three models, worked by hand below.
+QUICK = {"a": [0.8, 0.6], "b": [0.5, 0.7], "c": [0.1, 0.3]}
+CONVERGED = {"a": [0.9, 0.9], "b": [0.95, 0.75], "c": [0.2, 0.4]}
+WIDER = {"a": [0.5, 0.5], "b": [0.7, 0.7], "c": [0.0, 0.0]}
+
+
+def test_compare_rankings_by_hand():
+    c = studies.compare_rankings(QUICK, CONVERGED)
+    # seed 0: a > b > c against b > a > c; seed 1: b > a > c against a > b > c: one pair of
+    # three swapped each time, (2 - 1) / 3. Means: a 0.7 > b 0.6 > c 0.2 against 0.9 > 0.85
+    # > 0.3, the same order.
+    assert c["per_seed"] == pytest.approx([1 / 3, 1 / 3])
+    assert c["means"] == pytest.approx(1.0)
+    assert c["gaps"] == pytest.approx({"a": 0.2, "b": 0.25, "c": 0.1})
+    assert c["spread"]["a"] == pytest.approx(math.sqrt(0.02))  # stdev of 0.8 and 0.6
+    assert c["flips"] == []
+    w = studies.compare_rankings(QUICK, WIDER)
+    # seed 0: a > b > c against b > a > c (1/3); seed 1: b > a > c against the same (1.0).
+    assert w["per_seed"] == pytest.approx([1 / 3, 1.0])
+    assert w["means"] == pytest.approx(1 / 3)
+    ((above, below, distance),) = w["flips"]
+    # a's quick mean 0.7 over b's 0.6, in seed spreads of sqrt(0.02) each: 0.1 / 0.1414.
+    assert (above, below) == ("a", "b") and distance == pytest.approx(0.1 / math.sqrt(0.02))
+    assert w["gaps"] == pytest.approx({"a": -0.2, "b": 0.1, "c": -0.2})
+
+
+def test_scores_tau_counts_a_tie_as_neither_concordant_nor_discordant():
+    # x = (0.7, 0.6, 0.2), y = (0.9, 0.9, 0.3): (a, b) tied in y; (a, c), (b, c) concordant.
+    # tau-b = (2 - 0) / sqrt(3 * 2)
+    tau = studies.scores_tau({"a": 0.7, "b": 0.6, "c": 0.2}, {"a": 0.9, "b": 0.9, "c": 0.3})
+    assert tau == pytest.approx(2 / math.sqrt(6))
+    with pytest.raises(ValueError, match="two scorings of the same models"):
+        studies.scores_tau({"a": 1.0, "b": 0.0}, {"a": 1.0, "c": 0.0})
+
+
+def test_convergence_lines_name_each_reference_its_taus_goal_and_flips():
+    lines = studies.convergence_lines("quick", QUICK, {"converged": CONVERGED, "width 0.25": WIDER})
+    text = "\n".join(lines)
+    assert (
+        lines[0] == "| Model | R2 quick (mean ± std) | R2 converged | gap | R2 width 0.25 | gap |"
+    )
+    assert "| a | 0.7000 ± 0.1414 | 0.9000 | +0.2000 | 0.5000 | -0.2000 |" in text
+    assert (
+        "Against converged: Kendall's tau (scipy.stats.kendalltau) seed 0 +0.333, seed 1 "
+        "+0.333; on the seeds' means **+1.000**; goal tau >= 0.67: not met."
+    ) in text
+    assert "Against width 0.25:" in text and "means **+0.333**" in text
+    assert "Pairs whose order flips (" in text and "a > b (0.71)" in text
+    assert "No pair's order flips on the seeds' means." in text  # the converged side
+
+
+def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeypatch):
+    asked = []
+
+    def fake_train_all(profile, wanted, jobs):
+        asked.extend(wanted)
+        scores = {"quick": QUICK, "converged": CONVERGED, "wide": WIDER}
+        out = []
+        for model, seed, sets in wanted:
+            side = "converged" if "patience" in sets else "wide" if "width" in sets else "quick"
+            stopped = "rule" if side == "converged" and model != "c" else "budget"
+            out.append({"test_r2": scores[side][model][seed], "epochs_trained": 7.0,
+                        "run_id": f"{side}-{model}-{seed}", "params": {"epochs": "x", "width": "y"},
+                        "tags": {"bench.model": model, "bench.seed": str(seed),
+                                 "bench.stopped_by": stopped}})  # fmt: skip
+        return out
+
+    monkeypatch.setattr(studies, "train_all", fake_train_all)
+    lines = studies.convergence("quick", 2, 1, ("a", "b", "c"))
+    assert len(asked) == 3 * 2 * 3  # sides x seeds x models
+    assert {tuple(sorted(s.items())) for _, _, s in asked} == {
+        (),
+        (("epochs", 60), ("patience", 5)),
+        (("width", 0.25),),
+    }
+    text = "\n".join(lines)
+    assert "stopped by the rule: 4 of 6 runs" in text
+    assert "means **+1.000**" in text and "a > b (0.71)" in text
+    assert "converged-a-1" in text  # every run listed with its id
