@@ -241,9 +241,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "
         f"{tag('bench.threads')} (part of each run's configuration); host CPU "
         f"{tag('bench.timing_cpu')}",
-        f"- CPU kernels: {tag('bench.cpu_kernels')}; libraries: {tag('bench.libraries')} (what "
-        'a run needs to come back to the last digit: docs/architecture.md, "Reproducing a '
-        'run")',
+        f"- CPU kernels: {tag('bench.cpu_kernels')}; libraries: {tag('bench.libraries')}",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- Code commit: runs {tag('bench.git_commit')}; table rendered at {git_commit()}",
         f"- MLflow: tracking URI `{_tracking_uri()}`, experiment "
