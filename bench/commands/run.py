@@ -90,7 +90,7 @@ def _add_runs_parser(subparsers) -> None:
     r.add_argument("--stale", action="store_true", help="find runs whose process is gone")
     r.add_argument("--experiment", default=None, help="one experiment (default: all)")
     r.set_defaults(func=_cmd_runs)
-    actions = r.add_subparsers(dest="runs_action", metavar="{export,import}")
+    actions = r.add_subparsers(dest="runs_action", metavar="{export,import,diff}")
     e = actions.add_parser(
         "export",
         help="write the runs the committed tables name to files",
@@ -118,6 +118,20 @@ def _add_runs_parser(subparsers) -> None:
     )
     i.add_argument("folder", metavar="DIR", help="an export folder, e.g. results/quick/runs")
     i.set_defaults(func=_cmd_runs)
+    d = actions.add_parser(
+        "diff",
+        help="compare the runs of two exports configuration by configuration",
+        description="Pair each run of AFTER with the run of BEFORE that has its experiment "
+        "and params (over the params both record; the configuration hash holds the code "
+        "fingerprint, so it cannot pair runs across a code change) and print, per pair, the "
+        "metrics before and after, whether each is the same float, the epochs trained and "
+        "whether the validation-loss histories are the same; then the runs without a partner.",
+    )
+    d.add_argument("before", metavar="BEFORE", help="an export folder (the older runs)")
+    d.add_argument("after", metavar="AFTER", help="an export folder (the newer runs)")
+    d.add_argument("--metric", action="append", default=None, metavar="KEY",
+                   help="a metric to compare (repeatable; default test_r2)")  # fmt: skip
+    d.set_defaults(func=_cmd_runs)
 
 
 def _torchrun(nproc: int, given: list[str]) -> int:
@@ -246,7 +260,12 @@ def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
 
 def _cmd_runs(args: argparse.Namespace) -> int:
     """`bench runs --stale`: RUNNING runs whose process is gone, marked KILLED, with the
-    command that continues each. `bench runs export|import`: `bench.store.runs_io`."""
+    command that continues each. `bench runs export|import`: `bench.store.runs_io`;
+    `bench runs diff`: `bench.store.runs_diff`."""
+    if getattr(args, "runs_action", None) == "diff":
+        from bench.store.runs_diff import command as diff
+
+        return diff(args)
     if getattr(args, "runs_action", None) is not None:
         from bench.store.runs_io import command
 
