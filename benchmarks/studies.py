@@ -1,8 +1,8 @@
 """Three studies that say how far the reduced quick profile can be believed.
 
     python benchmarks/studies.py precision   [--profile quick] [--seeds 3] [--models a,b]
-    python benchmarks/studies.py fidelity    [--profile quick] [--factor 4] [--models a,b]
-    python benchmarks/studies.py convergence [--profile quick] [--seeds 2] [--models a,b]
+    python benchmarks/studies.py fidelity    [--profile quick] [--seeds 2] [--models a,b]
+    python benchmarks/studies.py budget      [--profile quick] [--factor 4] [--models a,b]
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
   the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
@@ -10,16 +10,16 @@ precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_atten
   where one is predicted under --max-run-min. The profile keeps bf16 only if it is faster for
   every model and, for all of them, bf16's mean test R2 is within one fp32 seed-std of fp32's
   mean. Writes `results/<profile>/precision.md`.
-fidelity: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at the profile's
-  budget and at `factor` times its epochs (no stopping rule), ranked by test R2 in each; Kendall's tau of
-  the two rankings. Writes `results/<profile>/fidelity.md`.
-convergence: resnet50, c3d_densenet3d, t3d_resnet50, tdl_full and tdl_simplified (or --models)
+fidelity: resnet50, c3d_densenet3d, t3d_resnet50, tdl_full and tdl_simplified (or --models)
   on seeds 0..--seeds-1 (default 2) at the profile's settings, against two references: trained
   to convergence (the stopping rule with patience 5, a budget of 60 epochs) and at twice the
   width (0.25) with the profile's budget. Per reference: Kendall's tau (scipy) of the
   rankings by test R2 per seed and on the seeds' means, each model's R2 gap to it, and the
   pairs whose order flips with their distance in seed spreads. Writes
-  `results/<profile>/convergence.md`.
+  `results/<profile>/fidelity.md`.
+budget: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at the profile's
+  budget and at `factor` times its epochs (no stopping rule), seed 0, ranked by test R2 in
+  each; Kendall's tau of the two rankings. Writes `results/<profile>/budget.md`.
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
 each report lists its run ids. A study first resolves all its configurations; those without a
@@ -247,7 +247,7 @@ def convergence(profile: str, seeds: int, jobs: int | None = None,
     converged = [r for m in models for r in runs["converged"][m]]
     by_rule = sum(r["tags"].get("bench.stopped_by") == "rule" for r in converged)
     lines = [
-        f"# Convergence of the {profile} profile's ranking: {', '.join(REFERENCES)}",
+        f"# Fidelity of the {profile} profile: its ranking against {' and '.join(REFERENCES)}",
         "",
         f"Seeds 0..{seeds - 1}. `{profile}`: the profile's own settings; converged: "
         f"{REFERENCES['converged']} (stopped by the rule: {by_rule} of {len(converged)} "
@@ -363,7 +363,7 @@ def precision(profile: str, seeds: int, jobs: int | None = None,
     return lines
 
 
-def fidelity(
+def budget(
     profile: str, factor: int, jobs: int | None = None, models: tuple[str, ...] = FIDELITY_MODELS
 ) -> list[str]:
     budget = PROFILES[profile].epochs
@@ -374,7 +374,7 @@ def fidelity(
     rank_short = sorted(models, key=lambda m: -short[m]["test_r2"])
     rank_long = sorted(models, key=lambda m: -long[m]["test_r2"])
     tau = kendall_tau(rank_short, rank_long)
-    lines = [f"# Fidelity of the {profile} profile: its ranking against {factor}x the budget",
+    lines = [f"# The {profile} profile's ranking against {factor}x its budget",
              "", f"Code commit {git_commit()}. Seed 0; `{profile}`: its own budget ({budget} "
              f"epochs, stopping rule as the profile sets it); long: {budget * factor} epochs, no "
              "stopping rule.", "",
@@ -406,15 +406,16 @@ def _models(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("study", choices=("precision", "fidelity", "convergence"))
+    parser.add_argument("study", choices=("precision", "fidelity", "budget"))
     parser.add_argument("--profile", default="quick", choices=list(PROFILES))
     parser.add_argument(
-        "--seeds", type=int, default=None, help="seeds 0..N-1 (default: precision 3, convergence 2)"
+        "--seeds", type=int, default=None, help="seeds 0..N-1 (default: precision 3, fidelity 2)"
     )
     parser.add_argument("--factor", type=int, default=4)
     parser.add_argument("--models", default=None,
                         help="comma-separated models (default: precision "
-                        f"{','.join(PRECISION_MODELS)}; fidelity {','.join(FIDELITY_MODELS)})")  # fmt: skip
+                        f"{','.join(PRECISION_MODELS)}; fidelity "
+                        f"{','.join(CONVERGENCE_MODELS)}; budget {','.join(FIDELITY_MODELS)})")  # fmt: skip
     parser.add_argument("--max-run-min", type=float, default=60.0,
                         help="precision: a model's bf16 runs are trained only if one is "
                         "predicted under this many minutes (default: %(default)s)")  # fmt: skip
@@ -424,21 +425,21 @@ def main() -> None:
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
     started = time.monotonic()
-    default = {"precision": PRECISION_MODELS, "fidelity": FIDELITY_MODELS,
-               "convergence": CONVERGENCE_MODELS}[args.study]  # fmt: skip
+    default = {"precision": PRECISION_MODELS, "budget": FIDELITY_MODELS,
+               "fidelity": CONVERGENCE_MODELS}[args.study]  # fmt: skip
     models = default if args.models is None else _models(parser, args.models)
     if args.seeds is not None and args.seeds < 1:
         parser.error(f"--seeds: expected at least 1, got {args.seeds}")
     if args.study == "precision":
         lines = precision(args.profile, args.seeds or 3, args.jobs, models, args.max_run_min)
-    elif args.study == "convergence":
+    elif args.study == "fidelity":
         if len(models) < 2:
-            parser.error("--models: convergence ranks models, it needs at least two")
+            parser.error("--models: fidelity ranks models, it needs at least two")
         lines = convergence(args.profile, args.seeds or 2, args.jobs, models)
     else:
         if len(models) < 2:
-            parser.error("--models: fidelity ranks models, it needs at least two")
-        lines = fidelity(args.profile, args.factor, args.jobs, models)
+            parser.error("--models: budget ranks models, it needs at least two")
+        lines = budget(args.profile, args.factor, args.jobs, models)
     command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])
     lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
                  "time (training the runs it found missing, then timing them alone).")  # fmt: skip

@@ -53,6 +53,7 @@ def test_precision_rule_by_hand():
         (["fidelity", "--models", "resnet50,nosuchnet"], "unknown model(s) nosuchnet"),
         (["precision", "--models", " , "], "unknown model(s) ' , '"),
         (["fidelity", "--models", "resnet50"], "fidelity ranks models, it needs at least two"),
+        (["budget", "--models", "resnet50"], "budget ranks models, it needs at least two"),
     ],
 )
 def test_bad_models_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, argv, named):
@@ -68,7 +69,7 @@ def test_bad_models_are_refused_before_anything_runs(tmp_path, monkeypatch, caps
 
 SMOKE_EPOCHS = 2  # the smoke profile's budget, without a stopping rule
 PRECISION_MODELS = ("resnet50",)  # the study's models at smoke scale
-#: Fidelity's at smoke scale: three, so that the two rankings can disagree in part; the
+#: The budget study's at smoke scale: three, so that the two rankings can disagree in part; the
 #: cheapest of the frame models and TDL (the study's own four cost twice the training).
 FIDELITY_MODELS = ("resnet50", "vgg19", "tdl_full")
 PRECISION_ROW = re.compile(
@@ -78,7 +79,7 @@ PRECISION_ROW = re.compile(
 
 @pytest.fixture(scope="module")
 def smoke_studies(module_trained_store):
-    """`studies.py precision --seeds 2` and `fidelity --factor 2` on the smoke profile (the
+    """`studies.py precision --seeds 2` and `budget --factor 2` on the smoke profile (the
     least each accepts that still has a std and a longer budget), one store for both: a copy
     of the trained smoke store, whose Table 1 runs at seed 0 (fp32, the smoke budget) are
     the studies' own short fp32 runs, found and reused by the run cache."""
@@ -87,12 +88,12 @@ def smoke_studies(module_trained_store):
     client = MlflowClient()
     experiment = client.get_experiment_by_name("visforce-smoke")
     before = {r.info.run_id for r in client.search_runs([experiment.experiment_id])}
-    # precision side by side (the default: one job per core), fidelity in this process.
+    # precision side by side (the default: one job per core), budget in this process.
     # resnet50 alone for precision: on a CPU without native bf16 a bf16 step of the 3-D
     # models costs 5-30x its fp32 step, minutes per smoke run.
     precision = ["precision", "--seeds", "2", "--models", ",".join(PRECISION_MODELS)]
-    fidelity = ["fidelity", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
-    for argv in (precision, fidelity):
+    budget = ["budget", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
+    for argv in (precision, budget):
         command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
         done = subprocess.run(command, cwd=store, env={**os.environ, "OMP_NUM_THREADS": "1"},
                               capture_output=True, text=True, timeout=1800)  # fmt: skip
@@ -100,7 +101,7 @@ def smoke_studies(module_trained_store):
     runs = client.search_runs([experiment.experiment_id])
     return SimpleNamespace(
         precision=(out / "smoke" / "precision.md").read_text(),
-        fidelity=(out / "smoke" / "fidelity.md").read_text(),
+        budget=(out / "smoke" / "budget.md").read_text(),
         runs=runs,
         new=[r for r in runs if r.info.run_id not in before],
     )
@@ -121,7 +122,7 @@ def _r2(model: str, seeds, **sets) -> list[float]:
 def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     assert {r.info.status for r in smoke_studies.runs} == {"FINISHED"}
     # Trained here: resnet50 x 2 precisions x 2 seeds but its fp32 seed 0 (a Table 1 run),
-    # and fidelity's 3 long runs; its 3 runs at the smoke budget are Table 1's, reused.
+    # and the budget study's 3 long runs; its 3 runs at the smoke budget are Table 1's, reused.
     assert len(smoke_studies.new) == 2 * 2 - 1 + 3
     trained = sorted((r.data.tags["bench.model"], r.data.params["amp"], r.data.params["seed"],
                       r.data.params["epochs"]) for r in smoke_studies.new)  # fmt: skip
@@ -161,7 +162,7 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
 
 
 @pytest.mark.slow
-def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies):
+def test_the_budget_report_ranks_both_budgets_and_compares_them(smoke_studies):
     models = FIDELITY_MODELS
     # Seed 0 at the smoke budget (fp32, the profile's precision) and at twice it, without
     # a stopping rule (the study's settings).
@@ -175,9 +176,9 @@ def test_the_fidelity_report_ranks_both_budgets_and_compares_them(smoke_studies)
     for m in models:
         row = (f"| {m} | {short[m][0]:.4f} | {SMOKE_EPOCHS} | {rank_short.index(m) + 1} | "
                f"{long[m][0]:.4f} | {2 * SMOKE_EPOCHS} | {rank_long.index(m) + 1} |")  # fmt: skip
-        assert row in smoke_studies.fidelity
+        assert row in smoke_studies.budget
     tau = studies.kendall_tau(rank_short, rank_long)
-    assert f"Kendall's tau between the two rankings: **{tau:+.3f}**" in smoke_studies.fidelity
+    assert f"Kendall's tau between the two rankings: **{tau:+.3f}**" in smoke_studies.budget
 
 
 # --------------------------------------------------------------------------- convergence
