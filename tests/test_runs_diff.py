@@ -45,9 +45,12 @@ def _write_export(folder: Path, runs: list[dict]) -> Path:
 def _run(run_id, model, seed, r2, losses, epochs, **params):
     metrics = [("val_loss", loss, step) for step, loss in enumerate(losses)]
     metrics += [("test_r2", r2, 0), ("epochs_trained", float(epochs), 0)]
-    return {"id": run_id, "name": f"{model}-quick-s{seed}",
-            "params": {"model": model, "seed": str(seed), "width": "0.125", **params},
-            "metrics": metrics}
+    return {
+        "id": run_id,
+        "name": f"{model}-quick-s{seed}",
+        "params": {"model": model, "seed": str(seed), "width": "0.125", **params},
+        "metrics": metrics,
+    }
 
 
 @pytest.fixture
@@ -91,11 +94,15 @@ def test_a_metric_one_side_lacks_is_shown_missing_and_not_the_same(tmp_path):
     old = _run("a0", "resnet50", 0, 0.5, [0.5], 1)
     new = _run("b0", "resnet50", 0, 0.5, [0.5], 1)
     new["metrics"].append(("test_mae", 0.25, 0))
-    lines = diff_lines(_write_export(tmp_path / "before", [old]),
-                       _write_export(tmp_path / "after", [new]), metrics=("test_r2", "test_mae"))
+    lines = diff_lines(
+        _write_export(tmp_path / "before", [old]),
+        _write_export(tmp_path / "after", [new]),
+        metrics=("test_r2", "test_mae"),
+    )
     assert lines[0].startswith("1 run(s) paired; 0 give the same test_r2, test_mae")
-    assert lines[4] == ("| resnet50-quick-s0 | 1 rule | 1 rule | 0.5 | 0.5 | +0 | yes | — | 0.25 | "
-                        "— | no | yes |")
+    assert lines[4] == (
+        "| resnet50-quick-s0 | 1 rule | 1 rule | 0.5 | 0.5 | +0 | yes | — | 0.25 | — | no | yes |"
+    )
 
 
 def test_values_and_histories_are_read_at_their_last_record(tmp_path):
@@ -109,8 +116,10 @@ def test_values_and_histories_are_read_at_their_last_record(tmp_path):
 
 
 def test_two_runs_of_one_configuration_on_a_side_are_refused(tmp_path):
-    before = _write_export(tmp_path / "before", [_run("a0", "resnet50", 0, 0.5, [0.5], 1),
-                                                 _run("a1", "resnet50", 0, 0.6, [0.5], 1)])
+    before = _write_export(
+        tmp_path / "before",
+        [_run("a0", "resnet50", 0, 0.5, [0.5], 1), _run("a1", "resnet50", 0, 0.6, [0.5], 1)],
+    )
     after = _write_export(tmp_path / "after", [_run("b0", "resnet50", 0, 0.5, [0.5], 1)])
     with pytest.raises(ValueError, match="BEFORE: runs a0 and a1 have the same experiment"):
         diff_lines(before, after)
@@ -127,8 +136,10 @@ def test_the_command_prints_the_report_and_names_a_malformed_export(exports, cap
 
 
 def test_a_model_argument_some_runs_record_keeps_their_configurations_apart(tmp_path):
-    plain, beta = _run("p", "tdl_simplified", 0, 0.5, [0.5], 1), _run("q", "tdl_simplified", 0,
-                                                                       0.4, [0.5], 1)
+    plain, beta = (
+        _run("p", "tdl_simplified", 0, 0.5, [0.5], 1),
+        _run("q", "tdl_simplified", 0, 0.4, [0.5], 1),
+    )
     beta["params"]["model_args.beta"] = "4"
     again = [dict(run, id=run["id"] + "2") for run in (beta, plain)]
     before = _write_export(tmp_path / "before", [plain, beta])
