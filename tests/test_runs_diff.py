@@ -62,8 +62,8 @@ def exports(tmp_path):
     ])  # fmt: skip
     after = _write_export(tmp_path / "after", [
         _run("b0", "resnet50", 0, 0.820722188987682, [0.5, 0.25], 2, new_setting="x"),
-        _run("u0", "tdl_full", 0, 0.65, [0.5, 0.35, 0.3, 0.2], 4),
-        _run("r1", "resnet50", 1, 0.8, [0.5], 1),
+        _run("u0", "tdl_full", 0, 0.65, [0.5, 0.35, 0.3, 0.2], 4, new_setting="x"),
+        _run("r1", "resnet50", 1, 0.8, [0.5], 1, new_setting="x"),
     ])  # fmt: skip
     return before, after
 
@@ -71,7 +71,7 @@ def exports(tmp_path):
 def test_runs_pair_by_the_params_both_sides_record(exports):
     before, after = (read_export(folder) for folder in exports)
     pairs, alone_before, alone_after = pair_runs(before, after)
-    # new_setting exists only after the change: left out, so resnet50 seed 0 still pairs.
+    # new_setting, recorded by every run after the change and none before, is left out.
     assert [(p.before.run_id, p.after.run_id) for p in pairs] == [("a0", "b0"), ("t0", "u0")]
     assert [r.run_id for r in alone_before] == ["v0"]
     assert [r.run_id for r in alone_after] == ["r1"]
@@ -147,3 +147,16 @@ def test_a_model_argument_some_runs_record_keeps_their_configurations_apart(tmp_
         _write_export(tmp_path / "after", again)))  # fmt: skip
     assert [(p.before.run_id, p.after.run_id) for p in pairs] == [("q", "q2"), ("p", "p2")]
     assert alone_before == alone_after == []
+
+
+def test_a_model_argument_on_one_side_only_is_compared_not_left_out(tmp_path):
+    """BEFORE holds a run with `model_args.beta` and one without; AFTER only the plain run:
+    the argument still tells BEFORE's two runs apart (only a param that every run of one side
+    records and none of the other is left out)."""
+    plain, beta = (_run(i, "tdl_simplified", 0, r2, [0.5], 1) for i, r2 in (("p", 0.5), ("q", 0.4)))
+    beta["params"]["model_args.beta"] = "4"
+    before = read_export(_write_export(tmp_path / "before", [plain, beta]))
+    after = read_export(_write_export(tmp_path / "after", [dict(plain, id="p2")]))
+    pairs, alone_before, alone_after = pair_runs(before, after)
+    assert [(p.before.run_id, p.after.run_id) for p in pairs] == [("p", "p2")]
+    assert [r.run_id for r in alone_before] == ["q"] and alone_after == []

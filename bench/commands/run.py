@@ -122,7 +122,8 @@ def _add_runs_parser(subparsers) -> None:
         "diff",
         help="compare the runs of two exports configuration by configuration",
         description="Pair each run of AFTER with the run of BEFORE that has its experiment "
-        "and params (over the params both record; the configuration hash holds the code "
+        "and params (a param that every run of one side records and none of the other is "
+        "left out; the configuration hash holds the code "
         "fingerprint, so it cannot pair runs across a code change) and print, per pair, the "
         "metrics before and after, whether each is the same float, the epochs trained and "
         "whether the validation-loss histories are the same; then the runs without a partner.",

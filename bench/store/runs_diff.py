@@ -3,8 +3,9 @@
 After a change of the code, the runs trained before it (an export at an older commit, e.g.
 `git archive <commit> results/quick/runs | tar -x -C /tmp/before`) and the runs trained after
 it (`bench runs export --out ...`) are paired by what was asked of them: a run of AFTER goes
-with the run of BEFORE in the same experiment whose params are equal (a setting that only
-one side's runs know, added or removed by the change, is left out of the comparison). The
+with the run of BEFORE in the same experiment whose params are equal (a setting that every
+run of one side records and no run of the other, added or removed by the change, is left out
+of the comparison). The
 configuration hash cannot pair them: it holds the code fingerprint, which the change moved.
 
 For each pair it prints the metrics asked (`test_r2` by default) before and after, their
@@ -42,10 +43,15 @@ def _key(run: ExportedRun, left_out: frozenset[str]) -> tuple:
 
 
 def _one_sided(before: list[ExportedRun], after: list[ExportedRun]) -> frozenset[str]:
-    """The params that some run of one side records and no run of the other: a setting
-    added (or removed) by the change, which the older (newer) runs cannot have."""
-    names = [frozenset().union(*(run.meta["params"] for run in runs)) for runs in (before, after)]
-    return names[0] ^ names[1]
+    """The params that every run of one side records and no run of the other: a setting
+    added (or removed) by the change, which the older (newer) runs cannot have. A param that
+    only some runs record (a model argument) is not one of them."""
+    if not before or not after:
+        return frozenset()
+    sides = [[frozenset(run.meta["params"]) for run in runs] for runs in (before, after)]
+    every = [frozenset.intersection(*names) for names in sides]
+    some = [frozenset.union(*names) for names in sides]
+    return (every[0] - some[1]) | (every[1] - some[0])
 
 
 def pair_runs(
