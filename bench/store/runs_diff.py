@@ -5,8 +5,8 @@ After a change of the code, the runs trained before it (an export at an older co
 it (`bench runs export --out ...`) are paired by what was asked of them: a run of AFTER goes
 with the run of BEFORE in the same experiment whose params are equal (a setting that every
 run of one side records and no run of the other, added or removed by the change, is left out
-of the comparison). The
-configuration hash cannot pair them: it holds the code fingerprint, which the change moved.
+of the comparison). The configuration hash cannot pair them: it holds the code
+fingerprint, which the change moved.
 
 For each pair it prints the metrics asked (`test_r2` by default) before and after, their
 difference, and whether they are the same float (the value as logged, to the last digit),
@@ -60,8 +60,8 @@ def pair_runs(
     """(pairs in AFTER's order, BEFORE's runs without a partner, AFTER's without one).
 
     Two runs pair when their experiments match and their params are the same, leaving out
-    the params only one side knows (`_one_sided`); a param that runs of both sides may
-    record (a model argument such as `model_args.beta`) must match, absent included. Raises
+    the params that every run of one side records and none of the other (`_one_sided`); any
+    other param (a model argument such as `model_args.beta`) must match, absent included. Raises
     ValueError when one side holds two runs of one configuration: which of them to compare
     would be a guess.
     """
