@@ -40,10 +40,15 @@ COMPLETE = ".complete"
 NOT_COPIED = ("hashes", "locks", "submitit")
 
 #: What the trained smoke store holds: `bench table` invocations at the smoke profile
-#: (`regenerate` keyword arguments), in order. "all" is Tables 1-5 and Figures 3-4; the
-#: grouped Table 1 (which reads the random one) and the hold-out table are the README's.
+#: (`regenerate` keyword arguments), in order: the tables the README's commands and the tests
+#: read (Table 1 with Figures 3-4, Table 3 from its (h) runs, Table 5, the grouped Table 1,
+#: which reads the random one, and the hold-out table). Tables 2 and 4 are not among them:
+#: they would add 11 runs that nothing here reads (tests/test_tables.py covers both in stores
+#: of its own).
 TRAINED: tuple[dict, ...] = (
-    {"table": "all"},
+    {"table": "1"},
+    {"table": "3"},
+    {"table": "5"},
     {"table": "1", "split": "grouped"},
     {"table": "holdout"},
 )

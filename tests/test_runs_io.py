@@ -33,7 +33,7 @@ def exported(module_trained_store):
     # The code fingerprint is taken once for the module, so that an edit of the tree while
     # these tests run is not read as a code change.
     mp.setattr(identity, "code_version", functools.cache(identity.code_version))
-    # A results folder of Table 3 alone (the store's own results/ holds Tables 1-5).
+    # A results folder of Table 3 alone (the store's own results/ holds tests/stores.py's TRAINED).
     regenerate("3", profile="smoke", out_dir=root / "table3", progress=False)
     csv_path = root / "table3" / "smoke" / "table3.csv"
     frame = pd.read_csv(csv_path, dtype={"key": str}).set_index("key")

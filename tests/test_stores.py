@@ -1,5 +1,5 @@
 """The tests' shared stores (tests/stores.py): a copy owns its files and names no path of the
-template; the trained smoke store holds a FINISHED run for every row of Tables 1-5."""
+template; the trained smoke store holds a FINISHED run for every row it renders (tests/stores.py `TRAINED`)."""
 
 from __future__ import annotations
 
@@ -92,8 +92,8 @@ def test_the_trained_store_holds_a_finished_run_for_every_row_it_renders(smoke_r
     from bench.tables import regenerate
 
     # train=False only looks runs up: a row without a FINISHED run would render as missing.
-    regenerate("all", profile="smoke", out_dir=tmp_path, progress=False, train=False)
-    for number in "12345":
+    for number in "135":
+        regenerate(number, profile="smoke", out_dir=tmp_path, progress=False, train=False)
         frame = pd.read_csv(tmp_path / "smoke" / f"table{number}.csv", dtype={"key": str})
         assert (frame["status"] == "finished").all(), (number, frame[["key", "status"]])
     # The README's grouped Table 1 and hold-out table: every row that can train has a run
