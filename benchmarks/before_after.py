@@ -20,9 +20,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from bench.tables.render import format_stops, stops_from_columns
+
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("table1", "table1_grouped", "tableholdout_seeds1", "table2", "table3", "table4",
           "table5")  # fmt: skip
+#: Columns read as text: a table of one seed per row would otherwise parse its epochs as numbers.
+COLUMN_TYPES = {"key": str, "epochs_per_seed": str, "stopped_by_per_seed": str}
 
 
 def committed(rev: str, path: str) -> pd.DataFrame | None:
@@ -30,7 +34,7 @@ def committed(rev: str, path: str) -> pd.DataFrame | None:
     shown = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, capture_output=True)
     if shown.returncode != 0:
         return None
-    return pd.read_csv(io.BytesIO(shown.stdout), dtype={"key": str})
+    return pd.read_csv(io.BytesIO(shown.stdout), dtype=COLUMN_TYPES)
 
 
 def _r2(row) -> str:
@@ -41,11 +45,12 @@ def _r2(row) -> str:
 
 
 def _epochs(row) -> str:
+    """The epochs per seed and how each run stopped, as the rendered table shows them."""
     if row is None or pd.isna(row.get("epochs_per_seed")):
         return "—"
-    epochs = str(row["epochs_per_seed"]).split(";")
-    stopped = str(row.get("stopped_by_per_seed", "")).split(";")
-    return ", ".join(f"{e} {s}" for e, s in zip(epochs, stopped, strict=False))
+    how = row.get("stopped_by_per_seed")
+    stops = stops_from_columns(str(row["epochs_per_seed"]), "" if pd.isna(how) else str(how))
+    return format_stops(stops)
 
 
 def change(before, after) -> tuple[str, str]:
@@ -93,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in (t for t in args.tables.split(",") if t):
         path = f"results/{args.profile}/{name}.csv"
         current = ROOT / path
-        new = pd.read_csv(current, dtype={"key": str}) if current.is_file() else None
+        new = pd.read_csv(current, dtype=COLUMN_TYPES) if current.is_file() else None
         out += table_lines(name, committed(args.before, path), new)
     print("\n".join(out))
 

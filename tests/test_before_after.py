@@ -49,3 +49,17 @@ def test_a_committed_table_is_read_from_git_and_an_absent_one_is_none():
     table = before_after.committed("HEAD", "results/quick/table1.csv")
     assert list(table["key"]) == list("abcdefghi")
     assert before_after.committed("HEAD", "results/quick/table99.csv") is None
+
+
+def test_the_csv_columns_of_stops_read_back_as_the_rendered_cell():
+    from bench.tables.render import format_stops, stops_from_columns
+
+    stops = stops_from_columns("12;;9", "budget;budget;rule")  # seed 1 logged no epoch count
+    assert stops == [(12, "budget"), (None, "budget"), (9, "rule")]
+    assert format_stops(stops) == "12 budget, ? budget, 9 rule"
+    try:
+        stops_from_columns("12;9", "budget")
+    except ValueError as error:
+        assert "'12;9'" in str(error) and "'budget'" in str(error)
+    else:
+        raise AssertionError("two epoch counts and one stop were read as a table row")

@@ -150,6 +150,24 @@ def _stops(result: RowResult) -> list[tuple[int | None, str]]:
     return stops
 
 
+def format_stops(stops: list[tuple[int | None, str]]) -> str:
+    """The "Epochs per seed (how it stopped)" cell: `12 budget, 9 rule` (`?` for a run that
+    logged no epoch count)."""
+    return ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
+
+
+def stops_from_columns(
+    epochs_per_seed: str, stopped_by_per_seed: str
+) -> list[tuple[int | None, str]]:
+    """The inverse of the CSV's `epochs_per_seed` / `stopped_by_per_seed` columns (";"-joined,
+    an empty epoch count for a run that logged none): [(epochs, how), ...] in seed order."""
+    epochs, how = epochs_per_seed.split(";"), stopped_by_per_seed.split(";")
+    if len(epochs) != len(how):
+        raise ValueError(f"epochs_per_seed {epochs_per_seed!r} and stopped_by_per_seed "
+                         f"{stopped_by_per_seed!r} name different numbers of seeds")  # fmt: skip
+    return [(int(e) if e else None, h) for e, h in zip(epochs, how, strict=True)]
+
+
 def _seed_columns(result: RowResult) -> dict[str, Any]:
     """CSV columns of the narrow table: RMSE in newtons (mean and sample std over seeds),
     and per seed (";"-joined) the epochs trained and how training ended."""
@@ -392,7 +410,7 @@ def _summary_table(table: Table, results: list[RowResult], frame: pd.DataFrame) 
         if paper_r2:
             cells.append(_cell(record["r2_paper"], ".3f"))
         stops = _stops(result)
-        shown = ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
+        shown = format_stops(stops)
         cells.append(shown if stops else (result.status + (f": {result.reason}"
                                                             if result.reason else "")))  # fmt: skip
         if timing:
