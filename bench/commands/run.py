@@ -108,7 +108,7 @@ def _add_runs_parser(subparsers) -> None:
     e.add_argument("--tables", default=None, metavar="STEMS",
                    help="only these tables' runs, comma-separated file stems (e.g. "
                    "table1,table1_grouped; default: every table CSV of the folder)")  # fmt: skip
-    e.set_defaults(func=_cmd_runs)
+    e.set_defaults(func=_cmd_runs_io)
     i = actions.add_parser(
         "import",
         help="load a `bench runs export` folder into the tracking store",
@@ -117,7 +117,7 @@ def _add_runs_parser(subparsers) -> None:
         "original id as tag bench.source_run_id; runs already there are skipped.",
     )
     i.add_argument("folder", metavar="DIR", help="an export folder, e.g. results/quick/runs")
-    i.set_defaults(func=_cmd_runs)
+    i.set_defaults(func=_cmd_runs_io)
     d = actions.add_parser(
         "diff",
         help="compare the runs of two exports configuration by configuration",
@@ -132,7 +132,7 @@ def _add_runs_parser(subparsers) -> None:
     d.add_argument("after", metavar="AFTER", help="an export folder (the newer runs)")
     d.add_argument("--metric", action="append", default=None, metavar="KEY",
                    help="a metric to compare (repeatable; default test_r2)")  # fmt: skip
-    d.set_defaults(func=_cmd_runs)
+    d.set_defaults(func=_cmd_runs_diff)
 
 
 def _torchrun(nproc: int, given: list[str]) -> int:
@@ -259,18 +259,23 @@ def _ui_url(base: str, experiment: str, *, local: bool = False) -> str:
     return f"{base}/#/{page}?workflowType=machine_learning"
 
 
+def _cmd_runs_io(args: argparse.Namespace) -> int:
+    """`bench runs export|import`: `bench.store.runs_io`."""
+    from bench.store.runs_io import command
+
+    return command(args)
+
+
+def _cmd_runs_diff(args: argparse.Namespace) -> int:
+    """`bench runs diff BEFORE AFTER`: `bench.store.runs_diff`."""
+    from bench.store.runs_diff import command
+
+    return command(args)
+
+
 def _cmd_runs(args: argparse.Namespace) -> int:
-    """`bench runs --stale`: RUNNING runs whose process is gone, marked KILLED, with the
-    command that continues each. `bench runs export|import`: `bench.store.runs_io`;
-    `bench runs diff`: `bench.store.runs_diff`."""
-    if getattr(args, "runs_action", None) == "diff":
-        from bench.store.runs_diff import command as diff
-
-        return diff(args)
-    if getattr(args, "runs_action", None) is not None:
-        from bench.store.runs_io import command
-
-        return command(args)
+    """`bench runs [--stale]`: RUNNING runs; with --stale, those whose process is gone are
+    marked KILLED, with the command that continues each."""
     from mlflow.tracking import MlflowClient
 
     from bench.store.tracking import is_alive, open_store, running_runs, sweep_stale
