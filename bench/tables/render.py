@@ -21,7 +21,7 @@ from bench.lifecycle.speed import is_loaded
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import RowResult, RunBook, order_agreement
+from bench.tables.runbook import RowResult, RunBook, format_stops, order_agreement, seed_stops
 
 _NAN = float("nan")
 
@@ -139,40 +139,11 @@ def _non_finite_lines(results: list[RowResult]) -> list[str]:
             "RMSE in newtons as missing (—)"]  # fmt: skip
 
 
-def _stops(result: RowResult) -> list[tuple[int | None, str]]:
-    """Per FINISHED seed, in seed order: epochs trained and what ended training (`rule`:
-    the stopping rule, `budget`: the epoch budget), from the run's metric and tag."""
-    stops = []
-    for attempt in result.finished:
-        epochs = attempt.run.data.metrics.get("epochs_trained")
-        how = attempt.run.data.tags.get("bench.stopped_by", "budget")
-        stops.append((None if epochs is None else int(epochs), how))
-    return stops
-
-
-def format_stops(stops: list[tuple[int | None, str]]) -> str:
-    """The "Epochs per seed (how it stopped)" cell: `12 budget, 9 rule` (`?` for a run that
-    logged no epoch count)."""
-    return ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
-
-
-def stops_from_columns(
-    epochs_per_seed: str, stopped_by_per_seed: str
-) -> list[tuple[int | None, str]]:
-    """The inverse of the CSV's `epochs_per_seed` / `stopped_by_per_seed` columns (";"-joined,
-    an empty epoch count for a run that logged none): [(epochs, how), ...] in seed order."""
-    epochs, how = epochs_per_seed.split(";"), stopped_by_per_seed.split(";")
-    if len(epochs) != len(how):
-        raise ValueError(f"epochs_per_seed {epochs_per_seed!r} and stopped_by_per_seed "
-                         f"{stopped_by_per_seed!r} name different numbers of seeds")  # fmt: skip
-    return [(int(e) if e else None, h) for e, h in zip(epochs, how, strict=True)]
-
-
 def _seed_columns(result: RowResult) -> dict[str, Any]:
     """CSV columns of the narrow table: RMSE in newtons (mean and sample std over seeds),
     and per seed (";"-joined) the epochs trained and how training ended."""
     newton = _newton_rmse(result)
-    stops = _stops(result)
+    stops = seed_stops(result)
     return {
         "rmse_newton": statistics.fmean(newton) if newton else _NAN,
         "rmse_newton_std": statistics.stdev(newton) if len(newton) > 1 else _NAN,
@@ -409,7 +380,7 @@ def _summary_table(table: Table, results: list[RowResult], frame: pd.DataFrame) 
             cells.append(_cell(record[rmse_name], ".3f", record.get(f"{rmse_name}_std")))
         if paper_r2:
             cells.append(_cell(record["r2_paper"], ".3f"))
-        stops = _stops(result)
+        stops = seed_stops(result)
         shown = format_stops(stops)
         cells.append(shown if stops else (result.status + (f": {result.reason}"
                                                             if result.reason else "")))  # fmt: skip

@@ -429,3 +429,32 @@ def order_agreement(
         holds = sum(upper.per_seed[s][column] > lower.per_seed[s][column] for s in seeds)
         pairs.append((upper.row.key, lower.row.key, holds, len(seeds)))
     return pairs
+
+
+def seed_stops(result: RowResult) -> list[tuple[int | None, str]]:
+    """Per FINISHED seed, in seed order: epochs trained and what ended training (`rule`:
+    the stopping rule, `budget`: the epoch budget), from the run's metric and tag."""
+    stops = []
+    for attempt in result.finished:
+        epochs = attempt.run.data.metrics.get("epochs_trained")
+        how = attempt.run.data.tags.get("bench.stopped_by", "budget")
+        stops.append((None if epochs is None else int(epochs), how))
+    return stops
+
+
+def format_stops(stops: list[tuple[int | None, str]]) -> str:
+    """The "Epochs per seed (how it stopped)" cell: `12 budget, 9 rule` (`?` for a run that
+    logged no epoch count)."""
+    return ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
+
+
+def stops_from_columns(
+    epochs_per_seed: str, stopped_by_per_seed: str
+) -> list[tuple[int | None, str]]:
+    """The inverse of the CSV's `epochs_per_seed` / `stopped_by_per_seed` columns (";"-joined,
+    an empty epoch count for a run that logged none): [(epochs, how), ...] in seed order."""
+    epochs, how = epochs_per_seed.split(";"), stopped_by_per_seed.split(";")
+    if len(epochs) != len(how):
+        raise ValueError(f"epochs_per_seed {epochs_per_seed!r} and stopped_by_per_seed "
+                         f"{stopped_by_per_seed!r} name different numbers of seeds")  # fmt: skip
+    return [(int(e) if e else None, h) for e, h in zip(epochs, how, strict=True)]
