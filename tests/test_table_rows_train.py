@@ -13,6 +13,7 @@ import torch
 
 from bench.config import PROFILES
 from bench.lifecycle import harness
+from bench.lifecycle.preflight import _output_problem
 from bench.registry import create_model
 from bench.tables import TABLES
 
@@ -32,9 +33,8 @@ def test_the_row_resolves_and_its_model_takes_a_training_step(number, key):
     target = torch.rand(config.batch_size, generator=generator)
 
     output = model(clips)
-    # The output contract: one force per clip, inside (0, 1).
-    assert output.shape == (config.batch_size,), (number, key, tuple(output.shape))
-    assert ((output > 0) & (output < 1)).all(), (number, key)
+    # The output contract (one force per clip, inside (0, 1)), as `bench run` checks it.
+    assert _output_problem(output, config.batch_size) is None, (number, key)
     loss = torch.nn.functional.mse_loss(output, target)
     loss.backward()
     grads = {name: p.grad for name, p in model.named_parameters() if p.requires_grad}

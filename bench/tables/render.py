@@ -21,7 +21,14 @@ from bench.lifecycle.speed import is_loaded
 from bench.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import RowResult, RunBook, format_stops, order_agreement, seed_stops
+from bench.tables.runbook import (
+    RowResult,
+    RunBook,
+    format_stops,
+    order_agreement,
+    seed_stops,
+    stops_to_columns,
+)
 
 _NAN = float("nan")
 
@@ -147,8 +154,7 @@ def _seed_columns(result: RowResult) -> dict[str, Any]:
     return {
         "rmse_newton": statistics.fmean(newton) if newton else _NAN,
         "rmse_newton_std": statistics.stdev(newton) if len(newton) > 1 else _NAN,
-        "epochs_per_seed": ";".join("" if e is None else str(e) for e, _ in stops),
-        "stopped_by_per_seed": ";".join(how for _, how in stops),
+        **stops_to_columns(stops),
     }
 
 

@@ -448,11 +448,19 @@ def format_stops(stops: list[tuple[int | None, str]]) -> str:
     return ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
 
 
+def stops_to_columns(stops: list[tuple[int | None, str]]) -> dict[str, str]:
+    """The CSV's `epochs_per_seed` and `stopped_by_per_seed` columns (";"-joined, an empty
+    epoch count for a run that logged none); `stops_from_columns` reads them back."""
+    return {
+        "epochs_per_seed": ";".join("" if e is None else str(e) for e, _ in stops),
+        "stopped_by_per_seed": ";".join(how for _, how in stops),
+    }
+
+
 def stops_from_columns(
     epochs_per_seed: str, stopped_by_per_seed: str
 ) -> list[tuple[int | None, str]]:
-    """The inverse of the CSV's `epochs_per_seed` / `stopped_by_per_seed` columns (";"-joined,
-    an empty epoch count for a run that logged none): [(epochs, how), ...] in seed order."""
+    """The inverse of `stops_to_columns`: [(epochs, how), ...] in seed order."""
     epochs, how = epochs_per_seed.split(";"), stopped_by_per_seed.split(";")
     if len(epochs) != len(how):
         raise ValueError(f"epochs_per_seed {epochs_per_seed!r} and stopped_by_per_seed "
