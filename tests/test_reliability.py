@@ -86,9 +86,8 @@ def test_sigterm_leaves_a_killed_run_that_its_command_resumes(store):
     # The recorded command continues it, and a finished resumed run drops its error tag.
     command = ended.data.tags["bench.resume_command"].split()
     assert command[:2] == ["bench", "run"] and "epochs=6" in command
-    resumed = _bench(*command[1:])
-    out, err = resumed.communicate(timeout=600)
-    assert resumed.returncode == 0, err
+    # Run as the `bench` script runs it (its process is not what is tested here).
+    assert main(command[1:]) == 0
     done = MlflowClient().get_run(run.info.run_id)
     assert done.info.status == "FINISHED" and "bench.error" not in done.data.tags
     steps = [m.step for m in MlflowClient().get_metric_history(run.info.run_id, "val_loss")]

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import os
 import re
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -93,11 +91,14 @@ def smoke_studies(module_trained_store):
     # models costs 5-30x its fp32 step, minutes per smoke run.
     precision = ["precision", "--seeds", "2", "--models", ",".join(PRECISION_MODELS)]
     budget = ["budget", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
+    # Each study runs in this process as `python benchmarks/studies.py ...` runs it (its
+    # process is not what is tested; the precision study's local jobs have their own).
     for argv in (precision, budget):
-        command = [sys.executable, str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)]
-        done = subprocess.run(command, cwd=store, env={**os.environ, "OMP_NUM_THREADS": "1"},
-                              capture_output=True, text=True, timeout=1800)  # fmt: skip
-        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(sys, "argv", [str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)])
+            mp.setenv("OMP_NUM_THREADS", "1")
+            mp.chdir(store)
+            studies.main()
     runs = client.search_runs([experiment.experiment_id])
     return SimpleNamespace(
         precision=(out / "smoke" / "precision.md").read_text(),

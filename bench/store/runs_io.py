@@ -177,7 +177,7 @@ def _export_run(client, original: str, run, folder: Path, keep_host: bool = Fals
         shutil.rmtree(folder)
     artifacts = folder / "artifacts"
     artifacts.mkdir(parents=True)
-    exported = _download_small_artifacts(client, run.info.run_id, artifacts)
+    exported = _download_small_artifacts(run, artifacts)
     tags = {k: v for k, v in run.data.tags.items() if k not in DROPPED_TAGS | MACHINE_TAGS}
     experiment = client.get_experiment(run.info.experiment_id).name
     meta = {
@@ -207,22 +207,21 @@ def _export_run(client, original: str, run, folder: Path, keep_host: bool = Fals
             "status": run.info.status, "threads": run.data.params.get("threads", "")}  # fmt: skip
 
 
-def _download_small_artifacts(client, run_id: str, into: Path) -> list[str]:
-    """SMALL_ARTIFACTS and the `split/` folder (if under MAX_SPLIT_BYTES) of the run, copied
-    into `into`; returns their artifact paths."""
-    import mlflow
+def _download_small_artifacts(run, into: Path) -> list[str]:
+    """SMALL_ARTIFACTS and the `split/` folder (if under MAX_SPLIT_BYTES) of `run`, copied
+    into `into`; returns their artifact paths. The run's artifact repository is opened once
+    and asked for each file (a download by run id looks the run up again for every file)."""
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 
-    listed = {a.path: a for a in client.list_artifacts(run_id)}
+    repository = get_artifact_repository(run.info.artifact_uri)
+    listed = {a.path: a for a in repository.list_artifacts()}
     wanted = [name for name in SMALL_ARTIFACTS if name in listed and not listed[name].is_dir]
     if "split" in listed and listed["split"].is_dir:
-        files = [a for a in client.list_artifacts(run_id, "split") if not a.is_dir]
+        files = [a for a in repository.list_artifacts("split") if not a.is_dir]
         if sum(a.file_size or 0 for a in files) <= MAX_SPLIT_BYTES:
             wanted += [a.path for a in files]
-    for path in wanted:  # to into/<artifact path> (a file is downloaded by its name alone)
-        target = into / Path(path).parent
-        target.mkdir(parents=True, exist_ok=True)
-        mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=path,
-                                            dst_path=str(target))  # fmt: skip
+    for path in wanted:  # to into/<artifact path>
+        repository.download_artifacts(path, dst_path=str(into))
     return sorted(wanted)
 
 
