@@ -12,6 +12,7 @@ import torch
 import torch.nn as nn
 from mlflow.tracking import MlflowClient
 
+from bench.cli import main
 from bench.distributed import Distributed, loss_weight, merge_short_tail
 
 
@@ -148,19 +149,11 @@ def _bench(*argv: str) -> subprocess.CompletedProcess:
                           text=True, timeout=900)  # fmt: skip
 
 
-def _bench_here(*argv: str) -> int:
-    """`bench *argv` in this process (`bench.cli.main`): the single-process reference run,
-    whose process is not what is tested; its exit status."""
-    from bench.cli import main
-
-    return main(list(argv))
-
-
 @pytest.mark.slow
 @pytest.mark.torchrun
 def test_two_process_run_is_one_mlflow_run_close_to_a_single_process_run(store):
     common = ["run", "--model", "tdl_simplified", "--profile", "smoke", "--set", "augment=true"]
-    assert _bench_here(*common) == 0
+    assert main(common) == 0  # the single-process reference, in this process
     double = _bench(*common, "--nproc", "2")
     assert double.returncode == 0, double.stderr[-3000:]
     client = MlflowClient()
@@ -189,7 +182,7 @@ def test_without_batchnorm_or_dropout_two_processes_match_one(store):
     """VGG19 has no BatchNorm; with dropout 0 nothing differs by rank, so the two-process run
     follows the single-process one up to the order of floating-point sums."""
     common = ["run", "--model", "vgg19", "--profile", "smoke", "--set", "dropout=0"]
-    assert _bench_here(*common) == 0
+    assert main(common) == 0  # the single-process reference, in this process
     double = _bench(*common, "--nproc", "2")
     assert double.returncode == 0, double.stderr[-3000:]
     client = MlflowClient()

@@ -96,8 +96,6 @@ def smoke_studies(module_trained_store):
     for argv in (precision, budget):
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(sys, "argv", [str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)])
-            mp.setenv("OMP_NUM_THREADS", "1")
-            mp.chdir(store)
             studies.main()
     runs = client.search_runs([experiment.experiment_id])
     return SimpleNamespace(

@@ -13,7 +13,7 @@ import torch
 
 from bench.config import PROFILES
 from bench.lifecycle import harness
-from bench.lifecycle.preflight import _output_problem
+from bench.lifecycle.preflight import output_problem
 from bench.registry import create_model
 from bench.tables import TABLES
 
@@ -34,7 +34,7 @@ def test_the_row_resolves_and_its_model_takes_a_training_step(number, key):
 
     output = model(clips)
     # The output contract (one force per clip, inside (0, 1)), as `bench run` checks it.
-    assert _output_problem(output, config.batch_size) is None, (number, key)
+    assert output_problem(output, config.batch_size) is None, (number, key)
     loss = torch.nn.functional.mse_loss(output, target)
     loss.backward()
     grads = {name: p.grad for name, p in model.named_parameters() if p.requires_grad}

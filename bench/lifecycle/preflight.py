@@ -99,7 +99,7 @@ def check_model_output(config: RunConfig, runtime) -> None:
             output = model(runtime.inputs(clips.to(runtime.device)))
     except Exception:  # a model file's code may raise anything; the run reports it
         return
-    problem = _output_problem(output, len(clips))
+    problem = output_problem(output, len(clips))
     if problem is not None:
         raise ValueError(
             f"model {config.model}: expected an output of shape ({len(clips)},) in (0, 1) "
@@ -107,7 +107,7 @@ def check_model_output(config: RunConfig, runtime) -> None:
         )
 
 
-def _output_problem(output, batch: int) -> str | None:
+def output_problem(output, batch: int) -> str | None:
     """What is wrong with a model's output for a batch of `batch` clips, or None."""
     import torch
 
