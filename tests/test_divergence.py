@@ -4,10 +4,7 @@ traceback; any other error keeps its traceback."""
 from __future__ import annotations
 
 import math
-import os
 import pickle
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -62,24 +59,22 @@ def test_train_one_epoch_reports_the_epoch_and_batch_that_diverged():
     assert math.isnan(caught.value.loss) and model.calls == 2
 
 
-@pytest.mark.slow
-def test_a_diverging_run_fails_with_one_line_and_exit_status_1(store):
-    """lr=1e9 makes VGG19's loss NaN within the first epoch of the smoke profile."""
-    done = subprocess.run([sys.executable, "-m", "bench", "run", "--model", "vgg19",
-                           "--profile", "smoke", "--set", "lr=1e9"],
-                          env={**os.environ, "OMP_NUM_THREADS": "1"},
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert done.returncode == 1, done.stderr[-3000:]
-    assert "Traceback" not in done.stderr
+def test_a_diverging_run_fails_with_one_line_and_exit_status_1(store, capsys):
+    """lr=1e9 makes VGG19's loss NaN within the first epoch of the smoke profile. In this
+    process (`bench.cli.main`, what the `bench` script calls and whose status it exits
+    with): a traceback would raise out of `main` instead of returning 1."""
+    status = main(["run", "--model", "vgg19", "--profile", "smoke", "--set", "lr=1e9"])
+    stderr = capsys.readouterr().err
+    assert status == 1, stderr[-3000:]
+    assert "Traceback" not in stderr
     run = _only_run()
     assert run.info.status == "FAILED"
     error = run.data.tags["bench.error"]
     assert error.startswith("training diverged at epoch 1, batch ") and "loss nan" in error
-    failed = [line for line in done.stderr.splitlines() if "FAILED" in line]
+    failed = [line for line in stderr.splitlines() if "FAILED" in line]
     assert failed == [f"run {run.info.run_id} FAILED: {error}"]
 
 
-@pytest.mark.slow
 def test_any_other_error_keeps_its_traceback_and_type(store, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("boom in the loop")
