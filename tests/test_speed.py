@@ -26,6 +26,41 @@ def test_the_timing_key_ignores_training_settings_and_keeps_the_architecture():
     assert speed.timing_key(base) not in {speed.timing_key(c) for c in other}
 
 
+def test_a_models_size_is_counted_once_per_model_and_again_when_it_is_registered_anew(
+    monkeypatch,
+):
+    import bench.timing
+    from bench import registry
+
+    counted: list[tuple[str, float]] = []
+    real = bench.timing.model_summary
+
+    def counting(name, **kwargs):
+        counted.append((name, kwargs["width"]))
+        return real(name, **kwargs)
+
+    monkeypatch.setattr(bench.timing, "model_summary", counting)
+    monkeypatch.setattr(speed, "_SIZES", {})
+    base = harness.resolve_config("resnet50", profile="smoke", seed=0)
+    first = speed.model_size(base)
+    # Another seed and another learning rate build the same network: counted once.
+    assert speed.model_size(harness.resolve_config("resnet50", profile="smoke", seed=1)) == first
+    assert speed.model_size(harness.resolve_config("resnet50", profile="smoke",
+                                                   sets={"lr": 0.01})) == first  # fmt: skip
+    wider = speed.model_size(harness.resolve_config("resnet50", profile="smoke",
+                                                    sets={"width": 0.25}))  # fmt: skip
+    assert counted == [("resnet50", 0.125), ("resnet50", 0.25)]
+    assert first == real("resnet50", **base.model_kwargs())  # the figures themselves
+    assert wider["params"] > first["params"]
+    # The same name registered with another factory (a model file loaded again): counted anew.
+    entry = registry.get_entry("resnet50")
+    monkeypatch.setitem(registry._REGISTRY, "resnet50",
+                        registry.ModelEntry(entry.name, entry.family,
+                                            lambda **kw: entry.factory(**kw), entry.description))  # fmt: skip
+    assert speed.model_size(base) == first
+    assert counted == [("resnet50", 0.125), ("resnet50", 0.25), ("resnet50", 0.125)]
+
+
 @pytest.mark.slow
 def test_runs_trained_without_timing_are_timed_once_for_all_seeds():
     configs = [harness.resolve_config("vgg19", profile="smoke", seed=s,

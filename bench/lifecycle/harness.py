@@ -297,8 +297,7 @@ def _train_and_log(
     """The recipe, then the measurements; every metric and artifact logged to the active run."""
     import mlflow
 
-    from bench.lifecycle.speed import measure_alone
-    from bench.timing import model_summary
+    from bench.lifecycle.speed import measure_alone, model_size
     from bench.train import train_and_test
 
     # What the store does not take while it is down is kept and written when it answers
@@ -323,7 +322,7 @@ def _train_and_log(
         measured, timing_tags = measure_alone(config, runtime, trained.model)
         mlflow.set_tags(timing_tags)
     else:  # size only (meta device); the time is measured alone later (bench.lifecycle.speed)
-        summary = model_summary(config.model, **config.model_kwargs())
+        summary = model_size(config)
         measured = {"params": float(summary["params"]), "gflops_per_clip": summary["gflops"]}
     metrics.update(measured)
     metrics.update(

@@ -52,6 +52,25 @@ def is_loaded(tags: dict) -> bool:
     return any(v is not None and float(v) > cores for v in loads)
 
 
+#: `model_size` figures already counted in this process, by (factory, model arguments).
+_SIZES: dict[tuple, dict] = {}
+
+
+def model_size(config) -> dict:
+    """`bench.timing.model_summary` of the run's model at its size (params and GFLOPs per
+    clip, counted on the meta device), counted once per process: the seeds and rows of a
+    table share their models, and a count takes most of a second. Keyed by the registered
+    factory itself, so a name registered anew (a model file loaded again) is counted again."""
+    from bench.registry import get_entry
+    from bench.timing import model_summary
+
+    kwargs = config.model_kwargs()
+    key = (get_entry(config.model).factory, json.dumps(kwargs, sort_keys=True, default=repr))
+    if key not in _SIZES:
+        _SIZES[key] = model_summary(config.model, **kwargs)
+    return dict(_SIZES[key])
+
+
 def measure_alone(config, runtime=None, model=None) -> tuple[dict[str, float], dict[str, str]]:
     """`bench.timing.measure` of `config` under its runtime, and the tags that say where and
     under what load it was taken."""

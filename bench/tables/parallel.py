@@ -211,10 +211,10 @@ def _absolute_uri(uri: str) -> str:
 def estimated_cost(config) -> float:
     """A cheap stand-in for a run's training time, to submit the longest first: GFLOPs of a
     clip (meta device, nothing computed) x training clips x the epoch budget."""
-    from bench.timing import model_summary
+    from bench.lifecycle.speed import model_size
 
     try:
-        gflops = model_summary(config.model, **config.model_kwargs())["gflops"]
+        gflops = model_size(config)["gflops"]
     except Exception:  # an estimate only: a model that cannot be counted goes last
         return 0.0
     return gflops * config.train_fraction * config.epochs / config.target_stride
