@@ -219,6 +219,27 @@ def test_the_page_has_every_section_its_assets_and_no_network(tmp_path):
     assert "s0 <a " not in html
 
 
+def test_a_study_naming_runs_the_store_lacks_says_so_first(tmp_path):
+    folder, source = _table_files(tmp_path)
+    known, unknown = "a0" + "0" * 30, "f" * 32  # a Table 1 run in the store, and one not
+    (folder / "precision.md").write_text(
+        "# Precision\n\n| Model | R2 fp32 | R2 bf16 | runs |\n|---|---|---|---|\n"
+        f"| m1 | 0.5 | 0.4 | {known}, {unknown} |\n"
+    )
+    html = build_report("smoke", results=tmp_path / "results", source=source,
+                        checker=None).read_text()  # fmt: skip
+    precision = html[html.index('<section id="precision"') :]
+    precision = precision[: precision.index("</section>")]
+    note = re.findall(r'<p class="stale">(.*?)</p>', precision)
+    assert note == ["1 of the 2 runs that <code>precision.md</code> names are not in the "
+                    "tracking store this page was built from (an older computation's, or never "
+                    "exported): its numbers are as the file recorded them, and no run on this "
+                    "page backs them."]  # fmt: skip
+    assert precision.index('class="stale"') < precision.index("<table")  # said first
+    fidelity = html[html.index('<section id="fidelity"') :]
+    assert 'class="stale"' not in fidelity[: fidelity.index("</section>")]  # names no run
+
+
 def test_runs_link_to_their_run_json_or_to_the_tracking_ui(tmp_path):
     folder, source = _table_files(tmp_path, with_holdout=False)
     exported = folder / "runs" / ("a0" + "0" * 30)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,6 +33,8 @@ from bench.report.runs import MlflowSource, ReportTable, SeedRun, Source, read_t
 
 #: The studies shown when their Markdown is present (benchmarks/studies.py, bench perf train).
 STUDIES = ("fidelity", "precision", "cost")
+#: An MLflow run id as a study's Markdown writes it.
+RUN_ID = re.compile(r"\b[0-9a-f]{32}\b")
 
 
 def _chart_html(fig, div_id: str) -> str:
@@ -123,15 +126,28 @@ def _leading_number(cell: str) -> float:
         return math.nan
 
 
-def study_section(name: str, path: Path, out: Path) -> Section | None:
+def study_section(name: str, path: Path, out: Path, source: Source | None = None) -> Section | None:
     """A study's Markdown (fidelity, precision, cost): its tables, its bold findings, and
-    a bar chart of its first table (the R2 columns, else the first two numeric ones)."""
+    a bar chart of its first table (the R2 columns, else the first two numeric ones).
+
+    With `source`, the MLflow run ids the study names are looked up there; a study that names
+    runs the store lacks (an older computation's, or runs never exported) says so first, in
+    the page's stale style: its numbers are the Markdown's, not traceable from this page."""
     text = path.read_text(encoding="utf-8")
     tables = markdown_tables(text)
     if not tables:
         return None
     title = next((ln[2:] for ln in text.splitlines() if ln.startswith("# ")), name)
     section = Section(name, title.strip())
+    named = sorted(set(RUN_ID.findall(text)))
+    missing = [run for run in named if source is not None and source.find(run) is None]
+    if missing:
+        section.body.append(
+            f'<p class="stale">{len(missing)} of the {len(named)} runs that '
+            f"<code>{esc(path.name)}</code> names are not in the tracking store this page was "
+            "built from (an older computation's, or never exported): its numbers are as the "
+            "file recorded them, and no run on this page backs them.</p>"
+        )
     head, rows = tables[0]
     numeric = [i for i in range(1, len(head))
                if rows and all(math.isfinite(_leading_number(r[i])) for r in rows)]  # fmt: skip
@@ -182,7 +198,7 @@ def build_report(
                      if s is not None]  # fmt: skip
     for name in STUDIES:
         if (folder / f"{name}.md").is_file():
-            section = study_section(name, folder / f"{name}.md", out)
+            section = study_section(name, folder / f"{name}.md", out, source)
             sections += [section] if section is not None else []
     return _write(out, profile, tables, sections)
 
