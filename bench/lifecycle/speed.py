@@ -59,8 +59,9 @@ _SIZES: dict[tuple, dict] = {}
 def model_size(config) -> dict:
     """`bench.timing.model_summary` of the run's model at its size (params and GFLOPs per
     clip, counted on the meta device), counted once per process: the seeds and rows of a
-    table share their models, and a count takes most of a second. Keyed by the registered
-    factory itself, so a name registered anew (a model file loaded again) is counted again."""
+    table share their models, and a count takes about 0.2 s at the smoke size. Keyed by the
+    registered factory itself, so a name registered anew (a model file loaded again) is
+    counted again."""
     from bench.registry import get_entry
     from bench.timing import model_summary
 

@@ -140,7 +140,7 @@ def study_section(name: str, path: Path, out: Path, source: Source | None = None
     title = next((ln[2:] for ln in text.splitlines() if ln.startswith("# ")), name)
     section = Section(name, title.strip())
     named = sorted(set(RUN_ID.findall(text)))
-    missing = [run for run in named if source is not None and source.find(run) is None]
+    missing = [] if source is None else [run for run in named if source.find(run) is None]
     if missing:
         section.body.append(
             f'<p class="stale">{len(missing)} of the {len(named)} runs that '
