@@ -8,9 +8,9 @@ precision, memory format):
   step, the clips standardised on the way) over uint8 batches as the loader hands them out,
   without augmentation (`train_step_seconds`);
 - the recipe's step: the same with the run's augmentation, exactly as a run pays it
-  (`recipe_step_seconds`); bare / recipe is the share of a run's training time spent in
-  the step itself (`step_share`, 1.0 when augmentation costs nothing on the step's
-  critical path);
+  (`recipe_step_seconds`), its timed calls alternating with the bare step's; bare / recipe
+  is the share of a run's training time spent in the step itself (`step_share`, 1.0 when
+  augmentation costs nothing on the step's critical path);
 - one evaluation batch (`bench.train.predict`, no gradient, no augmentation).
 
 A run's wall time is then predicted from its split (steps per epoch, validation and test
@@ -108,18 +108,30 @@ def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE
 
 
 def _median_seconds(step, runtime, repeats: int, warmup: int) -> float:
-    """Median wall seconds of `step()` after `warmup` calls, the device synchronised around
-    each timed call as `bench.timing.time_inference` does (a GPU runs asynchronously)."""
+    """Median wall seconds of `step()` after `warmup` calls (`_alternated_medians` of one)."""
+    return _alternated_medians([step], runtime, repeats, warmup)[0]
+
+
+def _alternated_medians(steps, runtime, repeats: int, warmup: int) -> list[float]:
+    """Median wall seconds of each of `steps` after `warmup` calls of each, the timed calls
+    alternating between them (A B, then B A, then A B, ...), so that a spell of interference
+    from the rest of the machine falls on all of them alike instead of on one block: their
+    ratio (the step share) is what a run pays, not what the hour did. The device is
+    synchronised around each timed call as `bench.timing.time_inference` does (a GPU runs
+    asynchronously)."""
     for _ in range(warmup):
-        step()
-    timings = []
-    for _ in range(repeats):
-        runtime.synchronize()
-        start = time.perf_counter()
-        step()
-        runtime.synchronize()
-        timings.append(time.perf_counter() - start)
-    return statistics.median(timings)
+        for step in steps:
+            step()
+    timings: list[list[float]] = [[] for _ in steps]
+    for repeat in range(repeats):
+        order = range(len(steps)) if repeat % 2 == 0 else reversed(range(len(steps)))
+        for index in order:
+            runtime.synchronize()
+            start = time.perf_counter()
+            steps[index]()
+            runtime.synchronize()
+            timings[index].append(time.perf_counter() - start)
+    return [statistics.median(t) for t in timings]
 
 
 def _uint8_batches(config, count: int, generator) -> list[dict]:
@@ -168,11 +180,13 @@ def measure_step(
         predict(model, batches, runtime, stats, progress=False)
 
     per = len(batches)
-    train_s = _median_seconds(lambda: step(None), runtime, repeats, warmup) / per
     if bare_only:
+        train_s = _median_seconds(lambda: step(None), runtime, repeats, warmup) / per
         return StepCost(label or config.model, config.model, train_s, float("nan"),
                         float("nan"), config.batch_size)  # fmt: skip
-    recipe_s = _median_seconds(lambda: step(augment), runtime, repeats, warmup) / per
+    # The bare and the recipe's step in alternation: their ratio is the step share.
+    train_s, recipe_s = (seconds / per for seconds in _alternated_medians(
+        [lambda: step(None), lambda: step(augment)], runtime, repeats, warmup))  # fmt: skip
     eval_s = _median_seconds(evaluate, runtime, repeats, warmup) / per
     return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,
                     config.batch_size)  # fmt: skip
@@ -324,7 +338,9 @@ def _render_steps(plan: TablePlan) -> list[str]:
     lines = ["## Measured steps (seconds, median of repeats after a warm-up, alone)", "",
              "The recipe step is `bench.train.train_one_epoch` on uint8 batches: loading, "
              "standardisation and augmentation included as a run pays them. Step share = bare "
-             "/ recipe: the part of a run's training time spent in the step itself.", "",
+             "/ recipe: the part of a run's training time spent in the step itself; the two "
+             "steps' timed calls alternate (bare, recipe, then recipe, bare, ...), so that "
+             "the machine's spells of load fall on both alike.", "",
              "| configuration | train step (bare) | train step (recipe) | step share | eval batch "
              "| train batches / epoch | epochs | predicted run (min) |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
