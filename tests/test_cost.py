@@ -57,7 +57,7 @@ def test_the_bare_and_the_recipe_step_are_timed_in_alternation(monkeypatch):
     # (2, 4, 4 s).
     assert calls == ["A", "B", "A", "B", "B", "A", "A", "B"]
     assert (a, b) == (2.0, 4.0)
-    assert cost._median_seconds(step("C", 0.5), Runtime(), 3, 1) == 0.5  # calls 8-11, no spell
+    assert cost._alternated_medians([step("C", 0.5)], Runtime(), 3, 1) == [0.5]  # no spell
 
 
 def test_a_table_plan_counts_seeds_and_shared_runs_once():

@@ -107,18 +107,11 @@ def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE
 # --------------------------------------------------------------------------- measuring
 
 
-def _median_seconds(step, runtime, repeats: int, warmup: int) -> float:
-    """Median wall seconds of `step()` after `warmup` calls (`_alternated_medians` of one)."""
-    return _alternated_medians([step], runtime, repeats, warmup)[0]
-
-
 def _alternated_medians(steps, runtime, repeats: int, warmup: int) -> list[float]:
     """Median wall seconds of each of `steps` after `warmup` calls of each, the timed calls
-    alternating between them (A B, then B A, then A B, ...), so that a spell of interference
-    from the rest of the machine falls on all of them alike instead of on one block: their
-    ratio (the step share) is what a run pays, not what the hour did. The device is
-    synchronised around each timed call as `bench.timing.time_inference` does (a GPU runs
-    asynchronously)."""
+    alternating (A B, B A, A B, ...) so that a spell of load from the rest of the machine
+    falls on all alike, not on one block; the device synchronised around each timed call as
+    `bench.timing.time_inference` does (a GPU runs asynchronously)."""
     for _ in range(warmup):
         for step in steps:
             step()
@@ -181,13 +174,12 @@ def measure_step(
 
     per = len(batches)
     if bare_only:
-        train_s = _median_seconds(lambda: step(None), runtime, repeats, warmup) / per
+        train_s = _alternated_medians([lambda: step(None)], runtime, repeats, warmup)[0] / per
         return StepCost(label or config.model, config.model, train_s, float("nan"),
                         float("nan"), config.batch_size)  # fmt: skip
-    # The bare and the recipe's step in alternation: their ratio is the step share.
     train_s, recipe_s = (seconds / per for seconds in _alternated_medians(
         [lambda: step(None), lambda: step(augment)], runtime, repeats, warmup))  # fmt: skip
-    eval_s = _median_seconds(evaluate, runtime, repeats, warmup) / per
+    eval_s = _alternated_medians([evaluate], runtime, repeats, warmup)[0] / per
     return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,
                     config.batch_size)  # fmt: skip
 
