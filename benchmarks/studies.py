@@ -78,7 +78,8 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
     client = mlflow.MlflowClient()
     results = []
     for config in configs:
-        outcome = harness.run(config, progress=False)  # reuses, or trains here with --jobs 1
+        # Reuses, or trains here with --jobs 1 (a run a stop cut off continues).
+        outcome = harness.run(config, progress=False, resume_killed=True)
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
         results.append({**run.data.metrics, **outcome.metrics, "run_id": original_id(run),

@@ -110,6 +110,43 @@ def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypat
         assert resumed[name] == whole[name], name
 
 
+@pytest.mark.slow  # over 5 s (docs/testing.md)
+def test_a_table_continues_a_run_that_a_stop_cut_off(store, monkeypatch, capsys):
+    """What a table's regeneration asks (`resume_killed`): a KILLED run of the configuration
+    continues from its checkpoint as the same MLflow run, training only the epochs it had
+    left; a checkpoint that fails its check is named and passed over."""
+    import bench.train
+
+    config = harness.resolve_config("resnet50", profile="smoke", sets={"epochs": 3})
+    real, calls = bench.train.train_one_epoch, {"n": 0}
+
+    def counted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the stop: after the first epoch and its checkpoint
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bench.train, "train_one_epoch", counted)
+    with pytest.raises(KeyboardInterrupt):
+        harness.run(config, progress=False, time_inference=False)
+    exp_id = harness.experiment_id("visforce-smoke")
+    (killed,) = MlflowClient().search_runs([exp_id], "attributes.status = 'KILLED'")
+    run_id, chash = killed.info.run_id, killed.data.tags["bench.config_hash"]
+    checkpoint = harness.checkpoint_path(run_id)
+    saved = checkpoint.read_bytes()
+    checkpoint.write_bytes(saved[: len(saved) // 2])  # truncated: not continued
+    assert harness.resumable_run(exp_id, chash) is None
+    assert f"not resuming: --resume {run_id}: the checkpoint" in capsys.readouterr().err
+    checkpoint.write_bytes(saved)
+    calls["n"] = 2  # no second stop
+    outcome = harness.run(config, progress=False, time_inference=False, resume_killed=True)
+    assert (outcome.run_id, outcome.status, outcome.reused) == (run_id, "FINISHED", False)
+    assert calls["n"] == 2 + 2  # epochs 2 and 3 only
+    assert f"resuming run {run_id}, which was cut off" in capsys.readouterr().err
+    finished = MlflowClient().get_run(run_id)
+    assert finished.info.status == "FINISHED" and finished.data.metrics["epochs_trained"] == 3
+
+
 def _ramp_clip() -> torch.Tensor:
     """A (1, 3, 32, 32, 32) clip whose every pixel of frame k is k: sampled frames show
     their own index."""

@@ -95,6 +95,41 @@ def _existing_outcome(exp_id: str, chash: str, force: bool, resume: str | None):
     return None
 
 
+def resumable_run(exp_id: str, chash: str) -> str | None:
+    """The newest KILLED run of this config hash whose checkpoint verifies (a run that a stop
+    cut off: Ctrl-C, SIGTERM, or SIGKILL found stale), or None. A checkpoint that fails its
+    check is named and passed over: the configuration is then trained anew."""
+    from mlflow.tracking import MlflowClient
+
+    killed = MlflowClient().search_runs(
+        [exp_id],
+        filter_string=f"tags.`bench.config_hash` = '{chash}' and attributes.status = 'KILLED'",
+        order_by=["attributes.start_time DESC"],
+    )
+    for run in killed:
+        run_id = run.info.run_id
+        if not checkpoint_path(run_id).exists():
+            continue
+        try:
+            verify_checkpoint(checkpoint_path(run_id), run_id, "KILLED")
+        except ValueError as err:
+            print(f"not resuming: {err}", file=sys.stderr)
+            continue
+        return run_id
+    return None
+
+
+def _continued_run(exp_id: str, chash: str) -> str | None:
+    """With no FINISHED run of the configuration, the KILLED run to continue, said so."""
+    if find_finished_run(exp_id, chash) is not None:
+        return None
+    run_id = resumable_run(exp_id, chash)
+    if run_id is not None:
+        print(f"resuming run {run_id}, which was cut off (KILLED, its checkpoint verified)",
+              file=sys.stderr)  # fmt: skip
+    return run_id
+
+
 def _wait_for_twins(exp_id: str, chash: str, resume: str | None) -> None:
     """Mark dead RUNNING runs of this configuration KILLED; wait while a live one (another
     process, possibly on another machine) is still training it."""
@@ -126,13 +161,18 @@ def run(
     resume: str | None = None,
     progress: bool = True,
     time_inference: bool = True,
+    resume_killed: bool = False,
 ) -> RunOutcome:
     """Train, evaluate, time and log one configuration, or reuse its FINISHED run.
 
     One configuration trains once: a second process asking for it at the same time waits
     (a lock per config hash) and then reuses the first one's run. `time_inference=False`
     leaves the inference time to a later step that measures alone (`bench.lifecycle.speed`): runs
-    trained side by side must not time each other's contention.
+    trained side by side must not time each other's contention. `resume_killed`: with no
+    FINISHED run to reuse, continue the newest KILLED run of the configuration from its
+    checkpoint (`resumable_run`) instead of starting it anew, as `--resume` would; what a
+    table's regeneration does after a stop (one process only: torchrun's ranks are told
+    `--resume` on their command line).
     """
     from bench.distributed import Distributed
     from bench.runtime import Runtime
@@ -154,6 +194,8 @@ def run(
 
     with file_lock(f"config:{open_store()}:{chash}", on_wait=waiting):
         _wait_for_twins(exp_id, chash, resume)
+        if resume_killed and resume is None and not force and dist.world == 1:
+            resume = _continued_run(exp_id, chash)
         existing = _existing_outcome(exp_id, chash, force, resume)
         if existing is not None:
             dist.broadcast(None)  # the other ranks have nothing to train

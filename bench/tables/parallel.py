@@ -179,7 +179,10 @@ def train_job(job: Job) -> dict[str, Any]:
         raise RuntimeError(f"{job.label}: the job resolved another configuration than the "
                            f"submitter (differs in {', '.join(changed)}); check its environment")  # fmt: skip
     # The inference time is measured later, alone (`bench.lifecycle.speed`), not beside other jobs.
-    outcome = harness.run(config, experiment=job.experiment, progress=False, time_inference=False)
+    # A run that a stop cut off (KILLED, its checkpoint kept) continues from its checkpoint.
+    outcome = harness.run(
+        config, experiment=job.experiment, progress=False, time_inference=False, resume_killed=True
+    )
     return {"label": job.label, "run_id": outcome.run_id, "status": outcome.status,
             "reused": bool(outcome.reused)}  # fmt: skip
 

@@ -209,7 +209,10 @@ class RunBook:
             attempt.threads = getattr(config, "threads", None)
             if not self.train:
                 return self._look_up(config, attempt)
-            outcome = harness.run(config, experiment=self.experiment, progress=self.progress)
+            # A run that a stop cut off continues from its checkpoint.
+            outcome = harness.run(
+                config, experiment=self.experiment, progress=self.progress, resume_killed=True
+            )
         except Exception as err:  # a failing row is reported, the other rows still render
             attempt.error = f"{type(err).__name__}: {err}"
             return attempt
