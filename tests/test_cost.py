@@ -30,6 +30,9 @@ def test_a_runs_time_is_epochs_of_training_and_validation_plus_test_and_overhead
     assert run.seconds == pytest.approx(4 * 1.35 + 0.15 + cost.RUN_OVERHEAD_S)
     step = _step(train=0.1, recipe=0.125)
     assert step.step_share == pytest.approx(0.8)
+    assert step.serial_share == 1.0  # no augmentation measured: nothing added to the step
+    warped = cost.StepCost("m", "m", 0.1, 0.125, 0.05, 32, augment_seconds=0.025)
+    assert warped.serial_share == pytest.approx(0.1 / 0.125)
     assert (step.step_samples_per_s, step.recipe_samples_per_s) == pytest.approx((320, 256))
 
 
@@ -80,8 +83,9 @@ def test_bench_perf_train_prints_every_model_of_a_table(tmp_path, capsys):
     assert text.strip() in capsys.readouterr().out  # printed as written
     for model in ("c3d_densenet3d", "t3d_efficientnet_b0", "t3d_resnet50", "tdl_simplified"):
         line = next(row for row in text.splitlines() if row.startswith(f"| {model} |"))
-        bare, recipe, share = (float(c) for c in line.split("|")[2:5])
+        bare, recipe, share, augment, floor = (float(c) for c in line.split("|")[2:7])
         assert bare > 0 and recipe > 0 and share == pytest.approx(bare / recipe, rel=0.03, abs=0.01)
+        assert augment > 0 and floor == pytest.approx(bare / (bare + augment), abs=0.002)
     assert "| 2 |" in text and "host CPU" in text and "threads per run 1" in text
 
 

@@ -308,7 +308,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     models_parser.add_argument("--csv", default=None, help="also write the rows to this CSV")
     models_parser.set_defaults(func=_run_perf_models)
 
-    from bench.tables.cost import register as register_train_cost
+    from bench.commands.perf_train import register as register_train_cost
 
     register_train_cost(perf_subparsers)
 
