@@ -216,6 +216,7 @@ class FakeHarness:
         self.cache: dict[FakeConfig, str] = {}
         self.crash, self.refuse = set(crash), set(refuse)
         self.return_instead: dict[str, str] = {}  # model -> run id handed back instead
+        self.resume_killed: list[bool] = []  # what each call asked of a run a stop cut off
 
     def resolve_config(self, model, *, profile, data, window, split, seed, sets, **_):
         if model in self.refuse:
@@ -232,7 +233,8 @@ class FakeHarness:
             return found.experiment_id
         return self.client.create_experiment(name, artifact_location=self.artifacts.as_uri())
 
-    def run(self, config, *, experiment=None, progress=True):
+    def run(self, config, *, experiment=None, progress=True, resume_killed=False):
+        self.resume_killed.append(resume_killed)
         if config.model in self.return_instead:
             run_id = self.return_instead[config.model]
             return SimpleNamespace(run_id=run_id, status="FINISHED", reused=True, metrics={})
@@ -546,6 +548,8 @@ def test_split_suffix_and_cli(fake, store, capsys):
                  "--jobs", "1"])  # fmt: skip
     assert code == 0
     assert {c.split for c in fake.trainings} == {"grouped"}
+    # A table continues a run that a stop cut off (KILLED, its checkpoint kept).
+    assert fake.resume_killed and all(fake.resume_killed)
     printed = capsys.readouterr().out
     assert "out/smoke/table5_grouped.md" in printed
     assert "| 5 | (5) = (4) + lightweight design" in printed
