@@ -120,9 +120,7 @@ def resumable_run(exp_id: str, chash: str) -> str | None:
 
 
 def _continued_run(exp_id: str, chash: str) -> str | None:
-    """With no FINISHED run of the configuration, the KILLED run to continue, said so."""
-    if find_finished_run(exp_id, chash) is not None:
-        return None
+    """`resumable_run`, said so when there is one (asked once no FINISHED run was found)."""
     run_id = resumable_run(exp_id, chash)
     if run_id is not None:
         print(f"resuming run {run_id}, which was cut off (KILLED, its checkpoint verified)",
@@ -194,12 +192,13 @@ def run(
 
     with file_lock(f"config:{open_store()}:{chash}", on_wait=waiting):
         _wait_for_twins(exp_id, chash, resume)
-        if resume_killed and resume is None and not force and dist.world == 1:
-            resume = _continued_run(exp_id, chash)
         existing = _existing_outcome(exp_id, chash, force, resume)
         if existing is not None:
             dist.broadcast(None)  # the other ranks have nothing to train
             return existing
+        if resume_killed and resume is None and not force and dist.world == 1:
+            # No FINISHED run: a KILLED one whose checkpoint verifies (checked there) goes on.
+            resume = _continued_run(exp_id, chash)
         runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads,
                                  dist)  # fmt: skip
         if config.sync_bn and runtime.device.type != "cuda":
