@@ -22,7 +22,8 @@ budget: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at t
   each; Kendall's tau of the two rankings. Writes `results/<profile>/budget.md`.
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
-each report lists its run ids. A study first resolves all its configurations; those without a
+each report lists its run ids, also in `<study>.csv` beside it (one row per run, a `run_ids`
+column), so that `bench runs export` carries a study's runs with the tables'. A study first resolves all its configurations; those without a
 FINISHED run are trained as the tables train theirs (`bench.tables.parallel`): one local job
 per usable core for a one-thread profile, longest first, `--jobs 1` one after another in this
 process. The inference times are then measured alone (`bench.lifecycle.speed`).
@@ -31,6 +32,7 @@ process. The inference times are then measured alone (`bench.lifecycle.speed`).
 from __future__ import annotations
 
 import argparse
+import csv
 import itertools
 import os
 import statistics
@@ -108,15 +110,33 @@ def identity(profile: str, runs: list[dict]) -> list[str]:
             "carries the runs)"]  # fmt: skip
 
 
-def runs_section(runs: list[dict], label) -> list[str]:
-    """Every run of a study: what it is, its configuration hash and run id, how it ended."""
+#: The columns of `<study>.csv`: one row per run a report lists. Its `run_ids` column is what
+#: `bench runs export` reads from every CSV of the results folder, so an export carries a
+#: study's runs with the tables' and `bench runs import` brings the study back.
+RUN_COLUMNS = ("run", "model", "seed", "test_r2", "epochs_trained", "stopped_by", "config_hash",
+               "run_ids")  # fmt: skip
+
+
+def run_rows(runs: list[dict], label) -> list[dict]:
+    """Every run of a study as a row of RUN_COLUMNS: what it is (`label(run)`), its seed,
+    test R2, epochs, how it ended, its configuration hash and run id."""
+    return [{"run": label(r), "model": r["tags"].get("bench.model", "?"),
+             "seed": r["tags"].get("bench.seed", "?"), "test_r2": r["test_r2"],
+             "epochs_trained": f"{r.get('epochs_trained', float('nan')):.0f}",
+             "stopped_by": r["tags"].get("bench.stopped_by", "budget"),
+             "config_hash": r["tags"].get("bench.config_hash", "?"), "run_ids": r["run_id"]}
+            for r in runs]  # fmt: skip
+
+
+def runs_section(rows: list[dict]) -> list[str]:
+    """The report's list of its runs (`run_rows`): what each is, its configuration hash and
+    run id, how it ended."""
     lines = ["## Runs", "", "| Run | Seed | Test R2 | Epochs | Stopped by | Configuration hash "
              "| MLflow run id |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for r in runs:
-        lines.append(f"| {label(r)} | {r['tags'].get('bench.seed', '?')} | {r['test_r2']:.4f} | "
-                     f"{r.get('epochs_trained', float('nan')):.0f} | "
-                     f"{r['tags'].get('bench.stopped_by', 'budget')} | "
-                     f"{r['tags'].get('bench.config_hash', '?')} | {r['run_id']} |")  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['run']} | {r['seed']} | {r['test_r2']:.4f} | "
+                     f"{r['epochs_trained']} | {r['stopped_by']} | {r['config_hash']} | "
+                     f"{r['run_ids']} |")  # fmt: skip
     return lines
 
 
@@ -257,10 +277,11 @@ def convergence(profile: str, seeds: int, jobs: int | None = None,
     ]
     lines += convergence_lines(profile, r2[profile], {k: r2[k] for k in REFERENCES})
     every = [r for side in sides for m in models for r in runs[side][m]]
-    lines += ["", *runs_section(every, lambda r: f"{r['tags'].get('bench.model')} epochs="
-                                f"{r['params']['epochs']} width={r['params']['width']}")]  # fmt: skip
+    rows = run_rows(every, lambda r: f"{r['tags'].get('bench.model')} epochs="
+                    f"{r['params']['epochs']} width={r['params']['width']}")  # fmt: skip
+    lines += ["", *runs_section(rows)]
     lines[2:2] = [*identity(profile, every), ""]
-    return lines
+    return lines, rows
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -358,10 +379,8 @@ def precision(profile: str, seeds: int, jobs: int | None = None,
               f"every model here and its mean test R2 is within one fp32 seed-std for all "
               f"{len(models)}: **{'keep bf16' if keep else 'train in fp32'}** ({why}; the "
               f"profile now uses `amp={PROFILES[profile].amp}`).", ""]  # fmt: skip
-    lines += runs_section(
-        every, lambda r: f"{r['tags'].get('bench.model')} amp={r['params']['amp']}"
-    )
-    return lines
+    rows = run_rows(every, lambda r: f"{r['tags'].get('bench.model')} amp={r['params']['amp']}")
+    return [*lines, *runs_section(rows)], rows
 
 
 def budget(
@@ -387,10 +406,11 @@ def budget(
                      f"{long[m]['epochs_trained']:.0f} | {rank_long.index(m) + 1} | "
                      f"{short[m]['run_id'][:8]}, {long[m]['run_id'][:8]} |")  # fmt: skip
     lines += ["", f"Kendall's tau between the two rankings: **{tau:+.3f}** (1: same order).", ""]
-    lines += runs_section([*short.values(), *long.values()],
-                          lambda r: f"{r['tags'].get('bench.model')} epochs={r['params']['epochs']}")  # fmt: skip
+    rows = run_rows([*short.values(), *long.values()],
+                    lambda r: f"{r['tags'].get('bench.model')} epochs={r['params']['epochs']}")  # fmt: skip
+    lines += runs_section(rows)
     lines[2:2] = [*identity(profile, [*short.values(), *long.values()]), ""]
-    return lines
+    return lines, rows
 
 
 def _models(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
@@ -432,15 +452,15 @@ def main() -> None:
     if args.seeds is not None and args.seeds < 1:
         parser.error(f"--seeds: expected at least 1, got {args.seeds}")
     if args.study == "precision":
-        lines = precision(args.profile, args.seeds or 3, args.jobs, models, args.max_run_min)
+        lines, rows = precision(args.profile, args.seeds or 3, args.jobs, models, args.max_run_min)
     elif args.study == "fidelity":
         if len(models) < 2:
             parser.error("--models: fidelity ranks models, it needs at least two")
-        lines = convergence(args.profile, args.seeds or 2, args.jobs, models)
+        lines, rows = convergence(args.profile, args.seeds or 2, args.jobs, models)
     else:
         if len(models) < 2:
             parser.error("--models: budget ranks models, it needs at least two")
-        lines = budget(args.profile, args.factor, args.jobs, models)
+        lines, rows = budget(args.profile, args.factor, args.jobs, models)
     command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])
     lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
                  "time (training the runs it found missing, then timing them alone).")  # fmt: skip
@@ -448,6 +468,10 @@ def main() -> None:
     path = Path(args.out) / args.profile / f"{args.study}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with path.with_suffix(".csv").open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=RUN_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
     print(path.read_text())
 
 

@@ -101,6 +101,7 @@ def smoke_studies(module_trained_store):
     return SimpleNamespace(
         precision=(out / "smoke" / "precision.md").read_text(),
         budget=(out / "smoke" / "budget.md").read_text(),
+        folder=out / "smoke",
         runs=runs,
         new=[r for r in runs if r.info.run_id not in before],
     )
@@ -158,6 +159,18 @@ def test_the_precision_report_applies_the_rule_to_its_runs(smoke_studies):
     verdict = "keep bf16" if faster and studies.keeps_bf16(r2) else "train in fp32"
     why = "bf16 is slower than fp32 on this CPU" if not faster else "the accuracy rule"
     assert f"**{verdict}** ({why}; the profile now uses `amp=off`)" in smoke_studies.precision
+
+
+@pytest.mark.slow
+def test_each_report_names_its_runs_in_a_csv_that_the_export_reads(smoke_studies):
+    from bench.store.runs_io import table_run_ids
+
+    for study in ("precision", "budget"):
+        listed = re.findall(r"\| ([0-9a-f]{32}) \|$", getattr(smoke_studies, study), flags=re.M)
+        assert len(listed) == {"precision": 2 * 2, "budget": 2 * 3}[study]
+        named = table_run_ids(smoke_studies.folder, [study])  # what `bench runs export` reads
+        assert list(named) == listed
+        assert {r.info.run_id for r in smoke_studies.runs} >= set(listed)
 
 
 @pytest.mark.slow
@@ -250,7 +263,7 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
         return out
 
     monkeypatch.setattr(studies, "train_all", fake_train_all)
-    lines = studies.convergence("quick", 2, 1, ("a", "b", "c"))
+    lines, rows = studies.convergence("quick", 2, 1, ("a", "b", "c"))
     assert len(asked) == 3 * 2 * 3  # sides x seeds x models
     assert {tuple(sorted(s.items())) for _, _, s in asked} == {
         (),
@@ -261,3 +274,9 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
     assert "stopped by the rule: 4 of 6 runs" in text
     assert "means **+1.000**" in text and "a > b (0.71)" in text
     assert "converged-a-1" in text  # every run listed with its id
+    # ... and in the rows of fidelity.csv, whose run_ids `bench runs export` reads.
+    assert [r["run_ids"] for r in rows] == [f"{side}-{m}-{s}" for side in ("quick", "converged",
+                                            "wide") for m in "abc" for s in (0, 1)]  # fmt: skip
+    assert rows[6] == {"run": "a epochs=x width=y", "model": "a", "seed": "0",
+                       "test_r2": 0.9, "epochs_trained": "7", "stopped_by": "rule",
+                       "config_hash": "?", "run_ids": "converged-a-0"}  # fmt: skip
