@@ -170,6 +170,8 @@ def _table_files(tmp_path, with_holdout: bool = True):
     (folder / "fidelity.md").write_text("# Fidelity\n\n| Model | R2 quick | R2 long |\n|---|---|"
                                         "---|\n| m1 | 0.5 | 0.7 |\n| m2 | 0.4 | 0.8 |\n\n"
                                         "Kendall's tau: **-1.0**\n")  # fmt: skip
+    (folder / "budget.md").write_text("# Four times the budget\n\n| Model | R2 quick | R2 long |"
+                                      "\n|---|---|---|\n| m1 | 0.6 | 0.9 |\n")  # fmt: skip
     return folder, MemorySource(runs)
 
 
@@ -206,7 +208,11 @@ def test_the_page_has_every_section_its_assets_and_no_network(tmp_path):
     assert page == out / "index.html" and seen == [("1", None), ("holdout", 1)]
     html = page.read_text()
     ids = re.findall(r'<section id="([^"]+)"', html)
-    assert ids == ["table1", "tableholdout_seeds1", "budget", "latency", "fidelity"]
+    # The budget study (budget.md) beside the budget curves: its own id and chart.
+    assert ids == ["table1", "tableholdout_seeds1", "budget", "latency", "fidelity",
+                   "budget-study"]  # fmt: skip
+    assert {"png/budget.png", "png/budget-study.png"} <= set(re.findall(r'<img src="([^"]+)"',
+                                                                        html))  # fmt: skip
     assert (out / "plotly.min.js").stat().st_size > 1_000_000
     for png in re.findall(r'<img src="([^"]+)"', html):
         assert (out / png).is_file(), png

@@ -31,8 +31,10 @@ from bench.report.page import (
 from bench.report.provenance import Checker, apply_checks, check_table, facts
 from bench.report.runs import MlflowSource, ReportTable, SeedRun, Source, read_tables
 
-#: The studies shown when their Markdown is present (benchmarks/studies.py, bench perf train).
-STUDIES = ("fidelity", "precision", "cost")
+#: The studies shown when their Markdown is present (benchmarks/studies.py, bench perf train):
+#: file stem -> section id (the budget study's is not `budget`, the budget curves' section).
+STUDIES = {"fidelity": "fidelity", "budget": "budget-study", "precision": "precision",
+           "cost": "cost"}  # fmt: skip
 #: An MLflow run id as a study's Markdown writes it.
 RUN_ID = re.compile(r"\b[0-9a-f]{32}\b")
 
@@ -196,9 +198,9 @@ def build_report(
     if first is not None:
         sections += [s for s in (budget_section(first, source, out), latency_section(first, out))
                      if s is not None]  # fmt: skip
-    for name in STUDIES:
+    for name, section_id in STUDIES.items():
         if (folder / f"{name}.md").is_file():
-            section = study_section(name, folder / f"{name}.md", out, source)
+            section = study_section(section_id, folder / f"{name}.md", out, source)
             sections += [section] if section is not None else []
     return _write(out, profile, tables, sections)
 
