@@ -200,6 +200,9 @@ def test_pairs_and_sentences_name_what_is_separated(tmp_path):
 
 def test_the_page_has_every_section_its_assets_and_no_network(tmp_path):
     folder, source = _table_files(tmp_path)
+    (folder / "report" / "png").mkdir(parents=True)
+    old = folder / "report" / "png" / "gone-study.png"  # an earlier page's, of a study now gone
+    old.write_bytes(b"\x89PNG")
     seen = []
     page = build_report("smoke", results=tmp_path / "results", source=source,
                         checker=lambda n, split, seeds: seen.append((n, seeds)) or
@@ -216,6 +219,10 @@ def test_the_page_has_every_section_its_assets_and_no_network(tmp_path):
     assert (out / "plotly.min.js").stat().st_size > 1_000_000
     for png in re.findall(r'<img src="([^"]+)"', html):
         assert (out / png).is_file(), png
+    assert not old.exists()  # removed: no section shows it
+    assert sorted(p.name for p in (out / "png").iterdir()) == sorted(
+        png.rsplit("/", 1)[-1] for png in re.findall(r'<img src="([^"]+)"', html)
+    )
     sources = re.findall(r'(?:src|href)="([^"#]+)"', html)
     assert not [s for s in sources if "://" in s], "nothing may come from the network"
     assert 'src="plotly.min.js"' in html and "cdn" not in html.lower()

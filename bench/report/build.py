@@ -215,4 +215,9 @@ def _write(out: Path, profile: str, tables: list[ReportTable], sections: list[Se
     top = header(profile, facts(tables, profile, git_commit(), cpu_model()), tables, sections)
     page = out / "index.html"
     page.write_text(document(f"visforce-bench results ({profile})", top, sections), "utf-8")
+    # An earlier page's image of a section this page no longer has (a study renamed or gone).
+    shown = {(out / s.png).resolve() for s in sections if s.png}
+    for old in sorted((out / "png").glob("*.png")):
+        if old.is_file() and not old.is_symlink() and old.resolve() not in shown:
+            old.unlink()
     return page
