@@ -48,7 +48,9 @@ if not PAGE.is_file():
 def _expected_sections() -> list[str]:
     ids = [path.stem for path, *_ in table_files(RESULTS)]
     ids += ["budget", "latency"]  # both from Table 1, which the quick results hold
-    return ids + [name for name in STUDIES if (RESULTS / f"{name}.md").is_file()]
+    return ids + [
+        section for name, section in STUDIES.items() if (RESULTS / f"{name}.md").is_file()
+    ]
 
 
 @pytest.fixture(scope="module")
