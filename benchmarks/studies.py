@@ -23,10 +23,10 @@ budget: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at t
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
 each report lists its run ids, also in `<study>.csv` beside it (one row per run, a `run_ids`
-column), so that `bench runs export` carries a study's runs with the tables'. A study first resolves all its configurations; those without a
-FINISHED run are trained as the tables train theirs (`bench.tables.parallel`): one local job
-per usable core for a one-thread profile, longest first, `--jobs 1` one after another in this
-process. The inference times are then measured alone (`bench.lifecycle.speed`).
+column), so that `bench runs export` carries a study's runs with the tables'. A study first
+resolves all its configurations; those without a FINISHED run are trained as the tables train
+theirs (`bench.tables.parallel`): one local job per usable core for a one-thread profile,
+longest first, `--jobs 1` one after another in this process. The inference times are then measured alone (`bench.lifecycle.speed`).
 """
 
 from __future__ import annotations
