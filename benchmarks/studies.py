@@ -85,8 +85,16 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
         results.append({**run.data.metrics, **outcome.metrics, "run_id": original_id(run),
-                        "tags": run.data.tags, "params": run.data.params})  # fmt: skip
+                        "tags": run.data.tags, "params": run.data.params,
+                        "epoch_minutes": _epoch_minutes(client, run.info.run_id)})  # fmt: skip
     return results
+
+
+def _epoch_minutes(client, run_id: str) -> float:
+    """The run's training time: its epochs' logged seconds (train and validate), summed over
+    every sitting of a run that was cut off and continued, once per epoch, in minutes."""
+    last = {m.step: m.value for m in client.get_metric_history(run_id, "epoch_seconds")}
+    return sum(last.values()) / 60
 
 
 def identity(profile: str, runs: list[dict]) -> list[str]:
@@ -113,8 +121,8 @@ def identity(profile: str, runs: list[dict]) -> list[str]:
 #: The columns of `<study>.csv`: one row per run a report lists. Its `run_ids` column is what
 #: `bench runs export` reads from every CSV of the results folder, so an export carries a
 #: study's runs with the tables' and `bench runs import` brings the study back.
-RUN_COLUMNS = ("run", "model", "seed", "test_r2", "epochs_trained", "stopped_by", "config_hash",
-               "run_ids")  # fmt: skip
+RUN_COLUMNS = ("run", "model", "seed", "test_r2", "epochs_trained", "stopped_by",
+               "epoch_minutes", "config_hash", "run_ids")  # fmt: skip
 
 
 def run_rows(runs: list[dict], label) -> list[dict]:
@@ -124,6 +132,7 @@ def run_rows(runs: list[dict], label) -> list[dict]:
              "seed": r["tags"].get("bench.seed", "?"), "test_r2": r["test_r2"],
              "epochs_trained": f"{r.get('epochs_trained', float('nan')):.0f}",
              "stopped_by": r["tags"].get("bench.stopped_by", "budget"),
+             "epoch_minutes": f"{r.get('epoch_minutes', float('nan')):.1f}",
              "config_hash": r["tags"].get("bench.config_hash", "?"), "run_ids": r["run_id"]}
             for r in runs]  # fmt: skip
 
@@ -131,12 +140,17 @@ def run_rows(runs: list[dict], label) -> list[dict]:
 def runs_section(rows: list[dict]) -> list[str]:
     """The report's list of its runs (`run_rows`): what each is, its configuration hash and
     run id, how it ended."""
-    lines = ["## Runs", "", "| Run | Seed | Test R2 | Epochs | Stopped by | Configuration hash "
-             "| MLflow run id |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["## Runs", "", "| Run | Seed | Test R2 | Epochs | Stopped by | Training min | "
+             "Configuration hash | MLflow run id |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['run']} | {r['seed']} | {r['test_r2']:.4f} | "
-                     f"{r['epochs_trained']} | {r['stopped_by']} | {r['config_hash']} | "
-                     f"{r['run_ids']} |")  # fmt: skip
+                     f"{r['epochs_trained']} | {r['stopped_by']} | {r['epoch_minutes']} | "
+                     f"{r['config_hash']} | {r['run_ids']} |")  # fmt: skip
+    lines += [
+        "",
+        "Training min: the sum of the run's logged epoch seconds (train and validate, "
+        "at the profile's threads), over every sitting of a run that was continued.",
+    ]
     return lines
 
 

@@ -257,6 +257,7 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
             side = "converged" if "patience" in sets else "wide" if "width" in sets else "quick"
             stopped = "rule" if side == "converged" and model != "c" else "budget"
             out.append({"test_r2": scores[side][model][seed], "epochs_trained": 7.0,
+                        "epoch_minutes": 2.5,
                         "run_id": f"{side}-{model}-{seed}", "params": {"epochs": "x", "width": "y"},
                         "tags": {"bench.model": model, "bench.seed": str(seed),
                                  "bench.stopped_by": stopped}})  # fmt: skip
@@ -279,4 +280,20 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
                                             "wide") for m in "abc" for s in (0, 1)]  # fmt: skip
     assert rows[6] == {"run": "a epochs=x width=y", "model": "a", "seed": "0",
                        "test_r2": 0.9, "epochs_trained": "7", "stopped_by": "rule",
-                       "config_hash": "?", "run_ids": "converged-a-0"}  # fmt: skip
+                       "epoch_minutes": "2.5", "config_hash": "?",
+                       "run_ids": "converged-a-0"}  # fmt: skip
+    assert "| a epochs=x width=y | 0 | 0.9000 | 7 | rule | 2.5 | ? | converged-a-0 |" in text
+
+
+def test_epoch_minutes_count_each_epoch_once_across_the_sittings_of_a_continued_run():
+    class Metric:
+        def __init__(self, step, value):
+            self.step, self.value = step, value
+
+    class Client:
+        def get_metric_history(self, run_id, key):
+            assert (run_id, key) == ("r1", "epoch_seconds")
+            # Epoch 1 logged twice: cut off after logging, then redone by the continuation.
+            return [Metric(0, 30.0), Metric(1, 45.0), Metric(1, 60.0), Metric(2, 90.0)]
+
+    assert studies._epoch_minutes(Client(), "r1") == (30 + 60 + 90) / 60
