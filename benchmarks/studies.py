@@ -26,7 +26,8 @@ each report lists its run ids, also in `<study>.csv` beside it (one row per run,
 column), so that `bench runs export` carries a study's runs with the tables'. A study first
 resolves all its configurations; those without a FINISHED run are trained as the tables train
 theirs (`bench.tables.parallel`): one local job per usable core for a one-thread profile,
-longest first, `--jobs 1` one after another in this process. The inference times are then measured alone (`bench.lifecycle.speed`).
+longest first, `--jobs 1` one after another in this process. The inference times are then
+measured alone (`bench.lifecycle.speed`).
 """
 
 from __future__ import annotations
@@ -141,7 +142,8 @@ def runs_section(rows: list[dict]) -> list[str]:
     """The report's list of its runs (`run_rows`): what each is, its configuration hash and
     run id, how it ended."""
     lines = ["## Runs", "", "| Run | Seed | Test R2 | Epochs | Stopped by | Training min | "
-             "Configuration hash | MLflow run id |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "Configuration hash | MLflow run id |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['run']} | {r['seed']} | {r['test_r2']:.4f} | "
                      f"{r['epochs_trained']} | {r['stopped_by']} | {r['epoch_minutes']} | "
