@@ -28,14 +28,16 @@ _OURS = tuple(
     Column(name, name.upper(), f"test_{name}", in_paper=False)
     for name in ("rmse", "mae", "mse", "r2")
 )
+#: Two configurations of a frame model (what the jobs do is tested, not the network:
+#: resnet50 trains a smoke step in a third of tdl_simplified's time), one of them twice.
 PAR_TABLE = Table(
     number="par",
     caption="Two smoke configurations (test of bench table --jobs).",
     label_header="Run",
     rows=(
-        Row("h", "TDL simplified, window 32", "tdl_simplified"),
-        Row("h_again", "the same run again", "tdl_simplified"),
-        Row("i", "TDL simplified, window 16", "tdl_simplified", window=16),
+        Row("h", "ResNet-50, window 32", "resnet50"),
+        Row("h_again", "the same run again", "resnet50"),
+        Row("i", "ResNet-50, window 16", "resnet50", window=16),
     ),
     columns=_OURS,
     in_paper=False,

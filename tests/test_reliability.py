@@ -51,8 +51,15 @@ def _bench(*argv: str, **kwargs) -> subprocess.Popen:
     )
 
 
-def _smoke(*extra: str) -> list[str]:
-    return ["run", "--model", "tdl_simplified", "--profile", "smoke", *extra]
+def _smoke(*extra: str, model: str = "tdl_simplified") -> list[str]:
+    return ["run", "--model", model, "--profile", "smoke", *extra]
+
+
+#: The model of runs that are not stopped part way: what ends them is tested, not their
+#: network, and resnet50 trains a smoke step in a third of tdl_simplified's time. A run that
+#: is signalled after its first epoch keeps tdl_simplified, whose six epochs last long enough
+#: to be caught in the middle (docs/testing.md, "Which model a test trains").
+CHEAP = "resnet50"
 
 
 def _runs(experiment: str = "visforce-smoke"):
@@ -116,7 +123,7 @@ def test_sigkill_is_found_stale_and_resumed(store, capsys):
 
 @pytest.mark.slow
 def test_a_dead_running_run_is_marked_by_the_next_run(store):
-    config = harness.resolve_config("tdl_simplified", profile="smoke")
+    config = harness.resolve_config(CHEAP, profile="smoke")
     chash = identity.run_identity(config).config_hash
     client = MlflowClient()
     exp_id = harness.experiment_id("visforce-smoke")
@@ -128,7 +135,8 @@ def test_a_dead_running_run_is_marked_by_the_next_run(store):
 
 @pytest.mark.slow
 def test_two_first_runs_on_a_new_store_both_finish(new_store):
-    first, second = _bench(*_smoke("--seed", "1")), _bench(*_smoke("--seed", "2"))
+    first = _bench(*_smoke("--seed", "1", model=CHEAP))
+    second = _bench(*_smoke("--seed", "2", model=CHEAP))
     results = [p.communicate(timeout=600) for p in (first, second)]
     for process, (_, err) in zip((first, second), results):
         assert process.returncode == 0, err
@@ -140,7 +148,7 @@ def test_two_first_runs_on_a_new_store_both_finish(new_store):
 
 @pytest.mark.slow
 def test_identical_configurations_at_once_train_once(store):
-    first, second = _bench(*_smoke()), _bench(*_smoke())
+    first, second = _bench(*_smoke(model=CHEAP)), _bench(*_smoke(model=CHEAP))
     outs = [p.communicate(timeout=600) for p in (first, second)]
     assert [p.returncode for p in (first, second)] == [0, 0], outs
     (run,) = _runs()  # one FINISHED run, not two

@@ -15,6 +15,11 @@ from bench.lifecycle import harness
 from bench.registry import create_model
 from bench.train import TrainState, build_schedule
 
+#: The model of the runs whose stopping, schedule and resume are tested, not their network:
+#: resnet50 (a frame model) trains a smoke step in a third of tdl_simplified's time
+#: (docs/testing.md, "Which model a test trains").
+CHEAP = "resnet50"
+
 
 def _record(epoch: int, val_loss: float) -> dict:
     return {"epoch": epoch, "val_loss": val_loss, "epoch_seconds": 1.0}
@@ -63,7 +68,7 @@ def test_cosine_and_onecycle_schedules():
 @pytest.mark.slow
 def test_a_run_logs_how_it_stopped_and_its_history_agrees(store):
     config = harness.resolve_config(
-        "tdl_simplified", profile="smoke", sets={"epochs": 6, "patience": 1, "min_delta": 0.0}
+        CHEAP, profile="smoke", sets={"epochs": 6, "patience": 1, "min_delta": 0.0}
     )
     outcome = harness.run(config, progress=False)
     run = MlflowClient().get_run(outcome.run_id)
@@ -88,7 +93,7 @@ def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypat
     import bench.train
 
     sets = {"epochs": 3, "schedule": "onecycle"}
-    config = harness.resolve_config("tdl_simplified", profile="smoke", sets=sets)
+    config = harness.resolve_config(CHEAP, profile="smoke", sets=sets)
     whole = harness.run(config, progress=False).metrics
     real, calls = bench.train.train_one_epoch, {"n": 0}
 
