@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -54,6 +55,9 @@ def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(request
     # What `log_force_model` declares, and MLflow's own pin, which `log_model` adds to it.
     declared.write_text("\n".join([f"mlflow=={mlflow.__version__}", *pip_requirements()]) + "\n")
     env_dir = outside / "env"
+    # About 4.4 GB (torch and its CUDA libraries): removed after the test, since pytest keeps
+    # the temporary folders of the last three test runs.
+    request.addfinalizer(lambda: shutil.rmtree(env_dir, ignore_errors=True))
     subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True)
     python, mlflow_cli = env_dir / "bin" / "python", env_dir / "bin" / "mlflow"
     clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
