@@ -122,7 +122,7 @@ def test_a_table_continues_a_run_that_a_stop_cut_off(store, monkeypatch, capsys)
     left; a checkpoint that fails its check is named and passed over."""
     import bench.train
 
-    config = harness.resolve_config("resnet50", profile="smoke", sets={"epochs": 3})
+    config = harness.resolve_config(CHEAP, profile="smoke", sets={"epochs": 3})
     real, calls = bench.train.train_one_epoch, {"n": 0}
 
     def counted(*args, **kwargs):
