@@ -106,6 +106,26 @@ def load_model_files(files: list[str]) -> None:
         os.environ[registry.MODEL_FILES_ENV] = os.pathsep.join(loaded)
 
 
+def put_kernels_in_force(args: argparse.Namespace) -> str | None:
+    """Put the CPU kernels of the command's runs in force before anything loads torch
+    (`bench.kernels`): its `--set cpu_isa=...`, else its profile's. A command without a
+    profile trains nothing and is left alone, and so is a process whose torch is already
+    loaded (a run there is checked by `bench.kernels.verify` before it trains). Returns the
+    one-line note of an overridden environment, or None; raises KernelError (one line) for a
+    CPU below the setting."""
+    from bench import kernels
+    from bench.config import PROFILES, parse_sets
+
+    profile = getattr(args, "profile", None)
+    if profile not in PROFILES or kernels.torch_loaded():
+        return None
+    sets = getattr(args, "set", None)
+    isa = parse_sets(sets if isinstance(sets, list) else None).get(
+        "cpu_isa", PROFILES[profile].cpu_isa
+    )
+    return kernels.put_in_force(isa)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run `bench ARGS...`; returns the exit status. The arguments are parsed before any
     model file is loaded: `--help` and a refused argument need no model, and loading one
@@ -120,6 +140,13 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # --help (0), or a refused argument (2): argparse said why
         return exit_.code if isinstance(exit_.code, int) else 2
+    try:
+        note = put_kernels_in_force(args)
+    except ValueError as err:  # bench.kernels.KernelError: a CPU below the run's kernels
+        print(f"bench: {err}", file=sys.stderr)
+        return 2
+    if note:
+        print(note, file=sys.stderr)
     try:
         load_model_files(files)
     except (ValueError, ImportError) as err:  # ImportError: bench.registry.ModelFileError

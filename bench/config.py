@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
+from bench.kernels import CPU_ISAS, FLOOR, hash_value
+
 #: Largest window in use: targets are the frames with this many frames behind them, so window
 #: 16 and window 32 runs see the same train/val/test targets (docs/architecture.md, "Splits").
 MAX_WINDOW = 32
@@ -222,6 +224,13 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     Setting("threads", "int", Constraint("int", 1), "CPU threads of a run (a profile without "
             "one: OMP_NUM_THREADS, else the cores this process may use)", default=1,
             profiles={"smoke": 1, "quick": 1}, fallback=default_threads, in_name=False),
+    # The CPU kernels (ATen's capability, oneDNN's ISA): an AVX-512 host trains another
+    # model than an AVX2 one from the same seed, so the set is part of the result, hashed
+    # (native: with the host's capability) and put in force before torch loads
+    # (`bench.kernels`). The committed profiles pin the x86-64 floor; paper takes the host's.
+    Setting("cpu_isa", "str", Constraint("choice", choices=CPU_ISAS), "CPU kernels of a run: "
+            "avx2 (the x86-64 floor) | avx512 | native (the host's own)", default=FLOOR,
+            profiles={"smoke": FLOOR, "quick": FLOOR, "paper": "native"}),
     # BatchNorm statistics are per rank, so the result depends on it; hashed like threads.
     Setting("world_size", "int", Constraint("int", 1), "processes of one DDP run (torchrun's "
             "WORLD_SIZE)", default=1, settable=False, fallback=_world_size),
@@ -395,6 +404,7 @@ def config_hash(config: RunConfig, *, data_hash: str, code: str) -> str:
     payload = {k: v for k, v in config.to_dict().items() if k not in NOT_HASHED}
     if not payload["data"].startswith("synthetic:"):
         payload["data"] = None  # a dataset is identified by its content, not its path
+    payload["cpu_isa"] = hash_value(payload["cpu_isa"])  # native: the host's kernels
     payload["data_hash"] = data_hash
     payload["code_version"] = code
     text = json.dumps(payload, sort_keys=True, default=str)

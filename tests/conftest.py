@@ -22,7 +22,15 @@ import textwrap
 from pathlib import Path
 
 import pytest
-import stores  # tests/stores.py (rootdir-relative: tests/ is on sys.path)
+
+from bench.kernels import FLOOR, put_in_force
+
+# The kernels of the profiles the tests train (smoke), in force before anything imports
+# torch: this process's runs and every subprocess a test starts compute with them, as a
+# `bench` command's would (bench.kernels).
+put_in_force(FLOOR)
+
+import stores  # noqa: E402  tests/stores.py (rootdir-relative: tests/ is on sys.path)
 
 #: Fixtures whose first use trains the smoke tables: a test asking for one is slow.
 TRAINED_FIXTURES = frozenset(

@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import pytest
 
+from bench import kernels
 from bench.config import (
     CONSTRAINTS,
     NOT_HASHED,
@@ -95,7 +96,7 @@ def test_flatten_model_args():
 KEYS = (
     "model profile data window split seed epochs batch_size lr image_size width target_stride "
     "weight_decay dropout train_fraction augment rotation_deg shift amp channels_last patience "
-    "min_delta schedule allow_gaps data_seed timing_repeats threads world_size sync_bn "
+    "min_delta schedule allow_gaps data_seed timing_repeats threads cpu_isa world_size sync_bn "
     "model_args device num_workers"
 ).split()
 
@@ -103,17 +104,17 @@ KEYS = (
 @pytest.mark.parametrize(
     ("arguments", "expected"),
     [
-        ({"model": "tdl_simplified", "profile": "smoke"}, "8de7d07898e6d0558f0f"),
+        ({"model": "tdl_simplified", "profile": "smoke"}, "a2354e25acaa32c49cf4"),
         (
             {"model": "tdl_full", "profile": "quick",
              "sets": {"lr": 0.01, "amp": "off", "alpha": 8, "beta": 2}},
-            "faa78668e0ac7ef3bbf8",  # quick at 32 px, width 0.125, a 12-epoch budget
+            "a7f42578d42cce2193a7",  # quick at 32 px, width 0.125, a 12-epoch budget
         ),
         (
             {"model": "tdl_simplified", "profile": "paper", "window": 16, "seed": 3,
              "split": "grouped", "sets": {"schedule": "cosine", "train_fraction": 0.5,
                                           "gamma": 0.25}},
-            "19e643071f5ca8be9372",
+            "544f4aa40605859fb7f5",
         ),
     ],
 )  # fmt: skip
@@ -122,6 +123,9 @@ def test_hashes_of_known_configurations_are_pinned(monkeypatch, arguments, expec
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the paper profile takes the thread count
     monkeypatch.delenv("WORLD_SIZE", raising=False)
+    # The paper profile's cpu_isa=native is hashed with the host's kernels: an AVX-512 one here.
+    monkeypatch.setattr(kernels, "host_capability", lambda *args, **kwargs: "AVX512")
+    monkeypatch.setattr(kernels.platform, "machine", lambda: "x86_64")
     config = resolve_config(**arguments)
     assert list(config.to_dict()) == KEYS
     assert config_hash(config, data_hash="x", code="y") == expected

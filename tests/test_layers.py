@@ -29,6 +29,7 @@ LAYERS: tuple[tuple[str, int, tuple[str, ...]], ...] = (
         "bench", "bench.config", "bench.paths", "bench.runtime", "bench.distributed",
         "bench.timing", "bench.evaluate", "bench.train", "bench.data", "bench.fingerprint",
         "bench.figures", "bench.profiles_text", "bench.processes", "bench.arguments",
+        "bench.kernels",
     )),
     ("storage", 2, ("bench.store", "bench.force_model")),
     ("a run", 3, ("bench.lifecycle",)),

@@ -211,3 +211,58 @@ def test_export_refuses_a_table_naming_a_run_the_store_lacks(exported, tmp_path)
         export_runs("smoke", tmp_path)
     with pytest.raises(ValueError, match="no table CSV names a run"):
         export_runs("quick", tmp_path)
+
+
+def _inputs(run) -> list[tuple]:
+    return sorted((i.dataset.name, i.dataset.digest, i.dataset.source_type, i.dataset.source,
+                   tuple(sorted((t.key, t.value) for t in i.tags)))
+                  for i in run.inputs.dataset_inputs)  # fmt: skip
+
+
+def test_an_imported_run_keeps_its_dataset_input(exported, empty_store):
+    original = _inputs(exported.original)
+    (name, digest, source_type, source, tags) = original[0]
+    assert len(original) == 1 and name == "synthetic-smoke" and source_type == "local"
+    data_hash = exported.original.data.tags["bench.data_hash"]
+    assert digest == data_hash[:16] and ("bench.data_hash", data_hash) in tags
+    assert main(["runs", "import", str(exported.folder)]) == 0
+    (imported,) = _all_runs()
+    # What the MLflow UI's Dataset column shows: the same input, its folder as the dataset's
+    # reference (an export names no path of this machine).
+    assert _inputs(MlflowClient().get_run(imported.info.run_id)) == [
+        (name, digest, source_type, json.dumps({"uri": f"{name}@{data_hash[:12]}"}), tags)
+    ]
+
+
+def test_an_export_without_inputs_gets_them_from_the_runs_tags(exported, empty_store):
+    folder = _copy(exported, empty_store)
+    path = folder / exported.run_id / "run.json"
+    meta = json.loads(path.read_text())
+    del meta["inputs"]  # as exported before inputs were
+    path.write_text(json.dumps(meta))
+    assert main(["runs", "import", str(folder)]) == 0
+    (imported,) = _all_runs()
+    data_hash = meta["tags"]["bench.data_hash"]
+    assert _inputs(MlflowClient().get_run(imported.info.run_id)) == [(
+        "synthetic-smoke", data_hash[:16], "local",
+        json.dumps({"uri": f"synthetic-smoke@{data_hash[:12]}"}),
+        (("bench.data_hash", data_hash), ("mlflow.data.context", "random")),
+    )]  # fmt: skip
+
+
+def test_a_table_rendered_from_imported_runs_logs_nothing_on_them(exported, empty_store):
+    assert main(["runs", "import", str(exported.folder)]) == 0
+    (imported,) = _all_runs()
+    client = MlflowClient()
+    before = {k: len(client.get_metric_history(imported.info.run_id, k))
+              for k in imported.data.metrics}  # fmt: skip
+    assert before["infer_ms_per_sample_b1"] == 1
+    # `bench table` trains what is missing (nothing here) and times the runs without timing
+    # (none: the imported run came with its figures, though not with the host that took them).
+    out = empty_store / "rendered"
+    assert main(["table", "3", "--profile", "smoke", "--out", str(out)]) == 0
+    after = client.get_run(imported.info.run_id)
+    assert after.data.metrics == imported.data.metrics
+    assert {k: len(client.get_metric_history(imported.info.run_id, k))
+            for k in after.data.metrics} == before  # fmt: skip
+    assert "bench.timing_host" not in after.data.tags

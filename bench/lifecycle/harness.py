@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from bench import kernels
 from bench.config import RunConfig, flatten
 from bench.lifecycle.describe import describe_new_run, run_name
 from bench.lifecycle.host import cpu_kernels, library_versions, resolve_device_type
@@ -199,6 +200,7 @@ def run(
         if resume_killed and resume is None and not force and dist.world == 1:
             # No FINISHED run: a KILLED one whose checkpoint verifies (checked there) goes on.
             resume = _continued_run(exp_id, chash)
+        kernels.verify(config.cpu_isa)  # before training: refused in one line otherwise
         runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads,
                                  dist)  # fmt: skip
         if config.sync_bn and runtime.device.type != "cuda":
@@ -218,6 +220,7 @@ def _follow_rank_zero(config: RunConfig, dist, resume: str | None) -> RunOutcome
     run_id = dist.broadcast(None)
     if run_id is None:
         return RunOutcome("", "FINISHED", True, {})
+    kernels.verify(config.cpu_isa)
     data = prepare_data(config, progress=False)
     decode_frames(config, data, progress=False)
     runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads,

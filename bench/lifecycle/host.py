@@ -45,16 +45,12 @@ LIBRARIES = ("torch", "torchvision", "numpy", "opencv-python-headless", "mlflow"
 
 
 def cpu_kernels() -> str:
-    """Which CPU kernels compute a run on this machine: ATen's CPU capability (AVX512, AVX2,
-    ...) and oneDNN's ISA limit, `ONEDNN_MAX_CPU_ISA` (its default: the best the CPU has).
+    """Which CPU kernels compute a run in this process: ATen's CPU capability (AVX512, AVX2,
+    ...) and oneDNN's ISA limit, `ONEDNN_MAX_CPU_ISA` (its default: the best the CPU has);
+    `bench.kernels.in_force`. A run's `cpu_isa` setting decides them (`bench.kernels`)."""
+    from bench.kernels import in_force
 
-    The same seeded run gives the same numbers to the last digit only with the same kernels:
-    a CPU with AVX-512 reproduces the runs of one without under ATEN_CPU_CAPABILITY=avx2
-    ONEDNN_MAX_CPU_ISA=AVX2 (docs/architecture.md "Reproducing a run")."""
-    import torch
-
-    onednn = os.environ.get("ONEDNN_MAX_CPU_ISA") or "default"
-    return f"aten {torch.backends.cpu.get_cpu_capability()}; onednn {onednn}"
+    return in_force()
 
 
 def library_versions() -> str:

@@ -31,8 +31,11 @@ TIMING_BATCH_SIZES = (1, 32)
 
 def timing_key(config) -> str:
     """What an inference time depends on, hashed: model and its arguments, input size,
-    precision, memory format, threads, device, repeats, batch sizes, the host CPU and torch."""
+    precision, memory format, threads, CPU kernels, device, repeats, batch sizes, the host
+    CPU and torch."""
     import torch
+
+    from bench.kernels import hash_value
 
     payload = {
         "model": config.model, "model_args": config.model_args, "window": config.window,
@@ -40,6 +43,7 @@ def timing_key(config) -> str:
         "channels_last": config.channels_last, "threads": config.threads,
         "device": resolve_device_type(config.device), "repeats": config.timing_repeats,
         "batch_sizes": TIMING_BATCH_SIZES, "cpu": cpu_model(), "torch": torch.__version__,
+        "cpu_isa": hash_value(config.cpu_isa),
     }  # fmt: skip
     text = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -97,11 +101,18 @@ def measure_alone(config, runtime=None, model=None) -> tuple[dict[str, float], d
     return figures, tags
 
 
+def has_timing(run) -> bool:
+    """Whether `run` holds every timing metric."""
+    return all(m in run.data.metrics for m in TIMING_METRICS)
+
+
 def time_runs(configs: Iterable, *, experiment: str | None = None, say=print) -> int:
     """Time every configuration in `configs` whose FINISHED run has no inference time yet,
     one timing configuration at a time, and log the figures to each such run. A timing
-    already taken on this host for the same timing key is reused. Returns how many
-    measurements were taken."""
+    already taken on this host for the same timing key is reused. A run that has its timing
+    is never timed again, wherever it was taken: an imported run (whose export leaves out
+    the timing host) keeps the figures it came with. Returns how many measurements were
+    taken."""
     import mlflow
 
     from bench.lifecycle.identity import find_run
@@ -119,10 +130,8 @@ def time_runs(configs: Iterable, *, experiment: str | None = None, say=print) ->
     for key, members in groups.items():
         host = socket.gethostname()
         timed = [r for _, r in members if r.data.tags.get("bench.timing_host") == host
-                 and all(m in r.data.metrics for m in TIMING_METRICS)
-                 and r.data.tags.get("bench.timing_key") == key]  # fmt: skip
-        timed_ids = {r.info.run_id for r in timed}
-        untimed = [r for _, r in members if r.info.run_id not in timed_ids]
+                 and has_timing(r) and r.data.tags.get("bench.timing_key") == key]  # fmt: skip
+        untimed = [r for _, r in members if not has_timing(r)]
         if not untimed:
             continue
         if timed:

@@ -50,6 +50,8 @@ def redact_run(meta: dict, description: dict | None) -> dict:
     out["tags"] = {k: redact_text(v, dataset) for k, v in meta["tags"].items()
                    if k not in HOST_TAGS}  # fmt: skip
     out["params"] = {k: redact_text(v, dataset) for k, v in meta["params"].items()}
+    if "inputs" in meta:  # a dataset input's source is the dataset's folder
+        out["inputs"] = redact_json(meta["inputs"], dataset)
     return out
 
 

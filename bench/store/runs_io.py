@@ -4,7 +4,8 @@ A committed table (`results/<profile>/tableN.csv`) names its runs (`run_ids`). `
 writes each of them to `results/<profile>/runs/<run id>/`:
 
 - `run.json`: experiment, run name, status, start and end times, params, tags (without this
-  machine's paths and process ids, `MACHINE_TAGS`), the list of exported artifacts;
+  machine's paths and process ids, `MACHINE_TAGS`), the list of exported artifacts, the
+  dataset inputs (`bench.store.inputs`);
 - `metrics.csv`: every metric's whole history (`key,value,step,timestamp`);
 - `artifacts/`: `config.json`, `predictions.csv`, `trace.csv` and the split manifest (when
   small); never weights, logged models or figures, which can be regenerated or retrained;
@@ -33,6 +34,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.store import inputs
 from bench.store.redact import redact_folder
 from bench.store.runs_check import metric_problem, non_finite, refuse_links, run_problems
 
@@ -191,6 +193,7 @@ def _export_run(client, original: str, run, folder: Path, keep_host: bool = Fals
         "params": dict(run.data.params),
         "tags": tags,
         "artifacts": exported,
+        "inputs": inputs.exported(run),
     }
     (folder / "run.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     with (folder / "metrics.csv").open("w", newline="", encoding="utf-8") as handle:
@@ -296,6 +299,8 @@ def _check_meta(path: Path, meta) -> None:
         raise ValueError(f"{path}: field 'experiment' is empty: an imported run needs one")
     if meta["format"] != FORMAT:
         raise ValueError(f"{path}: format {meta['format']!r}, expected {FORMAT!r}")
+    if "inputs" in meta:  # optional: exports made before inputs were exported have none
+        inputs.check(path, meta["inputs"])
     if meta["status"] not in ENDED:
         raise ValueError(f"{path}: status {meta['status']!r}, expected one of {ENDED}")
     for name in ("params", "tags"):
@@ -394,6 +399,7 @@ def _import_run(client, run: ExportedRun, exp_id: str) -> str:
                              tags=tag_list[start : start + _BATCH_PARAMS])  # fmt: skip
         for start in range(0, len(metrics), _BATCH_METRICS):
             client.log_batch(run_id, metrics=metrics[start : start + _BATCH_METRICS])
+        inputs.log(client, run_id, meta)  # the UI's Dataset column
         for name in meta["artifacts"]:
             parent = str(Path(name).parent)
             client.log_artifact(run_id, str(run.folder / "artifacts" / name),

@@ -212,6 +212,7 @@ def _check_row(
     codes = _per_seed(record.get("code_versions", ""), seeds)
     datas = _per_seed(record.get("data_hashes", ""), seeds)
     counts = _per_seed(record.get("threads", ""), seeds)
+    kernels = _per_seed(record.get("cpu_kernels", ""), seeds)
     problems = []
     for seed, chash in enumerate(committed):
         if not chash:
@@ -227,7 +228,22 @@ def _check_row(
         if now != chash:
             why = _what_changed(codes[seed], code, datas[seed], data_hash)
             problems.append(f"seed {seed}: {why}")
+        other = _other_kernels(kernels[seed], book(count).profile.cpu_isa)
+        if other:
+            problems.append(f"seed {seed}: {other}")
     return (False, f"stale ({'; '.join(problems)})") if problems else (True, "current")
+
+
+def _other_kernels(recorded: str, cpu_isa: str) -> str | None:
+    """Why a seed's run, trained with the CPU kernels `recorded` (its `bench.cpu_kernels`),
+    is not the run its configuration gives here, or None (the same kernels, or none
+    recorded: such a row is judged by its hash alone)."""
+    from bench.kernels import expected
+
+    want = expected(cpu_isa)
+    if not recorded or recorded == want:
+        return None
+    return f"trained with other CPU kernels ({recorded}; cpu_isa={cpu_isa} computes with {want})"
 
 
 def _what_changed(old_code: str, code: str, old_data: str, data: str) -> str:

@@ -31,6 +31,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from bench.kernels import in_force, verify
 from bench.lifecycle.host import cpu_model
 
 #: A run's cost outside its epochs: start-up, data preparation, the frame cache check, MLflow
@@ -163,6 +164,7 @@ def measure_step(
     from bench.runtime import Runtime
     from bench.train import build_model, build_optimizer, predict, train_one_epoch
 
+    verify(config.cpu_isa)  # measured with the kernels its runs train with
     runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads)
     model = build_model(config, runtime)
     optimizer = build_optimizer(config, model)
@@ -322,7 +324,8 @@ def _render_header(plan: TablePlan, settings: dict, load: tuple[float, float]) -
         "",
         f"Measured by `bench perf train --profile {plan.profile}` on {time.strftime('%Y-%m-%d')}: "
         f"host CPU {cpu_model()} ({os.cpu_count()} cores), torch {torch.__version__}, "
-        f"threads per run {settings['threads']}, precision {settings['amp']}, "
+        f"threads per run {settings['threads']}, CPU kernels {in_force()} (cpu_isa "
+        f"{settings.get('cpu_isa', '?')}), precision {settings['amp']}, "
         f"channels_last {settings['channels_last']}; load average {load[0]:.2f} before, "
         f"{load[1]:.2f} after the measurement"
         + (" (**above one per core: the figures are unreliable**)." if loaded else "."),

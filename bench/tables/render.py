@@ -97,10 +97,12 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile
 
 
 #: Per seed, in seed order, joined with ";": which run a row read and what that run was
-#: (its configuration hash, code fingerprint and data hash), so that a committed table names
-#: its runs and `bench table --check` can tell whether the code or the data has moved on.
+#: (its configuration hash, code fingerprint, data hash and the CPU kernels it computed
+#: with), so that a committed table names its runs and `bench table --check` can tell
+#: whether the code, the data or the kernels have moved on.
 IDENTITY_COLUMNS = {"run_ids": "", "config_hashes": "bench.config_hash",
-                    "code_versions": "bench.code_version", "data_hashes": "bench.data_hash"}  # fmt: skip
+                    "code_versions": "bench.code_version", "data_hashes": "bench.data_hash",
+                    "cpu_kernels": "bench.cpu_kernels"}  # fmt: skip
 
 
 def _identity(result: RowResult) -> dict[str, Any]:
