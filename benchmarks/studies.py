@@ -42,11 +42,17 @@ import time
 from pathlib import Path
 
 from bench.config import PROFILES
-from bench.lifecycle import harness
-from bench.lifecycle.identity import find_run
-from bench.store.runs_io import original_id
-from bench.store.tracking import git_commit
-from bench.tables import parallel
+from bench.kernels import FLOOR, put_in_force
+
+# The quick profile's CPU kernels, in force before anything below loads torch: the studies
+# train in this process, as `bench` would (bench.kernels).
+put_in_force(FLOOR)
+
+from bench.lifecycle import harness  # noqa: E402
+from bench.lifecycle.identity import find_run  # noqa: E402
+from bench.store.runs_io import original_id  # noqa: E402
+from bench.store.tracking import git_commit  # noqa: E402
+from bench.tables import parallel  # noqa: E402
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")

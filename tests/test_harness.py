@@ -47,9 +47,9 @@ def test_run_logs_everything_and_metrics_match_predictions(module_store, capsys)
         "bench.libraries",
     ):
         assert tags.get(tag), tag
-    assert (
-        tags["bench.cpu_kernels"].startswith("aten ") and "; onednn " in tags["bench.cpu_kernels"]
-    )
+    # The smoke profile pins the x86-64 floor (bench.kernels), and the run computed with it.
+    assert tags["bench.cpu_kernels"] == "aten AVX2; onednn AVX2" and params["cpu_isa"] == "avx2"
+    assert tags["bench.cpu"]
     assert tags["bench.libraries"].startswith("python ") and "; torch " in tags["bench.libraries"]
     assert tags["bench.model"] == "tdl_simplified" and tags["bench.profile"] == "smoke"
     assert params["window"] == "32" and params["batch_size"] == "8" and params["epochs"] == "2"

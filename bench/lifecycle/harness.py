@@ -28,7 +28,7 @@ import pandas as pd
 from bench import kernels
 from bench.config import RunConfig, flatten
 from bench.lifecycle.describe import describe_new_run, run_name
-from bench.lifecycle.host import cpu_kernels, library_versions, resolve_device_type
+from bench.lifecycle.host import cpu_kernels, cpu_model, library_versions, resolve_device_type
 from bench.lifecycle.identity import run_identity
 from bench.lifecycle.preflight import (
     check_model_output,
@@ -321,6 +321,7 @@ def _tags(config: RunConfig, data: PreparedData, runtime, chash: str, code: str,
         "bench.torch_version": torch.__version__,
         "bench.threads": str(torch.get_num_threads()),
         "bench.cpu_kernels": cpu_kernels(),
+        "bench.cpu": cpu_model(),
         "bench.libraries": library_versions(),
         "bench.checkpoint": str(checkpoint_path(run_id)),
         "bench.resume_command": resume_command(config, run_id),
