@@ -36,9 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.kernels import FLOOR
-from bench.kernels import VARIABLES as KERNEL_VARIABLES
-from bench.kernels import environment as kernel_environment
+from bench import kernels
 from bench.lifecycle.host import available_cores
 from bench.store.tracking import experiment_name
 from bench.tables.declarations import Row, Table
@@ -190,11 +188,9 @@ def train_job(job: Job) -> dict[str, Any]:
             "reused": bool(outcome.reused)}  # fmt: skip
 
 
-def job_environment(threads: int, cpu_isa: str = FLOOR) -> dict[str, str]:
-    """What every job must see: the tracking store and cache of this process (as absolute
-    names, since a job's working directory may differ), its model files, its threads and
-    the CPU kernels of its runs (`bench.kernels`: in force before the job loads torch; a
-    variable `cpu_isa` leaves unset is unset in the job's setup, `make_executor`)."""
+def job_environment(threads: int, cpu_isa: str = kernels.FLOOR) -> dict[str, str]:
+    """What every job must see: this process's tracking store and cache (absolute: a job's
+    working directory may differ), model files, threads and its runs' CPU kernels."""
     import mlflow
 
     from bench.paths import cache_root
@@ -202,7 +198,7 @@ def job_environment(threads: int, cpu_isa: str = FLOOR) -> dict[str, str]:
 
     env = {"MLFLOW_TRACKING_URI": _absolute_uri(mlflow.get_tracking_uri()),
            "VISFORCE_CACHE": str(cache_root().resolve()), "OMP_NUM_THREADS": str(threads)}  # fmt: skip
-    env.update({k: v for k, v in kernel_environment(cpu_isa).items() if v is not None})
+    env.update({k: v for k, v in kernels.environment(cpu_isa).items() if v is not None})
     if os.environ.get(MODEL_FILES_ENV):
         env[MODEL_FILES_ENV] = os.environ[MODEL_FILES_ENV]
     return env
@@ -276,7 +272,7 @@ def make_executor(options: ParallelOptions, folder: Path, env: dict[str, str], t
     import submitit
 
     setup = [f"export {name}={shlex.quote(value)}" for name, value in sorted(env.items())]
-    setup += [f"unset {name}" for name in KERNEL_VARIABLES if name not in env]  # cpu_isa=native
+    setup += [f"unset {name}" for name in kernels.VARIABLES if name not in env]  # native
     if options.executor == "local":
         executor = submitit.LocalExecutor(folder=folder)
         params: dict[str, Any] = {"timeout_min": options.time_limit_min}
