@@ -142,3 +142,16 @@ def test_check_tells_a_row_trained_with_other_kernels():
     assert _other_kernels("aten AVX512; onednn default", "avx2") == (
         "trained with other CPU kernels (aten AVX512; onednn default; cpu_isa=avx2 computes "
         "with aten AVX2; onednn AVX2)")  # fmt: skip
+
+
+@pytest.mark.slow  # a job process that loads torch: about 7 s
+@pytest.mark.skipif(kernels.host_capability() == "DEFAULT", reason="a CPU without AVX2")
+def test_a_submitit_job_computes_with_the_tables_kernels_whatever_its_parent_has(
+    tmp_path, monkeypatch
+):
+    from bench.tables.parallel import ParallelOptions, job_environment, make_executor
+
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "default")  # the parent's environment says else
+    executor = make_executor(ParallelOptions(jobs=1), tmp_path, job_environment(1, "avx2"), 1)
+    job = executor.submit(kernels.in_force)
+    assert job.result() == "aten AVX2; onednn AVX2"
