@@ -159,89 +159,89 @@ _FRACTION = Constraint("number", 0, 1, high_open=True)
 
 #: Every setting, in `RunConfig`'s field order (those without a default first).
 SETTINGS: dict[str, Setting] = {s.name: s for s in (
-    Setting("model", "str", None, "the registered model to train", settable=False),
-    Setting("profile", "str", None, "the profile of the run's scale", settable=False),
-    Setting("data", "str", None, 'a dataset folder, or "synthetic:<profile>:seed<N>"',
+    Setting("model", "str", None, help="the registered model to train", settable=False),
+    Setting("profile", "str", None, help="the profile of the run's scale", settable=False),
+    Setting("data", "str", None, help='a dataset folder, or "synthetic:<profile>:seed<N>"',
             settable=False, in_name=False),
-    Setting("synth", "str", None, "the synthetic dataset profile used when no --data is given",
+    Setting("synth", "str", None, help="the synthetic dataset profile used when no --data is given",
             profiles={name: name for name in PROFILE_NAMES}, run=False),
-    Setting("window", "int", Constraint("int", 1, MAX_WINDOW), "frames per clip",
+    Setting("window", "int", Constraint("int", 1, MAX_WINDOW), help="frames per clip",
             profiles=_every(32), in_name=False),  # the run name's head shows it
-    Setting("split", "str", None, "random | grouped | condition:KEY=VALUE", settable=False),
-    Setting("seed", "int", Constraint("int", 0), "the training seed", in_name=False),
-    Setting("seeds", "int", Constraint("int", 1), "training seeds a table reports (mean +- std "
+    Setting("split", "str", None, help="random | grouped | condition:KEY=VALUE", settable=False),
+    Setting("seed", "int", Constraint("int", 0), help="the training seed", in_name=False),
+    Setting("seeds", "int", Constraint("int", 1), help="training seeds a table reports (mean +- std "
             "over seeds 0..seeds-1)", default=1, profiles={"quick": 3}, run=False),
     # The budget. quick's is sized by the cost model (results/quick/cost.md): Table 1, three
     # seeds, one thread per run, in at most 45 minutes on 2 cores even if every run used it.
-    Setting("epochs", "int", Constraint("int", 1), "the epoch budget",
+    Setting("epochs", "int", Constraint("int", 1), help="the epoch budget",
             profiles={"smoke": 2, "quick": 12, "paper": 200}),
-    Setting("batch_size", "int", Constraint("int", 1), "clips per global batch",
+    Setting("batch_size", "int", Constraint("int", 1), help="clips per global batch",
             profiles={"smoke": 8, "quick": 32, "paper": 32}),
-    Setting("lr", "float", _POSITIVE, "Adam's learning rate", profiles=_every(1e-3)),
-    Setting("image_size", "int", Constraint("int", 16), "frame height and width, in pixels",
+    Setting("lr", "float", _POSITIVE, help="Adam's learning rate", profiles=_every(1e-3)),
+    Setting("image_size", "int", Constraint("int", 16), help="frame height and width, in pixels",
             profiles={"smoke": 32, "quick": 32, "paper": 112}),
-    Setting("width", "float", _POSITIVE, "multiplier on every channel and hidden size",
+    Setting("width", "float", _POSITIVE, help="multiplier on every channel and hidden size",
             profiles={"smoke": 0.125, "quick": 0.125, "paper": 1.0}),
-    Setting("target_stride", "int", Constraint("int", 1), "lambda of paper Eq. 3: every "
+    Setting("target_stride", "int", Constraint("int", 1), help="lambda of paper Eq. 3: every "
             "lambda-th valid target frame", profiles={"smoke": 2, "quick": 8, "paper": 1}),
-    Setting("weight_decay", "float", Constraint("number", 0), "Adam's weight decay",
+    Setting("weight_decay", "float", Constraint("number", 0), help="Adam's weight decay",
             default=0.0),
     Setting("dropout", "float | None", Constraint("number", 0, 1, high_open=True, optional=True),
-            "dropout of the model (none: the model's own default)", default=None),
+            help="dropout of the model (none: the model's own default)", default=None),
     Setting("train_fraction", "float", Constraint("number", 0, 1, low_open=True),
-            "Table 1 (f): a seeded subset of the training targets", default=1.0),
-    Setting("augment", "bool", Constraint("bool"), "the paper's hybrid augmentation "
+            help="Table 1 (f): a seeded subset of the training targets", default=1.0),
+    Setting("augment", "bool", Constraint("bool"), help="the paper's hybrid augmentation "
             "(Sec. 3.1), training only", default=True),
-    Setting("rotation_deg", "float", Constraint("number", 0), "augmentation rotation range",
+    Setting("rotation_deg", "float", Constraint("number", 0), help="augmentation rotation range",
             default=0.15),
-    Setting("shift", "float", _FRACTION, "augmentation shift range", default=0.125),
+    Setting("shift", "float", _FRACTION, help="augmentation shift range", default=0.125),
     # Autocast precision, recorded with every run like any other setting. bf16 is 2-3x
     # faster than fp32 on a CPU with AMX or AVX512-BF16, and 5-30x slower on one without
     # (AVX2 only): every profile trains in fp32 (results/quick/precision.md).
-    Setting("amp", "str", Constraint("choice", choices=AMP_MODES), "autocast precision of "
+    Setting("amp", "str", Constraint("choice", choices=AMP_MODES), help="autocast precision of "
             "training, evaluation and timing: off | bf16 | fp16", default="off", profiles={}),
-    Setting("channels_last", "bool", Constraint("bool"), "channels_last(_3d) memory format",
+    Setting("channels_last", "bool", Constraint("bool"), help="channels_last(_3d) memory format",
             default=False, profiles={"quick": True}),
     # The stopping rule: stop when validation loss has not improved by more than `min_delta`
     # for `patience` epochs (0: train the whole budget); `epochs` is the budget.
-    Setting("patience", "int", Constraint("int", 0), "epochs without improvement that stop "
+    Setting("patience", "int", Constraint("int", 0), help="epochs without improvement that stop "
             "training (0: never)", default=0, profiles={"quick": 3}),
-    Setting("min_delta", "float", Constraint("number", 0), "the improvement of validation MSE "
+    Setting("min_delta", "float", Constraint("number", 0), help="the improvement of validation MSE "
             "that counts", default=0.0, profiles={"quick": 1e-4}),
-    Setting("schedule", "str", Constraint("choice", choices=SCHEDULES), "learning rate: none | "
+    Setting("schedule", "str", Constraint("choice", choices=SCHEDULES), help="learning rate: none | "
             "cosine (per epoch) | onecycle (per batch)", default="none", profiles={}),
-    Setting("allow_gaps", "bool", Constraint("bool"), "accept a dataset with missing frames",
+    Setting("allow_gaps", "bool", Constraint("bool"), help="accept a dataset with missing frames",
             default=False),
-    Setting("data_seed", "int", Constraint("int", 0), "seed of the synthetic dataset (when no "
+    Setting("data_seed", "int", Constraint("int", 0), help="seed of the synthetic dataset (when no "
             "--data)", default=0),
-    Setting("timing_repeats", "int", Constraint("int", 1), "timed repeats per batch size",
+    Setting("timing_repeats", "int", Constraint("int", 1), help="timed repeats per batch size",
             default=10, profiles={"smoke": 3, "quick": 10, "paper": 30}),
     # Torch's intra-op pool. Reductions are split across threads, so the same run on 1 and
     # on 2 threads differs in the last digits and then beyond: the count is part of the
     # result, hashed and recorded (docs/architecture.md, "The run cache"). One thread is as
     # fast as two at smoke's size and unaffected by a busy neighbour (benchmarks/
     # contention.py: 0.95x of its time alone, against 3.3x for two threads).
-    Setting("threads", "int", Constraint("int", 1), "CPU threads of a run (a profile without "
+    Setting("threads", "int", Constraint("int", 1), help="CPU threads of a run (a profile without "
             "one: OMP_NUM_THREADS, else the cores this process may use)", default=1,
             profiles={"smoke": 1, "quick": 1}, fallback=default_threads, in_name=False),
     # The CPU kernels (ATen's capability, oneDNN's ISA): an AVX-512 host trains another
     # model than an AVX2 one from the same seed, so the set is part of the result, hashed
     # (native: with the host's capability) and put in force before torch loads
     # (`bench.kernels`). The committed profiles pin the x86-64 floor; paper takes the host's.
-    Setting("cpu_isa", "str", Constraint("choice", choices=CPU_ISAS), "CPU kernels of a run: "
+    Setting("cpu_isa", "str", Constraint("choice", choices=CPU_ISAS), help="CPU kernels of a run: "
             "avx2 (the x86-64 floor) | avx512 | native (the host's own)", default=FLOOR,
             profiles={"smoke": FLOOR, "quick": FLOOR, "paper": "native"}),
     # BatchNorm statistics are per rank, so the result depends on it; hashed like threads.
-    Setting("world_size", "int", Constraint("int", 1), "processes of one DDP run (torchrun's "
+    Setting("world_size", "int", Constraint("int", 1), help="processes of one DDP run (torchrun's "
             "WORLD_SIZE)", default=1, settable=False, fallback=_world_size),
-    Setting("sync_bn", "bool", Constraint("bool"), "SyncBatchNorm across ranks (GPUs only)",
+    Setting("sync_bn", "bool", Constraint("bool"), help="SyncBatchNorm across ranks (GPUs only)",
             default=False),
-    Setting("model_args", "dict[str, Any]", None, "the model's own arguments (--set keys that "
+    Setting("model_args", "dict[str, Any]", None, help="the model's own arguments (--set keys that "
             "are not settings)", factory=dict, settable=False),
     # Not part of the result: excluded from the hash.
-    Setting("device", "str", Constraint("text"), "auto | cpu | cuda", default="auto",
+    Setting("device", "str", Constraint("text"), help="auto | cpu | cuda", default="auto",
             hashed=False, in_name=False),
-    Setting("num_workers", "int", Constraint("int", 0), "data-loader processes", default=0,
+    Setting("num_workers", "int", Constraint("int", 0), help="data-loader processes", default=0,
             hashed=False, in_name=False),
 )}  # fmt: skip
 

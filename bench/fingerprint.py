@@ -1,4 +1,4 @@
-"""The code fingerprint of a run: a hash of exactly the source that can change its result.
+"""The code fingerprint of a run: a hash of exactly the code that can change its result.
 
 Covered: the recipe (`bench.train`), precision and memory format (`bench.runtime`), the
 measuring path (`bench.timing`, whose figures a run logs), the metrics, the model's own module
@@ -7,8 +7,22 @@ their `import` statements (module level and inside functions) without importing 
 A model defined outside this repository (a plug-in package or a single file) is covered the
 same way: its file and the modules of its own package that it imports.
 
-What is hashed of each file is its syntax tree without docstrings (`normalised_source`):
-comments, docstrings and formatting never change a fingerprint; a changed statement does.
+What is hashed is the code alone (`normalised_source`), independent of where it lies and of
+the words it says (docs/architecture.md, "The code fingerprint"):
+
+- each covered file's syntax tree, without docstrings, comments or formatting;
+- without the project's module paths: an import of a project module names neither its
+  package nor its file (`from bench.config import X` and `from bench.recipe.config import X`
+  read alike), nor does a string that is a project module's dotted name;
+- without message text: the arguments of a raised exception, of `print`, of a warning or a
+  logging call, the `help=` / `description=` / `epilog=` / `message=` / `msg=` of any call,
+  and what is assigned to a variable `message` or `msg`;
+- neither the files' paths nor their order: the hash is over the sorted normalised trees, and
+  a file with no code left (a package's docstring-only `__init__`) adds nothing.
+
+So moving a module (and updating the imports that name it), splitting the text of a message
+or rewording a help text keeps the fingerprint; a changed number, name, operator, default or
+statement moves it.
 
 Left out, so that editing them never invalidates a run: orchestration and presentation (the
 harness, tracking, tables, figures, the CLI) and the synthetic-data generator, whose output
@@ -48,9 +62,9 @@ def _module_file(name: str, root: Path) -> Path | None:
 @functools.lru_cache(maxsize=1024)
 def _parsed(source: bytes, filename: str) -> tuple[tuple, str]:
     """What the fingerprint reads of a file's bytes: its imports, as (level, module, names)
-    with level -1 for a plain `import`, and its normalised syntax tree. Keyed by the bytes
-    themselves, so a process that fingerprints many runs parses each file once and an edited
-    file is parsed again."""
+    with level -1 for a plain `import`, and its normalised syntax tree ("" for a file with
+    no code). Keyed by the bytes themselves, so a process that fingerprints many runs parses
+    each file once and an edited file is parsed again."""
     tree = ast.parse(source, filename=filename)
     imports = []
     for node in ast.walk(tree):
@@ -58,8 +72,127 @@ def _parsed(source: bytes, filename: str) -> tuple[tuple, str]:
             imports.append((-1, "", tuple(alias.name for alias in node.names)))
         elif isinstance(node, ast.ImportFrom):
             imports.append((node.level, node.module or "", tuple(a.name for a in node.names)))
-    dump = ast.dump(_without_docstrings(tree), annotate_fields=False, include_attributes=False)
-    return tuple(imports), dump
+    tree = _sorted_imports(_CodeOnly().visit(_without_docstrings(tree)))
+    if all(isinstance(node, ast.Pass) for node in tree.body):
+        return tuple(imports), ""
+    return tuple(imports), ast.dump(tree, annotate_fields=False, include_attributes=False)
+
+
+#: What a project module's path becomes in the normalised tree.
+_PROJECT = "<project>"
+#: What message text becomes.
+_MESSAGE = "<message>"
+#: Keyword arguments whose value is text for a reader, whatever the call.
+_TEXT_KEYWORDS = frozenset({"help", "description", "epilog", "message", "msg"})
+#: Variables that hold text for a reader: what is assigned to them is message text.
+_TEXT_NAMES = frozenset({"message", "msg"})
+#: Calls whose positional arguments are text for a reader: `print`, warnings and logging.
+_TEXT_CALLS = frozenset({"print", "warn", "debug", "info", "warning", "error", "exception",
+                         "critical"})  # fmt: skip
+
+
+def _is_project_path(name: str | None) -> bool:
+    parts = (name or "").split(".")
+    return parts[0] in PROJECT_PACKAGES and all(p.isidentifier() for p in parts)
+
+
+def _as_message(node: ast.AST) -> ast.AST:
+    """`node` with every string and f-string in it replaced by `_MESSAGE`."""
+    for child in ast.walk(node):
+        for field, value in ast.iter_fields(child):
+            if isinstance(value, ast.JoinedStr) or (
+                isinstance(value, ast.Constant) and isinstance(value.value, str)
+            ):
+                setattr(child, field, ast.Constant(_MESSAGE))
+            elif isinstance(value, list):
+                setattr(child, field, [
+                    ast.Constant(_MESSAGE) if isinstance(v, ast.JoinedStr) or (
+                        isinstance(v, ast.Constant) and isinstance(v.value, str)) else v
+                    for v in value
+                ])  # fmt: skip
+    if isinstance(node, ast.JoinedStr) or (
+        isinstance(node, ast.Constant) and isinstance(node.value, str)
+    ):
+        return ast.Constant(_MESSAGE)
+    return node
+
+
+def _sorted_imports(tree: ast.AST) -> ast.AST:
+    """`tree` with every run of consecutive imports as one import per name, sorted: the
+    order and grouping an import sorter gives them follow the modules' paths, which a move
+    changes."""
+    for node in ast.walk(tree):
+        for field in ("body", "orelse", "finalbody"):
+            body = getattr(node, field, None)
+            if isinstance(body, list) and any(isinstance(s, ast.Import | ast.ImportFrom)
+                                              for s in body):  # fmt: skip
+                setattr(node, field, _sorted_runs(body))
+    return tree
+
+
+def _sorted_runs(body: list) -> list:
+    out: list = []
+    run: list = []
+    for statement in [*body, None]:
+        if isinstance(statement, ast.Import | ast.ImportFrom):
+            run += [_one(statement, alias) for alias in statement.names]
+            continue
+        out += sorted(run, key=ast.dump)
+        run = []
+        if statement is not None:
+            out.append(statement)
+    return out
+
+
+def _one(statement: ast.Import | ast.ImportFrom, alias: ast.alias) -> ast.stmt:
+    if isinstance(statement, ast.Import):
+        return ast.Import([alias])
+    return ast.ImportFrom(statement.module, [alias], statement.level)
+
+
+class _CodeOnly(ast.NodeTransformer):
+    """The tree without the project's module paths and without message text (the module's
+    docstring says which)."""
+
+    def visit_Import(self, node: ast.Import) -> ast.AST:
+        for alias in node.names:
+            if _is_project_path(alias.name):
+                alias.name = _PROJECT
+        return node
+
+    def visit_ImportFrom(self, node: ast.ImportFrom) -> ast.AST:
+        if node.level or _is_project_path(node.module):
+            node.module, node.level = _PROJECT, 0
+        return node
+
+    def visit_Constant(self, node: ast.Constant) -> ast.AST:
+        if isinstance(node.value, str) and "." in node.value and _is_project_path(node.value):
+            return ast.Constant(_PROJECT)
+        return node
+
+    def visit_Assign(self, node: ast.Assign) -> ast.AST:
+        self.generic_visit(node)
+        if all(isinstance(t, ast.Name) and t.id in _TEXT_NAMES for t in node.targets):
+            node.value = _as_message(node.value)
+        return node
+
+    def visit_Raise(self, node: ast.Raise) -> ast.AST:
+        self.generic_visit(node)
+        if isinstance(node.exc, ast.Call):
+            node.exc.args = [_as_message(arg) for arg in node.exc.args]
+            node.exc.keywords = [ast.keyword(k.arg, _as_message(k.value))
+                                 for k in node.exc.keywords]  # fmt: skip
+        return node
+
+    def visit_Call(self, node: ast.Call) -> ast.AST:
+        self.generic_visit(node)
+        func = node.func
+        name = func.id if isinstance(func, ast.Name) else getattr(func, "attr", None)
+        if name in _TEXT_CALLS:
+            node.args = [_as_message(arg) for arg in node.args]
+        node.keywords = [ast.keyword(k.arg, _as_message(k.value)) if k.arg in _TEXT_KEYWORDS
+                         else k for k in node.keywords]  # fmt: skip
+        return node
 
 
 def _imported_names(path: Path, module: str) -> set[str]:
@@ -170,18 +303,18 @@ def _without_docstrings(tree: ast.AST) -> ast.AST:
 
 def normalised_source(path: Path) -> str:
     """What the fingerprint hashes of a file: its syntax tree without docstrings, comments,
-    formatting or line numbers, so that only an edit of what the code does changes it."""
+    formatting, line numbers, project module paths or message text, so that only an edit of
+    what the code does changes it ("" for a file with no code)."""
     return _parsed(path.read_bytes(), str(path))[1]
 
 
 def code_version(model: str | None = None, *, root: Path | None = None) -> str:
-    """16 hex digits of sha256 over the covered files' relative paths and normalised source
-    (`normalised_source`): a comment, docstring or layout edit keeps the fingerprint."""
-    sources, files = _covered(model, root)
+    """16 hex digits of sha256 over the covered files' normalised sources
+    (`normalised_source`), sorted, so that neither a file's path nor the order of the files
+    enters it: a move, a comment, a docstring, a message or a layout edit keeps it."""
+    _, files = _covered(model, root)
     digest = hashlib.sha256()
-    for path in files:
-        digest.update(sources.label(path).encode())
-        digest.update(b"\0")
-        digest.update(normalised_source(path).encode())
+    for source in sorted(filter(None, (normalised_source(path) for path in files))):
+        digest.update(source.encode())
         digest.update(b"\0")
     return digest.hexdigest()[:16]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -124,3 +126,72 @@ def test_a_docstring_edit_keeps_the_fingerprint_and_a_statement_does_not(copy_ro
         assert code_version("tdl_simplified", root=copy_root) != base
     finally:
         path.write_text(original)
+
+
+# --- the code alone: neither where it lies nor the words it says ---------------------------
+
+
+@pytest.fixture
+def fresh_root(tmp_path) -> Path:
+    for package in ("bench", "tdl", "baselines"):
+        shutil.copytree(PROJECT_ROOT / package, tmp_path / package,
+                        ignore=shutil.ignore_patterns("__pycache__"))  # fmt: skip
+    return tmp_path
+
+
+def _replace(path: Path, old: str, new: str) -> None:
+    text = path.read_text()
+    assert old in text, (path, old)
+    path.write_text(text.replace(old, new))
+
+
+def test_a_moved_module_keeps_the_fingerprint(fresh_root):
+    # bench/data/windows.py moves into a new package, every import that names it follows and
+    # the import sorter puts each import where the new path sorts: the code is the same.
+    base = code_version("tdl_simplified", root=fresh_root)
+    package = fresh_root / "bench" / "data" / "frames"
+    package.mkdir()
+    (package / "__init__.py").write_text('"""Frames and their windows."""\n')
+    (fresh_root / "bench/data/windows.py").rename(package / "windows.py")
+    for path in fresh_root.rglob("*.py"):
+        if "bench.data.windows" in path.read_text():
+            _replace(path, "bench.data.windows", "bench.data.frames.windows")
+    sorter = subprocess.run([sys.executable, "-m", "ruff", "check", "--select", "I", "--fix",
+                             "--quiet", "--no-cache", str(fresh_root)], capture_output=True)  # fmt: skip
+    assert sorter.returncode == 0, sorter.stdout + sorter.stderr
+    assert "bench/data/frames/windows.py" in code_files("tdl_simplified", root=fresh_root)
+    assert code_version("tdl_simplified", root=fresh_root) == base
+
+
+@pytest.mark.parametrize(
+    ("relative", "old", "new"),
+    [
+        ("bench/train.py", "a 10-fold split needs at least 10", "ten folds need ten targets"),
+        ("bench/config.py", 'help="Adam\'s learning rate"', 'help="the learning rate of Adam"'),
+        ("bench/data/layout.py", '"folder holds no images N.jpg"', '"no N.jpg image here"'),
+        ("bench/contract.py", "must be", "has to be"),
+    ],
+    ids=["error", "help text", "data problem", "contract messages"],
+)
+def test_reworded_text_keeps_the_fingerprint(fresh_root, relative, old, new):
+    base = code_version("tdl_simplified", root=fresh_root)
+    _replace(fresh_root / relative, old, new)
+    assert code_version("tdl_simplified", root=fresh_root) == base
+
+
+@pytest.mark.parametrize(
+    ("relative", "old", "new"),
+    [
+        ("bench/config.py", "MAX_WINDOW = 32", "MAX_WINDOW = 33"),
+        ("bench/train.py", "def build_optimizer(config: RunConfig, model: nn.Module)",
+         "def build_optimizer(config: RunConfig, net: nn.Module)"),
+        ("bench/config.py", 'profiles=_every(1e-3)', 'profiles=_every(3e-4)'),
+        ("bench/train.py", "weight_decay=config.weight_decay)",
+         "weight_decay=2 * config.weight_decay)"),
+    ],
+    ids=["constant", "renamed argument", "default", "operator"],
+)  # fmt: skip
+def test_a_changed_number_name_or_operator_moves_the_fingerprint(fresh_root, relative, old, new):
+    base = code_version("tdl_simplified", root=fresh_root)
+    _replace(fresh_root / relative, old, new)
+    assert code_version("tdl_simplified", root=fresh_root) != base

@@ -142,7 +142,9 @@ class DatasetIndex:
             return _content_hash(self.root, files, prefix)
         except OSError as err:
             path = str(err.filename or self.root)
-            problem = Problem(path, None, f"cannot be read: {describe_os_error(err)}", "unreadable")
+            problem = Problem(
+                path, None, message=f"cannot be read: {describe_os_error(err)}", kind="unreadable"
+            )
             raise DatasetError([problem], self.root) from err
 
 
@@ -255,7 +257,7 @@ def read_labels(data: bytes, path: str) -> _Labels:
         )
         message = f"not UTF-8 text ({err.reason} at byte {err.start}){hint}"
         line = len(_LINE_BREAK.split(before))
-        return _Labels(problems=[Problem(path, line, message)], undecodable=True)
+        return _Labels(problems=[Problem(path, line, message=message)], undecodable=True)
     return parse_labels(text, path)
 
 
@@ -280,7 +282,7 @@ def _parse_label_line(labels: _Labels, line: str, line_no: int, path: str) -> No
     shown = _clip(line)
 
     def bad(message: str) -> None:
-        labels.problems.append(Problem(path, line_no, message))
+        labels.problems.append(Problem(path, line_no, message=message))
 
     if not (fields[0].isascii() and fields[0].isdigit()):
         bad(f"frame number {_clip(fields[0])!r} is not a non-negative integer: {shown!r}")
@@ -485,17 +487,17 @@ def _list_condition(folder: Path) -> _Listing:
         if match is None:
             if name.lower().endswith(_IMAGE_SUFFIXES):
                 listing.problems.append(
-                    Problem(path, None, "image name is not N.jpg (N an integer)")
+                    Problem(path, None, message="image name is not N.jpg (N an integer)")
                 )
             continue
         frame = _small_int(match["frame"])
         if frame is None:
             message = f"frame number {_clip(match['frame'])} is too large (at most {_MAX_FRAME:,})"
-            listing.problems.append(Problem(path, None, message))
+            listing.problems.append(Problem(path, None, message=message))
         elif frame in listing.images:
             first = Path(listing.images[frame]).name
             message = f"frame {frame} has two images: {first}, {name}"
-            listing.problems.append(Problem(path, None, message))
+            listing.problems.append(Problem(path, None, message=message))
             listing.duplicated.add(frame)
         else:
             listing.images[frame] = path
@@ -508,18 +510,22 @@ def _read_condition_labels(
     """The labels of a condition and the file read (None: nothing usable; see `problems`)."""
     if not names:
         problems.append(
-            Problem(str(folder / LABEL_FILE), None, "missing test.txt (lines N,force,dummy)")
+            Problem(
+                str(folder / LABEL_FILE), None, message="missing test.txt (lines N,force,dummy)"
+            )
         )
         return None, None
     if len(names) > 1:
-        problems.append(Problem(str(folder), None, f"several label files: {', '.join(names)}"))
+        problems.append(
+            Problem(str(folder), None, message=f"several label files: {', '.join(names)}")
+        )
     label_file = folder / names[0]
     try:
         with open(label_file, "rb") as fh:
             data = fh.read()
     except OSError as err:
         message = f"label file cannot be read: {describe_os_error(err)}"
-        problems.append(Problem(str(label_file), None, message, "unreadable"))
+        problems.append(Problem(str(label_file), None, message=message, kind="unreadable"))
         return None, None
     labels = read_labels(data, str(label_file))
     problems.extend(labels.problems)
@@ -531,7 +537,10 @@ def _gaps(listing: _Listing, image_frames: list[int], labels: _Labels, label_pat
     for frame in image_frames:
         if frame not in labels.lines:
             yield Problem(
-                listing.images[frame], None, f"image has no label in {LABEL_FILE}", kind="gap"
+                listing.images[frame],
+                None,
+                message=f"image has no label in {LABEL_FILE}",
+                kind="gap",
             )
     for frame, line in sorted(labels.lines.items(), key=lambda kv: kv[1]):
         if (
@@ -539,7 +548,9 @@ def _gaps(listing: _Listing, image_frames: list[int], labels: _Labels, label_pat
             and frame not in listing.images
             and frame not in listing.duplicated
         ):
-            yield Problem(label_path, line, f"frame {frame} has a label but no image", kind="gap")
+            yield Problem(
+                label_path, line, message=f"frame {frame} has a label but no image", kind="gap"
+            )
 
 
 def _scan_condition(condition: Condition, decode: bool) -> _ConditionScan:
@@ -549,7 +560,7 @@ def _scan_condition(condition: Condition, decode: bool) -> _ConditionScan:
     except OSError as err:
         message = f"folder cannot be read: {describe_os_error(err)}"
         return _ConditionScan(
-            condition, problems=[Problem(str(folder), None, message, "unreadable")]
+            condition, problems=[Problem(str(folder), None, message=message, kind="unreadable")]
         )
     problems = listing.problems
     image_frames = sorted(f for f in listing.images if f not in listing.duplicated)
@@ -558,9 +569,11 @@ def _scan_condition(condition: Condition, decode: bool) -> _ConditionScan:
     )
     for frame, info in infos.items():
         if info.problem is not None:
-            problems.append(Problem(listing.images[frame], None, info.problem, info.kind))
+            problems.append(
+                Problem(listing.images[frame], None, message=info.problem, kind=info.kind)
+            )
     if not listing.images and not listing.duplicated:
-        problems.append(Problem(str(folder), None, "folder holds no images N.jpg"))
+        problems.append(Problem(str(folder), None, message="folder holds no images N.jpg"))
 
     labels, label_file = _read_condition_labels(folder, listing.label_names, problems)
     if labels is None:
@@ -584,7 +597,7 @@ def _find_conditions(root: Path, problems: list[Problem]) -> list[Condition]:
         entries = _list_dir(root)
     except OSError as err:
         message = f"dataset folder cannot be read: {describe_os_error(err)}"
-        problems.append(Problem(str(root), None, message, "unreadable"))
+        problems.append(Problem(str(root), None, message=message, kind="unreadable"))
         return []
     conditions = []
     for name, is_dir in entries:
@@ -593,13 +606,17 @@ def _find_conditions(root: Path, problems: list[Problem]) -> list[Condition]:
         try:
             obj, angle, lux = parse_condition_name(name)
         except ValueError as err:
-            problems.append(Problem(str(root / name), None, str(err)))
+            problems.append(Problem(str(root / name), None, message=str(err)))
             continue
         conditions.append(Condition(name, obj, angle, lux, root / name))
     conditions.sort(key=lambda c: (c.object, c.angle, c.lux, c.name))
     if not conditions:
         problems.append(
-            Problem(str(root), None, "no condition folders [object]_[degree]_[illumination] found")
+            Problem(
+                str(root),
+                None,
+                message="no condition folders [object]_[degree]_[illumination] found",
+            )
         )
     return conditions
 
@@ -647,16 +664,18 @@ def _frame_warnings(root: Path, scans: list[_ConditionScan]) -> list[DataWarning
             found = f"{_frames_are(paths)} {_wxh(size)} pixels (width x height)"
             if size != usual:
                 message = f"{found}, not the dataset's usual {_wxh(usual)}: {_names(paths)}"
-                warnings.append(DataWarning("size", folder, message, tuple(paths)))
+                warnings.append(DataWarning("size", folder, message=message, files=tuple(paths)))
             if size[0] != size[1]:
                 message = f"{found}, not square (squashed to square in the cache): {_names(paths)}"
-                warnings.append(DataWarning("non-square", folder, message, tuple(paths)))
+                warnings.append(
+                    DataWarning("non-square", folder, message=message, files=tuple(paths))
+                )
         if gray:
             message = (
                 f"{_frames_are(gray)} grayscale (a single-channel JPEG or three equal "
                 f"channels): {_names(gray)}"
             )
-            warnings.append(DataWarning("grayscale", folder, message, tuple(gray)))
+            warnings.append(DataWarning("grayscale", folder, message=message, files=tuple(gray)))
     if len(set(condition_size.values())) > 1:
         warnings.append(_condition_size_warning(root, condition_size))
     return warnings
@@ -676,7 +695,7 @@ def _condition_size_warning(root: Path, condition_size: dict) -> DataWarning:
         + "; ".join(groups)
         + "; the cache squashes every frame to a square"
     )
-    return DataWarning("condition-sizes", str(root), message)
+    return DataWarning("condition-sizes", str(root), message=message)
 
 
 def _frames_table(scans: list[_ConditionScan]) -> pd.DataFrame:
