@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
+from bench.data.reference import parse_reference
 from bench.kernels import CPU_ISAS, FLOOR, hash_value
 
 #: Largest window in use: targets are the frames with this many frames behind them, so window
@@ -402,7 +403,7 @@ def config_hash(config: RunConfig, *, data_hash: str, code: str) -> str:
     """Hash of everything that changes the result of `config` (the run cache key): its
     fields, the dataset's content hash and the code fingerprint (`bench.fingerprint`)."""
     payload = {k: v for k, v in config.to_dict().items() if k not in NOT_HASHED}
-    if not payload["data"].startswith("synthetic:"):
+    if parse_reference(payload["data"]) is None:
         payload["data"] = None  # a dataset is identified by its content, not its path
     payload["cpu_isa"] = hash_value(payload["cpu_isa"])  # native: the host's kernels
     payload["data_hash"] = data_hash

@@ -33,8 +33,10 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
-import torch.nn as nn
+if TYPE_CHECKING:  # annotations only: importing the registry loads no torch
+    import torch.nn as nn
 
 # Modules whose import registers models. Order is the order of `list_models()` families.
 _MODEL_MODULES = (

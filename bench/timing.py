@@ -78,6 +78,29 @@ def model_summary(
     }
 
 
+def median_seconds(calls, runtime: Runtime, repeats: int, warmup: int) -> list[float]:
+    """Median wall seconds of each of `calls` after `warmup` calls of each, the timed calls
+    alternating (A B, B A, A B, ...) so that a spell of load from the rest of the machine
+    falls on all alike, not on one block; the device synchronised around each timed call (a
+    GPU runs asynchronously). The one timing loop of runs (`time_inference`) and of the cost
+    model (`bench.tables.cost`)."""
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"repeats must be >= 1 and warmup >= 0, got {repeats} and {warmup}")
+    for _ in range(warmup):
+        for call in calls:
+            call()
+    timings: list[list[float]] = [[] for _ in calls]
+    for repeat in range(repeats):
+        order = range(len(calls)) if repeat % 2 == 0 else reversed(range(len(calls)))
+        for index in order:
+            runtime.synchronize()
+            start = time.perf_counter()
+            calls[index]()
+            runtime.synchronize()
+            timings[index].append(time.perf_counter() - start)
+    return [statistics.median(t) for t in timings]
+
+
 def time_inference(
     model: nn.Module,
     clip_shape: tuple[int, int, int, int],
@@ -100,16 +123,13 @@ def time_inference(
             for batch_size in batch_sizes:
                 clip = torch.randn((batch_size, *clip_shape), generator=generator)
                 clip = runtime.inputs(clip.to(runtime.device))
-                timings = []
-                for i in range(warmup + repeats):
-                    runtime.synchronize()
-                    start = time.perf_counter()
+
+                def forward(clip=clip) -> None:
                     with runtime.autocast():
                         model(clip)
-                    runtime.synchronize()
-                    if i >= warmup:
-                        timings.append(time.perf_counter() - start)
-                results[batch_size] = 1000.0 * statistics.median(timings) / batch_size
+
+                (seconds,) = median_seconds([forward], runtime, repeats, warmup)
+                results[batch_size] = 1000.0 * seconds / batch_size
     finally:
         model.train(was_training)
     return results

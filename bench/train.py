@@ -65,8 +65,8 @@ class PreparedData:
 def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
     """Load and check the dataset, pick the targets and the split (cheap: no decoding)."""
     from bench.data.layout import load_dataset
+    from bench.data.reference import dataset_path, parse_reference
     from bench.data.splits import load_or_make_split
-    from bench.data.synth.reference import dataset_path, parse_reference
     from bench.data.windows import target_rows
 
     synthetic = parse_reference(config.data)  # (profile, seed), or None for a folder

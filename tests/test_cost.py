@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from bench import timing
 from bench.cli import main
 from bench.tables import cost
 
@@ -36,7 +37,7 @@ def test_a_runs_time_is_epochs_of_training_and_validation_plus_test_and_overhead
     assert (step.step_samples_per_s, step.recipe_samples_per_s) == pytest.approx((320, 256))
 
 
-def test_the_bare_and_the_recipe_step_are_timed_in_alternation(monkeypatch):
+def test_the_timing_loop_alternates_its_calls(monkeypatch):
     """A spell of load (the machine twice as slow for the 5th to 8th call) falls on both
     steps alike: the share of A (1 s) in B (2 s) stays 1/2. Timed one block after the other,
     B would have had the whole spell: A 1 s, B 4 s, a share of 1/4."""
@@ -54,13 +55,13 @@ def test_the_bare_and_the_recipe_step_are_timed_in_alternation(monkeypatch):
         def synchronize(self) -> None:
             pass
 
-    monkeypatch.setattr(cost.time, "perf_counter", lambda: now[0])
-    a, b = cost._alternated_medians([step("A", 1.0), step("B", 2.0)], Runtime(), 3, 1)
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: now[0])
+    a, b = timing.median_seconds([step("A", 1.0), step("B", 2.0)], Runtime(), 3, 1)
     # Warm-ups A B, then A B, B A, A B: A timed at calls 2, 5, 6 (1, 2, 2 s), B at 3, 4, 7
     # (2, 4, 4 s).
     assert calls == ["A", "B", "A", "B", "B", "A", "A", "B"]
     assert (a, b) == (2.0, 4.0)
-    assert cost._alternated_medians([step("C", 0.5)], Runtime(), 3, 1) == [0.5]  # no spell
+    assert timing.median_seconds([step("C", 0.5)], Runtime(), 3, 1) == [0.5]  # no spell
 
 
 def test_a_table_plan_counts_seeds_and_shared_runs_once():

@@ -348,7 +348,7 @@ def test_a_malformed_synthetic_reference_is_named_before_anything_is_made(data, 
 
 
 def test_the_synthetic_reference_round_trips():
-    from bench.data.synth.reference import parse_reference, synthetic_reference
+    from bench.data.reference import parse_reference, synthetic_reference
 
     assert synthetic_reference("quick", 3) == "synthetic:quick:seed3"
     assert parse_reference("synthetic:quick:seed3") == ("quick", 3)

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from bench.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
-from bench.data.synth.reference import parse_reference, synthetic_reference
+from bench.data.reference import parse_reference, synthetic_reference
 
 
 def _split_sets(model: str, sets: dict, values: dict) -> dict:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import heapq
 import math
 import os
-import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -115,26 +114,6 @@ def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE
 # --------------------------------------------------------------------------- measuring
 
 
-def _alternated_medians(steps, runtime, repeats: int, warmup: int) -> list[float]:
-    """Median wall seconds of each of `steps` after `warmup` calls of each, the timed calls
-    alternating (A B, B A, A B, ...) so that a spell of load from the rest of the machine
-    falls on all alike, not on one block; the device synchronised around each timed call as
-    `bench.timing.time_inference` does (a GPU runs asynchronously)."""
-    for _ in range(warmup):
-        for step in steps:
-            step()
-    timings: list[list[float]] = [[] for _ in steps]
-    for repeat in range(repeats):
-        order = range(len(steps)) if repeat % 2 == 0 else reversed(range(len(steps)))
-        for index in order:
-            runtime.synchronize()
-            start = time.perf_counter()
-            steps[index]()
-            runtime.synchronize()
-            timings[index].append(time.perf_counter() - start)
-    return [statistics.median(t) for t in timings]
-
-
 def _uint8_batches(config, count: int, generator) -> list[dict]:
     """`count` batches shaped as the loader hands them out: uint8 clips (B, 3, T, H, W) in
     the loader's (B, T, H, W, 3) memory, targets in [0, 1]."""
@@ -162,6 +141,7 @@ def measure_step(
     from bench.data.augment import HybridAugment
     from bench.data.normalize import ImageStats, standardize
     from bench.runtime import Runtime
+    from bench.timing import median_seconds
     from bench.train import build_model, build_optimizer, predict, train_one_epoch
 
     verify(config.cpu_isa)  # measured with the kernels its runs train with
@@ -184,19 +164,19 @@ def measure_step(
 
     per = len(batches)
     if bare_only:
-        train_s = _alternated_medians([lambda: step(None)], runtime, repeats, warmup)[0] / per
+        train_s = median_seconds([lambda: step(None)], runtime, repeats, warmup)[0] / per
         return StepCost(label or config.model, config.model, train_s, float("nan"),
                         float("nan"), config.batch_size)  # fmt: skip
-    train_s, recipe_s = (seconds / per for seconds in _alternated_medians(
+    train_s, recipe_s = (seconds / per for seconds in median_seconds(
         [lambda: step(None), lambda: step(augment)], runtime, repeats, warmup))  # fmt: skip
-    eval_s = _alternated_medians([evaluate], runtime, repeats, warmup)[0] / per
+    eval_s = median_seconds([evaluate], runtime, repeats, warmup)[0] / per
     augment_s = float("nan")
     if augment is not None:  # the frames read, standardised as the recipe hands them over
         frames = frames_read(model, config.window)
         uint8 = batches[0]["clip"] if frames is None else batches[0]["clip"][:, :, frames]
         clips = standardize(uint8.to(runtime.device), stats)
         warp = torch.Generator(device=clips.device).manual_seed(2)
-        augment_s = _alternated_medians([lambda: augment(clips, warp)], runtime,
+        augment_s = median_seconds([lambda: augment(clips, warp)], runtime,
                                         max(10, repeats), warmup)[0]  # fmt: skip
     return StepCost(label or config.model, config.model, train_s, recipe_s, eval_s,
                     config.batch_size, augment_s)  # fmt: skip

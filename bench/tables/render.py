@@ -299,7 +299,7 @@ def _synthetic_meta(run) -> dict | None:
     """meta.json of the synthetic dataset a run trained on, or None (real data)."""
     import json
 
-    from bench.data.synth.reference import dataset_path, parse_reference
+    from bench.data.reference import dataset_path, parse_reference
 
     data = run.data.params.get("data", "")
     try:

@@ -287,7 +287,7 @@ class RunBook:
         if key not in self._targets:
             from bench.config import MAX_WINDOW
             from bench.data.layout import load_dataset
-            from bench.data.synth.reference import dataset_path
+            from bench.data.reference import dataset_path
             from bench.data.windows import target_rows
 
             path = dataset_path(config.data, progress=self.progress)
