@@ -9,9 +9,14 @@ Determinism: the scene of condition `index` draws from a numpy Generator seeded 
 group `group` from (seed, index, 2, group), so a process pool over groups gives the same
 bytes as one process. The same bytes on every x86-64 CPU as well: numpy's array `power`
 has AVX-512 kernels that round the last bit differently from its other paths (its exp,
-log and arctan2 too, none of which is used on arrays here), so the frames raise arrays to
-a power only through `_power`, numpy's scalar path, which is the same with or without
-AVX-512 (docs/architecture.md "Synthetic data").
+log, sin, cos and arctan2 too), so the frames raise arrays to a power only through
+`_power`, numpy's scalar path, which is the same with or without AVX-512, and take sines,
+cosines and exponentials of arrays only through `_scalar_map` (Python's `math`, element by
+element). And the same bytes with every OpenCV: the pictures are drawn, resized and remapped
+by `bench.data.synth.raster` (numpy arithmetic in a fixed order), never by OpenCV, whose
+`remap` and `resize` differ between 4.x and 5.x; OpenCV only encodes the finished frames
+(`writer`), which gives the same bytes from 4.8 to 5.x (docs/architecture.md "Synthetic
+data").
 """
 
 from __future__ import annotations
@@ -22,14 +27,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bench.data.synth import raster
 from bench.data.synth.spec import SynthSpec
 
-_SHIFT = 4  # cv2 fixed-point bits: sub-pixel geometry, so small motions change the image
-_ONE = 1 << _SHIFT
+# The sizes of the shapes as generator version 2 drew them with OpenCV's anti-aliased drawing
+# (measured on OpenCV 5.1), so that the pictures keep their look: its lines, polygons and
+# discs on uint8 images carry an anti-aliased outline 1.36 px wide, centred on their edge,
+# so each reaches 0.68 px beyond its outline; a line of integer thickness t > 1 is a band
+# 2 * ceil(t / 2) px wide plus that outline. Its discs on float images (the sponge's pores)
+# are hard-edged and cover pi * (r^2 + 0.7) px on average for radii of 0.5-1.4 px.
+_AA_REACH = 0.68
+_PORE_AREA = 0.7
 
 
-def _fx(value: float) -> int:
-    return int(round(value * _ONE))
+def _line_width(thickness: int) -> float:
+    """The width in pixels of version 2's anti-aliased line of integer `thickness`."""
+    return (2 * math.ceil(thickness / 2) if thickness > 1 else 0) + 2 * _AA_REACH
 
 
 def _power(base: np.ndarray, exponent: float) -> np.ndarray:
@@ -42,17 +55,44 @@ def _power(base: np.ndarray, exponent: float) -> np.ndarray:
     return np.array(values, dtype=base.dtype).reshape(base.shape)
 
 
-def _pts(points) -> np.ndarray:
-    return np.round(np.asarray(points, dtype=np.float64) * _ONE).astype(np.int32).reshape(-1, 1, 2)
+def _scalar_map(function, values: np.ndarray) -> np.ndarray:
+    """`function` (a `math` function of one float) of every element, in `values`' dtype."""
+    values = np.asarray(values)
+    out = [function(float(value)) for value in values.ravel()]
+    return np.array(out, dtype=values.dtype).reshape(values.shape)
+
+
+@dataclass(frozen=True)
+class _RodPixels:
+    """The pixels the rod can cover (sorted by `u`) and their coordinates: `u` up the rod's
+    axis from its end's rest centre (ox, oy), `v` across it, `vh` across the highlight's."""
+
+    shape: tuple[int, ...]
+    index: np.ndarray  # raster.pixel_index of the pixels
+    u: np.ndarray
+    v2: np.ndarray
+    abs_v: np.ndarray
+    vh2: np.ndarray
+    abs_vh: np.ndarray
+    ox: float
+    oy: float
+    body: float  # the radius of the body, px
+    highlight: float  # the half width of the highlight, px
+    reach: float  # how far from the axis a pixel's centre can be covered, px
+    clamp_index: np.ndarray  # the same for the clamp: its pixels, sorted by clamp_u
+    clamp_u: np.ndarray
+    clamp_v: np.ndarray  # |v| less the clamp's half width: the signed distance to its sides
+    clamp_from: float  # where the clamp starts and ends up the axis from the end, px
+    clamp_to: float
+    clamp_reach: float
 
 
 class _Scene:
     """The static part of one condition's picture, and how to draw a frame of it."""
 
-    def __init__(self, spec: SynthSpec, index: int):
-        import cv2
+    _rod: _RodPixels | None = None
 
-        self.cv2 = cv2
+    def __init__(self, spec: SynthSpec, index: int):
         obj, angle, lux = spec.conditions()[index]
         rng = np.random.default_rng([spec.seed, index, 1])
         size = spec.image_size
@@ -68,34 +108,27 @@ class _Scene:
         gain = (lux / spec.reference_lux) ** spec.brightness_exponent
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / (size - 1) - 0.5
         vignette = 1.0 - 0.35 * (xx**2 + yy**2)
-        # Brightness as a uint8 map applied with cv2.multiply(..., scale=flicker / 255).
-        self.gain_map = np.repeat(np.round(255 * gain * vignette)[..., None], 3, axis=2).astype(
-            np.uint8
-        )
+        # Brightness as a map of whole grey levels (the same for the three channels), times
+        # flicker / 255 per frame.
+        self.gain_map = np.round(255 * gain * vignette).astype(np.float32)
         self.noise_sigma = spec.sensor_noise * (spec.reference_lux / lux) ** (
             spec.sensor_noise_exponent
         )
 
     def _background(self, rng: np.random.Generator) -> np.ndarray:
-        cv2, size = self.cv2, self.size
-        low = cv2.resize(
-            rng.standard_normal((8, 8)).astype(np.float32),
-            (size, size),
-            interpolation=cv2.INTER_CUBIC,
-        )
-        wall = np.array([200, 196, 188], np.float32) + 8.0 * low[..., None]
-        rows = np.arange(size, dtype=np.float32)[:, None, None]
+        """The wall, the table and its front edge: BGR planes (3, size, size), uint8."""
+        size = self.size
+        low = raster.resize(rng.standard_normal((8, 8)).astype(np.float32), size, size, "cubic")
+        wall = np.array([200, 196, 188], np.float32)[:, None, None] + 8.0 * low
+        rows = np.arange(size, dtype=np.float32)[:, None]
         wall = wall * (0.9 + 0.1 * rows / size)
-        streaks = cv2.resize(
-            rng.standard_normal((size, 6)).astype(np.float32),
-            (size, size),
-            interpolation=cv2.INTER_LINEAR,
-        )
-        table = np.array([70, 110, 150], np.float32) + 10.0 * streaks[..., None]
+        streaks = rng.standard_normal((size, 6)).astype(np.float32)
+        streaks = raster.resize(streaks, size, size, "linear")
+        table = np.array([70, 110, 150], np.float32)[:, None, None] + 10.0 * streaks
         image = np.where(rows < self.table_y, wall, table)
         image = np.clip(image, 0, 255).astype(np.uint8)
         y = int(round(self.table_y))
-        cv2.line(image, (0, y), (size - 1, y), (50, 80, 110), 1, cv2.LINE_AA)
+        raster.line(image, (0, y), (size - 1, y), _line_width(1), (50, 80, 110))
         return image
 
     def draw_object(self, image: np.ndarray, surface: float, surface_x: float, fold: float):
@@ -103,59 +136,80 @@ class _Scene:
 
     def draw_rod(self, image: np.ndarray, tip: float) -> None:
         """The rod, moving along its tilted axis; `tip` mm below the rest contact point."""
-        cv2, mm = self.cv2, self.mm
-        sin, cos = math.sin(self.angle), math.cos(self.angle)
-        tip_x = self.contact[0] - tip * math.tan(self.angle) * mm
-        tip_y = self.contact[1] + tip * mm
-        cx, cy = tip_x, tip_y - self.rod_radius  # centre of the hemispherical end
-        far = 1.5 * self.size
-        end = (cx + far * sin, cy - far * cos)
-        thickness = max(2, int(round(2 * self.rod_radius)))
-        cv2.line(
-            image,
-            (_fx(cx), _fx(cy)),
-            (_fx(end[0]), _fx(end[1])),
-            (150, 150, 156),
-            thickness,
-            cv2.LINE_AA,
-            _SHIFT,
-        )
-        cv2.circle(
-            image,
-            (_fx(cx), _fx(cy)),
-            _fx(self.rod_radius),
-            (150, 150, 156),
-            -1,
-            cv2.LINE_AA,
-            _SHIFT,
-        )
-        hx, hy = cx - 0.35 * self.rod_radius * cos, cy - 0.35 * self.rod_radius * sin
-        cv2.line(
-            image,
-            (_fx(hx), _fx(hy)),
-            (_fx(hx + far * sin), _fx(hy - far * cos)),
-            (215, 215, 220),
-            max(1, thickness // 4),
-            cv2.LINE_AA,
-            _SHIFT,
-        )
-        self._draw_clamp(image, cx, cy)
-
-    def _draw_clamp(self, image: np.ndarray, cx: float, cy: float) -> None:
-        """The clamp of the translation stage, 34 mm up the rod from its end's centre."""
-        cv2, mm = self.cv2, self.mm
-        sin, cos = math.sin(self.angle), math.cos(self.angle)
-        along, across = 34.0 * mm, 2.2 * self.rod_radius
-        bx, by = cx + along * sin, cy - along * cos
-        ux, uy = sin, -cos
-        px, py = cos, sin
-        clamp = [
-            (bx + across * px, by + across * py),
-            (bx + across * px + 5 * mm * ux, by + across * py + 5 * mm * uy),
-            (bx - across * px + 5 * mm * ux, by - across * py + 5 * mm * uy),
-            (bx - across * px, by - across * py),
+        rod = self._rod_pixels(image.shape)
+        # The centre of the hemispherical end, `along` px up the axis from its rest position.
+        along = -tip * self.mm / math.cos(self.angle)
+        first = int(np.searchsorted(rod.u, along - rod.reach))  # the pixels it can reach
+        du = rod.u[first:] - along
+        behind = du < 0.0  # beside the end: the distance to the end's centre
+        du2 = du * du
+        to_body = np.where(behind, np.sqrt(du2 + rod.v2[first:]), rod.abs_v[first:])
+        to_light = np.where(behind, np.sqrt(du2 + rod.vh2[first:]), rod.abs_vh[first:])
+        layers = [
+            (to_body - rod.body, (150, 150, 156)),
+            (to_light - rod.highlight, (215, 215, 220)),
         ]
-        cv2.fillPoly(image, [_pts(clamp)], (45, 45, 50), cv2.LINE_AA, _SHIFT)
+        raster.blend_at(image, rod.index[:, first:], layers)
+        # The clamp of the translation stage: 34 to 39 mm up the rod from its end's centre,
+        # 2.2 rod radii either side of the axis; its signed distance is the largest of its
+        # four sides' (a convex polygon's), grown by _AA_REACH.
+        lo = int(np.searchsorted(rod.clamp_u, along + rod.clamp_from - rod.clamp_reach))
+        hi = int(np.searchsorted(rod.clamp_u, along + rod.clamp_to + rod.clamp_reach))
+        du = rod.clamp_u[lo:hi] - along
+        sides = np.maximum(np.maximum(rod.clamp_from - du, du - rod.clamp_to), rod.clamp_v[lo:hi])
+        raster.blend_at(image, rod.clamp_index[:, lo:hi], [(sides - _AA_REACH, (45, 45, 50))])
+
+    def _rod_pixels(self, shape: tuple[int, ...]) -> _RodPixels:
+        """The pixels that the rod can cover, whatever its travel, and their coordinates.
+
+        The rod is a ray up its axis from the centre of its end, `body` px in radius (the
+        round end is the hemisphere: its radius >= rod_radius + _AA_REACH), and a highlight
+        ray beside the axis within it: the distance to a ray is the distance to the axis
+        beyond the end's centre, to the centre before it. Its far end lies beyond the image
+        (1.5 image sizes from the end, as version 2 drew it), so the ray is the rod."""
+        if self._rod is None or self._rod.shape != shape:
+            sin, cos = math.sin(self.angle), math.cos(self.angle)
+            ox, oy = self.contact[0], self.contact[1] - self.rod_radius  # its end at rest
+            thickness = max(2, int(round(2 * self.rod_radius)))
+            body = _line_width(thickness) / 2
+            highlight = _line_width(max(1, thickness // 4)) / 2
+            reach = body + 0.5
+            far = 3.0 * self.size  # beyond the image either way
+            p, q = (ox - far * sin, oy + far * cos), (ox + far * sin, oy - far * cos)
+            rows, cols, x, y = raster.band_pixels(shape[1:], p, q, reach)
+            u = (x - ox) * sin - (y - oy) * cos  # up the axis
+            v = (x - ox) * cos + (y - oy) * sin  # across it
+            vh = v + 0.35 * self.rod_radius  # across the highlight's axis
+            order = np.argsort(u, kind="stable")
+            u, v, vh = u[order], v[order], vh[order]
+            canvas = np.empty(shape, np.uint8)  # only its shape matters to pixel_index
+            across = 2.2 * self.rod_radius  # the clamp's half width
+            clamp_reach = across + _AA_REACH + 0.5
+            rows_c, cols_c, xc, yc = raster.band_pixels(shape[1:], p, q, clamp_reach)
+            clamp_u = (xc - ox) * sin - (yc - oy) * cos
+            clamp_v = np.abs((xc - ox) * cos + (yc - oy) * sin) - across
+            clamp_order = np.argsort(clamp_u, kind="stable")
+            self._rod = _RodPixels(
+                shape=shape,
+                index=raster.pixel_index(canvas, rows[order], cols[order]),
+                u=u,
+                v2=v * v,
+                abs_v=np.abs(v),
+                vh2=vh * vh,
+                abs_vh=np.abs(vh),
+                ox=ox,
+                oy=oy,
+                body=body,
+                highlight=highlight,
+                reach=reach,
+                clamp_index=raster.pixel_index(canvas, rows_c[clamp_order], cols_c[clamp_order]),
+                clamp_u=clamp_u[clamp_order],
+                clamp_v=clamp_v[clamp_order],
+                clamp_from=34.0 * self.mm,
+                clamp_to=39.0 * self.mm,
+                clamp_reach=clamp_reach,
+            )
+        return self._rod
 
 
 class _BlockScene(_Scene):
@@ -176,7 +230,7 @@ class _BlockScene(_Scene):
         self.h = max(4, int(round(self.height_mm * self.mm)))
         self.x0 = int(round(self.center_x - self.w / 2))
         self.y0 = int(round(self.table_y)) - self.h
-        self.patch = self._texture(rng)  # (h, w, 4) float32, alpha in channel 3 (0..1)
+        self.patch = self._texture(rng)  # (4, h, w) float32 planes: B, G, R, alpha (0..1)
         self.contact = (self.center_x, float(self.y0))
         self.rows = np.arange(self.h, dtype=np.float32)[:, None]
         self.cols_mm = (np.arange(self.w) + self.x0 - self.center_x) / self.mm
@@ -189,25 +243,17 @@ class _BlockScene(_Scene):
 
     def _draw_columns(self, image: np.ndarray, dent: np.ndarray, c0: int, c1: int) -> None:
         """Redraw patch columns c0..c1 with their tops lowered by `dent` pixels."""
-        cv2 = self.cv2
         scale = self.h / (self.h - dent)
         map_y = ((self.rows - dent) * scale).astype(np.float32)
         map_x = np.broadcast_to(np.arange(c0, c1, dtype=np.float32), map_y.shape)
-        warped = cv2.remap(
-            self.patch,
-            np.ascontiguousarray(map_x),
-            map_y,
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=(0, 0, 0, 0),
-        )
+        warped = raster.remap_bilinear(self.patch, map_x, map_y)  # 0 (transparent) outside
         shade = _power(1.0 / scale, 0.8)  # compressed material looks darker
-        alpha = warped[..., 3:4]
+        alpha = warped[3]
         rows = slice(self.y0, self.y0 + self.h)
         cols = slice(self.x0 + c0, self.x0 + c1)
-        roi = self.wall[rows, cols].astype(np.float32)
-        roi = roi * (1.0 - alpha) + warped[..., :3] * (alpha * shade[None, :, None])
-        image[rows, cols] = roi.astype(np.uint8)
+        roi = self.wall[:, rows, cols].astype(np.float32)
+        roi = roi * (1.0 - alpha) + warped[:3] * (alpha * shade[None, :])
+        image[:, rows, cols] = roi.astype(np.uint8)
 
     def draw_object(self, image, surface, surface_x, fold):
         if surface * self.mm < 0.01:
@@ -218,7 +264,7 @@ class _BlockScene(_Scene):
             return
         c0, c1 = int(inside[0]), int(inside[-1]) + 1
         u = u[c0:c1]
-        dent = surface * self.mm * (1 + np.cos(np.pi * u)) / 2
+        dent = surface * self.mm * (1 + _scalar_map(math.cos, np.pi * u)) / 2
         self._draw_columns(image, np.minimum(dent, self.h - 2).astype(np.float32), c0, c1)
 
 
@@ -226,47 +272,46 @@ class _SpongeScene(_BlockScene):
     width_mm, height_mm, dent_half_width_mm = 36.0, 18.0, 10.0
 
     def _texture(self, rng):
-        cv2, h, w = self.cv2, self.h, self.w
-        tex = np.empty((h, w, 3), np.float32)
-        tex[:] = (60, 195, 235)
-        tex += rng.normal(0, 6, size=(h, w, 1)).astype(np.float32)
+        h, w = self.h, self.w
+        tex = np.empty((3, h, w), np.float32)
+        tex[:] = np.array([60, 195, 235], np.float32)[:, None, None]
+        tex += rng.normal(0, 6, size=(h, w)).astype(np.float32)
         for _ in range(int(h * w / 5)):
             x, y = rng.uniform(0, w), rng.uniform(0, h)
             r = rng.uniform(0.25, 0.7) * self.mm
             shade = float(rng.uniform(0.45, 0.8))
             color = (60 * shade, 195 * shade, 235 * shade)
-            cv2.circle(tex, (_fx(x), _fx(y)), _fx(r), color, -1, cv2.LINE_AA, _SHIFT)
-        tex[:, :2] *= 0.75
-        tex[:, -2:] *= 0.75
-        tex[-1:] *= 0.7
-        alpha = np.ones((h, w, 1), np.float32)
-        return np.concatenate([np.clip(tex, 0, 255), alpha * 1.0], axis=2)
+            raster.circle(tex, (x, y), math.sqrt(r * r + _PORE_AREA), color, antialias=False)
+        tex[:, :, :2] *= 0.75
+        tex[:, :, -2:] *= 0.75
+        tex[:, -1:] *= 0.7
+        alpha = np.ones((1, h, w), np.float32)
+        return np.concatenate([np.clip(tex, 0, 255), alpha], axis=0)
 
 
 class _TubeScene(_BlockScene):
     width_mm, height_mm, dent_half_width_mm = 46.0, 14.0, 5.5
 
     def _texture(self, rng):
-        cv2, h, w = self.cv2, self.h, self.w
+        h, w = self.h, self.w
         y = (np.arange(h, dtype=np.float32) + 0.5) / h
         shade = (
             0.45
-            + 0.55 * _power(np.sin(np.pi * y), 0.7)
-            + 0.35 * np.exp(-(((y - 0.28) / 0.08) ** 2))
+            + 0.55 * _power(_scalar_map(math.sin, np.pi * y), 0.7)
+            + 0.35 * _scalar_map(math.exp, -(((y - 0.28) / 0.08) ** 2))
         )
-        tex = np.array([165, 140, 45], np.float32)[None, None, :] * shade[:, None, None]
-        tex = np.broadcast_to(tex, (h, w, 3)).copy()
-        tex += rng.normal(0, 2.0, size=(1, w, 1)).astype(np.float32)
+        tex = np.array([165, 140, 45], np.float32)[:, None, None] * shade[None, :, None]
+        tex = np.broadcast_to(tex, (3, h, w)).copy()
+        tex += rng.normal(0, 2.0, size=w).astype(np.float32)  # one value per column
         alpha = np.zeros((h, w), np.float32)
         radius = h / 2
-        cv2.rectangle(
-            alpha, (_fx(radius), 0), (_fx(w - 1 - radius), _fx(h - 1)), 1.0, -1, cv2.LINE_AA, _SHIFT
-        )
+        # The pixels x in radius..w - 1 - radius of every row, and the two round ends, hard-
+        # edged: the mask version 2 drew (its float discs reached half a pixel further).
+        x0, x1 = radius - 0.5, w - 0.5 - radius
+        raster.convex_polygon(alpha, [(x0, -0.5), (x1, -0.5), (x1, h - 0.5), (x0, h - 0.5)], 1.0)
         for cx in (radius - 0.5, w - radius - 0.5):
-            cv2.circle(
-                alpha, (_fx(cx), _fx(radius - 0.5)), _fx(radius), 1.0, -1, cv2.LINE_AA, _SHIFT
-            )
-        return np.concatenate([np.clip(tex, 0, 255), alpha[..., None]], axis=2)
+            raster.circle(alpha, (cx, radius - 0.5), radius + 0.5, 1.0, antialias=False)
+        return np.concatenate([np.clip(tex, 0, 255), alpha[None]], axis=0)
 
 
 class _PaperCupScene(_Scene):
@@ -282,7 +327,7 @@ class _PaperCupScene(_Scene):
         self.band = tuple(float(c) for c in rng.uniform(0.9, 1.0) * np.array([60, 60, 200]))
 
     def draw_object(self, image, surface, surface_x, fold):
-        cv2, mm, x, base = self.cv2, self.mm, self.center_x, self.table_y
+        mm, x, base = self.mm, self.center_x, self.table_y
         height = (self.height_mm - surface) * mm
         top_y = base - height
         crease_y = base - self.crease_at * height
@@ -292,10 +337,14 @@ class _PaperCupScene(_Scene):
         left = [(x - rim, base), (x - crease_half - bulge, crease_y), (x - top, top_y)]
         right = [(x + top, top_y), (x + crease_half + bulge, crease_y), (x + rim, base)]
         outline = left + right
-        cv2.fillPoly(image, [_pts(outline)], (222, 228, 232), cv2.LINE_AA, _SHIFT)
+        # The outline's line is drawn from the cup's own signed distance (|d| less half its
+        # width: mitred corners), computed once for the fill and the line.
+        cup = raster.convex_polygon_field(image, outline, _AA_REACH)
+        if cup is not None:
+            raster.blend(image, cup[0], cup[1] - _AA_REACH, (222, 228, 232))
         lower = [left[0], left[1], right[1], right[2]]
         dim = 1.0 - 0.25 * fold
-        cv2.fillPoly(image, [_pts(lower)], (200 * dim, 208 * dim, 214 * dim), cv2.LINE_AA, _SHIFT)
+        raster.convex_polygon(image, lower, (200 * dim, 208 * dim, 214 * dim), _AA_REACH)
 
         def wall(points, frac):  # a point on the upper wall segment at `frac` of the height
             (x1, y1), (x2, y2) = points
@@ -309,19 +358,13 @@ class _PaperCupScene(_Scene):
             wall((right[1], right[0]), 0.76),
             wall((right[1], right[0]), 0.62),
         ]
-        cv2.fillPoly(image, [_pts(band)], self.band, cv2.LINE_AA, _SHIFT)
-        cv2.polylines(image, [_pts(outline)], True, (120, 125, 130), 1, cv2.LINE_AA, _SHIFT)
+        raster.convex_polygon(image, band, self.band, _AA_REACH)
+        if cup is not None:
+            raster.blend(image, cup[0], np.abs(cup[1]) - _line_width(1) / 2, (120, 125, 130))
         if fold > 0.02:
             c = 200 - 110 * fold
-            cv2.line(
-                image,
-                (_fx(left[1][0]), _fx(crease_y)),
-                (_fx(right[1][0]), _fx(crease_y)),
-                (c, c, c),
-                1,
-                cv2.LINE_AA,
-                _SHIFT,
-            )
+            crease = ((left[1][0], crease_y), (right[1][0], crease_y))
+            raster.line(image, *crease, _line_width(1), (c, c, c))
 
 
 class _StaplerScene(_Scene):
@@ -335,23 +378,14 @@ class _StaplerScene(_Scene):
         self.hinge = (self.center_x - 23 * mm, self.table_y - 9 * mm)
         self.rest = math.radians(self.rest_deg)
         self.contact = self._arm_point(self.contact_mm, self.thickness_mm - 1, self.rest)
-        cv2 = self.cv2
         base = [
             (self.center_x - 26 * mm, self.table_y),
             (self.center_x - 26 * mm, self.table_y - 6 * mm),
             (self.center_x + 26 * mm, self.table_y - 6 * mm),
             (self.center_x + 26 * mm, self.table_y),
         ]
-        cv2.fillPoly(self.background, [_pts(base)], (55, 55, 60), cv2.LINE_AA, _SHIFT)
-        cv2.circle(
-            self.background,
-            (_fx(self.hinge[0]), _fx(self.hinge[1])),
-            _fx(2.2 * mm),
-            (90, 90, 95),
-            -1,
-            cv2.LINE_AA,
-            _SHIFT,
-        )
+        raster.convex_polygon(self.background, base, (55, 55, 60), _AA_REACH)
+        raster.circle(self.background, self.hinge, 2.2 * mm + _AA_REACH, (90, 90, 95))
 
     def _arm_point(self, u: float, w: float, phi: float) -> tuple[float, float]:
         """Point `u` mm along the arm and `w` mm above its axis, arm raised by `phi`."""
@@ -362,7 +396,7 @@ class _StaplerScene(_Scene):
         )
 
     def draw_object(self, image, surface, surface_x, fold):
-        cv2, mm = self.cv2, self.mm
+        mm = self.mm
         phi = self.rest - surface / self.contact_mm
         spring_u = 40.0
         top = self._arm_point(spring_u, -1.0, phi)
@@ -375,30 +409,22 @@ class _StaplerScene(_Scene):
             )
             for i in range(n + 1)
         ]
-        cv2.polylines(image, [_pts(zig)], False, (170, 175, 180), 1, cv2.LINE_AA, _SHIFT)
+        raster.polyline(image, zig, False, _line_width(1), (170, 175, 180))
         arm = [
             self._arm_point(-3, -1, phi),
             self._arm_point(-3, self.thickness_mm - 1, phi),
             self._arm_point(self.arm_mm, self.thickness_mm - 1, phi),
             self._arm_point(self.arm_mm, -1, phi),
         ]
-        cv2.fillPoly(image, [_pts(arm)], (40, 40, 165), cv2.LINE_AA, _SHIFT)
+        raster.convex_polygon(image, arm, (40, 40, 165), _AA_REACH)
         cap = [
             self._arm_point(-3, self.thickness_mm - 1, phi),
             self._arm_point(-3, self.thickness_mm - 2.5, phi),
             self._arm_point(self.arm_mm, self.thickness_mm - 2.5, phi),
             self._arm_point(self.arm_mm, self.thickness_mm - 1, phi),
         ]
-        cv2.fillPoly(image, [_pts(cap)], (175, 175, 180), cv2.LINE_AA, _SHIFT)
-        cv2.circle(
-            image,
-            (_fx(self.hinge[0]), _fx(self.hinge[1])),
-            _fx(1.0 * mm),
-            (30, 30, 30),
-            -1,
-            cv2.LINE_AA,
-            _SHIFT,
-        )
+        raster.convex_polygon(image, cap, (175, 175, 180), _AA_REACH)
+        raster.circle(image, self.hinge, 1.0 * mm + _AA_REACH, (30, 30, 30))
 
 
 _SCENES = {
@@ -425,31 +451,39 @@ class GroupMotion:
 
 
 def render_frames(spec: SynthSpec, index: int, group: int, motion: GroupMotion):
-    """Yield the uint8 BGR frames of one group of condition `index` (sensor noise included).
+    """Yield the uint8 BGR frames (size, size, 3) of one group of condition `index` (sensor
+    noise included).
 
     The sensor noise is drawn from a bank of noise images, each frame taking a random image
     and a random 2-D shift of it: as random as fresh noise to any model, at a fraction of the
     cost of drawing 3 * size^2 normals per frame.
     """
     scene = _scene(spec, index)
-    cv2 = scene.cv2
     rng = np.random.default_rng([spec.seed, index, 2, group])
     size = spec.image_size
     n_frames = len(motion.tip)
     noise = np.round(rng.standard_normal((8, size, size, 3)) * scene.noise_sigma)
-    noise = np.tile(np.clip(noise, -255, 255), (1, 2, 2, 1))
-    # Signed noise as two saturating uint8 operations: + its positive part, - its negative part.
-    brighter = np.maximum(noise, 0).astype(np.uint8)
-    darker = np.maximum(-noise, 0).astype(np.uint8)
+    noise = np.clip(noise, -255, 255).astype(np.float32).transpose(0, 3, 1, 2)  # as planes
+    noise = np.tile(noise, (1, 1, 2, 2))
     picks = rng.integers(0, [len(noise), size, size], size=(n_frames, 3))
     flicker = 1.0 + rng.normal(0.0, spec.flicker, size=n_frames)
+    frame = np.empty((size, size, 3), np.uint8)
     for i in range(n_frames):
         image = scene.background.copy()
         scene.draw_object(
             image, float(motion.surface[i]), float(motion.surface_x[i]), float(motion.fold[i])
         )
         scene.draw_rod(image, float(motion.tip[i]))
-        lit = cv2.multiply(image, scene.gain_map, scale=float(flicker[i]) / 255.0)
+        # Saturating uint8 arithmetic in float32 (whole numbers below 2**24, so exact but for
+        # the one rounding of the product): the lit frame rounded half to even and held to
+        # 255, then the signed noise added and held to 0..255.
+        lit = image.astype(np.float32)
+        lit *= scene.gain_map
+        lit *= np.float32(float(flicker[i]) / 255.0)
+        np.minimum(np.rint(lit, out=lit), np.float32(255.0), out=lit)
         k, dy, dx = picks[i]
-        lit = cv2.add(lit, brighter[k, dy : dy + size, dx : dx + size])
-        yield cv2.subtract(lit, darker[k, dy : dy + size, dx : dx + size])
+        lit += noise[k, :, dy : dy + size, dx : dx + size]
+        np.clip(lit, np.float32(0.0), np.float32(255.0), out=lit)
+        for channel in range(3):  # planes to the interleaved layout of a BGR image
+            frame[:, :, channel] = lit[channel]
+        yield frame.copy()

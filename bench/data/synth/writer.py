@@ -22,10 +22,12 @@ from bench.data.layout import LABEL_FILE
 from bench.data.synth.physics import ConditionTrack, simulate_condition
 from bench.data.synth.render import GroupMotion, render_frames
 from bench.data.synth.spec import CODE_BY_LUX, SYNTH_PROFILES, SynthSpec, validate_spec
-from bench.paths import cache_root
+from bench.recipe.paths import cache_root
 
 GENERATOR_NAME = "visforce-bench synthetic"
-GENERATOR_VERSION = "2"
+# 3: the frames drawn, resized and remapped by numpy (`bench.data.synth.raster`), no longer by
+# OpenCV, whose 4.x and 5.x gave other bytes; the labels and meta.json's noise floor as in 2.
+GENERATOR_VERSION = "3"
 META_FILE = "meta.json"
 
 NOISE_FLOOR_FORMULA = (
@@ -205,7 +207,11 @@ def _render_jobs(
 
 
 def _write_group_jpegs(job: GroupRenderJob) -> int:
-    """Worker: render and write the JPEGs of one group; returns the number of frames."""
+    """Worker: render and write the JPEGs of one group; returns the number of frames.
+
+    OpenCV's JPEG encoder (libjpeg-turbo, baseline, 4:2:0, quality `jpeg_quality`) gives the
+    same bytes for the same frame from opencv-python-headless 4.8 to 5.x (checked by
+    tests/test_synth_versions.py); it is the only OpenCV the generator uses."""
     import cv2
 
     cv2.setNumThreads(1)
