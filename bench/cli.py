@@ -22,11 +22,11 @@ _COMMAND_MODULES = (
     "bench.commands.data",  # bench data check|index|synth|import
     "bench.commands.perf",  # bench list, bench perf models|train, bench time
     "bench.commands.run",  # bench run, bench runs [export|import], bench ui
-    "bench.tables",  # bench table N
+    "bench.commands.table",  # bench table N
     "bench.commands.report",  # bench report (the results page)
     "bench.commands.predict",  # bench register, bench predict
     "bench.commands.export",  # bench export (ONNX / torch.export files of a run's model)
-    "bench.store.server",  # bench server (shared MLflow tracking server)
+    "bench.commands.server",  # bench server (shared MLflow tracking server)
 )
 
 
@@ -108,13 +108,13 @@ def load_model_files(files: list[str]) -> None:
 
 def put_kernels_in_force(args: argparse.Namespace) -> str | None:
     """Put the CPU kernels of the command's runs in force before anything loads torch
-    (`bench.kernels`): its `--set cpu_isa=...`, else its profile's. A command without a
+    (`bench.recipe.kernels`): its `--set cpu_isa=...`, else its profile's. A command without a
     profile trains nothing and is left alone, and so is a process whose torch is already
-    loaded (a run there is checked by `bench.kernels.verify` before it trains). Returns the
+    loaded (a run there is checked by `bench.recipe.kernels.verify` before it trains). Returns the
     one-line note of an overridden environment, or None; raises KernelError (one line) for a
     CPU below the setting."""
-    from bench import kernels
-    from bench.config import PROFILES, parse_sets
+    from bench.recipe import kernels
+    from bench.recipe.config import PROFILES, parse_sets
 
     profile = getattr(args, "profile", None)
     if profile not in PROFILES or kernels.torch_loaded():
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         return exit_.code if isinstance(exit_.code, int) else 2
     try:
         note = put_kernels_in_force(args)
-    except ValueError as err:  # bench.kernels.KernelError: a CPU below the run's kernels
+    except ValueError as err:  # bench.recipe.kernels.KernelError: a CPU below the run's kernels
         print(f"bench: {err}", file=sys.stderr)
         return 2
     if note:
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         raise
     except KeyboardInterrupt as err:
-        # SIGTERM / SIGHUP arrive as `bench.processes.Terminated` (a KeyboardInterrupt).
+        # SIGTERM / SIGHUP arrive as `bench.lifecycle.processes.Terminated` (a KeyboardInterrupt).
         terminated = type(err).__name__ == "Terminated"
         print("terminated" if terminated else "interrupted", file=sys.stderr)
         return 143 if terminated else 130

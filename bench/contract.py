@@ -193,7 +193,7 @@ def frames_read(model: nn.Module, window: int) -> list[int] | None:
     A model declares them as its attribute `frames_read`: a sequence of positions, negative
     ones counting from the window's end (a single-frame model: ``(-1,)``); a model without
     the attribute reads every frame. The recipe standardises and augments only these frames
-    and hands the model zeros in the others (`bench.train`), so a declaration must be exact:
+    and hands the model zeros in the others (`bench.recipe.train`), so a declaration must be exact:
     the contract test checks that the model's output ignores every other frame. A DDP or
     compiled wrapper is looked through."""
     for wrapped in ("module", "_orig_mod"):

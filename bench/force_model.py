@@ -4,7 +4,7 @@ The run's `model/state_dict.pt` artifact holds the best weights only; turning th
 forces also needs the network's factory arguments, the image statistics and the force
 min-max of the training fold, the window, the resolution and the precision. `ForceModel`
 bundles all of them, so a model from the registry (`models:/NAME/VERSION`) predicts exactly
-as the run's test step did (`bench.train.predict` and `_prepare`):
+as the run's test step did (`bench.recipe.train.predict` and `_prepare`):
 
     uint8 clips (B, 3, T, S, S), laid out as the loader lays them out (channels_last_3d)
       -> on the device -> standardised with the run's mean/std (`standardize`)
@@ -78,8 +78,8 @@ class ForceModel(mlflow.pyfunc.PythonModel):
     def load(self, spec_path: str | Path, weights_path: str | Path, *, device: str = "auto"):
         """Build the network from a spec file and a state dict (without MLflow); returns self."""
         from bench.data.normalize import ForceScaler, ImageStats
+        from bench.recipe.runtime import Runtime
         from bench.registry import create_model
-        from bench.runtime import Runtime
 
         spec = json.loads(Path(spec_path).read_text())
         norm = spec["normalisation"]

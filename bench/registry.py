@@ -224,7 +224,7 @@ def load_model_file(path: str | os.PathLike) -> ModuleType:
 
     The module is named after the file (`my_model.py` -> `my_model`), the same name in every
     process, and is in `sys.modules` before its code runs, so dataclasses and pickling find
-    it. That name is also how the run cache's code fingerprint (`bench.fingerprint`) finds
+    it. That name is also how the run cache's code fingerprint (`bench.lifecycle.fingerprint`) finds
     the file again, so editing the file invalidates its runs. Built-in models and entry
     points are loaded first, so they keep their place in `list_models()`. Raises
     ModelFileError, naming the file, when it is missing, badly named or fails to import.

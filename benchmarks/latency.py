@@ -23,7 +23,7 @@ seconds or 200 calls (at least `--min-calls`, 3 for a call over a second), each 
 frame's force; p50 and p99 in ms per frame. "Sustains" is the
 highest camera rate at which 99 % of frames are done before the next one arrives,
 1000 / p99, with every frame computed. The weights are untrained (seeded): the time of a
-forward pass does not depend on them. The FLOPs per clip (`bench.timing.count_gflops`)
+forward pass does not depend on them. The FLOPs per clip (`bench.recipe.timing.count_gflops`)
 against the machine's measured fp32 GFLOP/s (a 2048 x 2048 matmul) give the lowest time any
 engine could reach.
 """
@@ -47,12 +47,12 @@ if str(ROOT) not in sys.path:
 
 from bench.data.normalize import ForceScaler, ImageStats  # noqa: E402
 from bench.force_model import ForceModel  # noqa: E402
+from bench.recipe.runtime import Runtime  # noqa: E402
+from bench.recipe.timing import count_gflops, model_summary  # noqa: E402
 from bench.registry import create_model, list_models  # noqa: E402
-from bench.runtime import Runtime  # noqa: E402
 from bench.serving.engines import OnnxForceModel  # noqa: E402
 from bench.serving.export import export_model  # noqa: E402
 from bench.serving.incremental import IncrementalForce, incremental_parts  # noqa: E402
-from bench.timing import count_gflops, model_summary  # noqa: E402
 
 SIZES = {"quick": (32, 0.125), "paper": (112, 1.0)}
 WINDOW = 32

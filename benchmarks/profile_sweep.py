@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.paths import cache_root
+from bench.recipe.paths import cache_root
 
 #: Candidate settings of the quick profile (on top of its declared values).
 CANDIDATES: dict[str, dict] = {
@@ -38,7 +38,7 @@ CANDIDATES: dict[str, dict] = {
         "image_size": 32, "target_stride": 8, "epochs": 20, "width": 0.125},
     "F: 32 px, stride 16, budget 20, width 0.125": {
         "image_size": 32, "target_stride": 16, "epochs": 20, "width": 0.125},
-    # The quick profile's own values (bench.config).
+    # The quick profile's own values (bench.recipe.config).
     "G: 32 px, stride 8, budget 12, width 0.125 (chosen)": {
         "image_size": 32, "target_stride": 8, "epochs": 12, "width": 0.125},
 }  # fmt: skip
@@ -102,7 +102,7 @@ def _runs(sets: dict) -> dict:
     its params (the sweep precedes the profile's final code, so hashes do not match)."""
     import mlflow
 
-    from bench.config import PROFILES
+    from bench.recipe.config import PROFILES
 
     client = mlflow.MlflowClient()
     experiment = client.get_experiment_by_name(f"visforce-{PROFILE}")

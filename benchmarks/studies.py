@@ -41,11 +41,11 @@ import sys
 import time
 from pathlib import Path
 
-from bench.config import PROFILES
-from bench.kernels import FLOOR, put_in_force
+from bench.recipe.config import PROFILES
+from bench.recipe.kernels import FLOOR, put_in_force
 
 # The quick profile's CPU kernels, in force before anything below loads torch: the studies
-# train in this process, as `bench` would (bench.kernels).
+# train in this process, as `bench` would (bench.recipe.kernels).
 put_in_force(FLOOR)
 
 from bench.lifecycle import harness  # noqa: E402
@@ -163,7 +163,7 @@ def runs_section(rows: list[dict]) -> list[str]:
 
 
 def _train_side_by_side(profile: str, arguments: list[dict], configs: list, count: int) -> None:
-    from bench.paths import cache_root
+    from bench.recipe.paths import cache_root
     from bench.store.tracking import experiment_id, open_store
 
     options = parallel.ParallelOptions(jobs=count)
@@ -341,7 +341,7 @@ def step_speed(profile: str, models: tuple[str, ...]) -> dict[str, dict[str, flo
 
 def run_minutes(profile: str, model: str, step_s: float) -> float:
     """A run's training minutes at its epoch budget, from its step: step x batches x epochs."""
-    from bench.train import prepare_data
+    from bench.recipe.prepare import prepare_data
 
     config = harness.resolve_config(model, profile=profile, seed=0, sets={})
     train = len(prepare_data(config, progress=False).split.train)

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import pytest
 
-from bench.kernels import FLOOR, put_in_force
+from bench.recipe.kernels import FLOOR, put_in_force
 
 # The kernels of the profiles the tests train (smoke), in force before anything imports
 # torch: this process's runs and every subprocess a test starts compute with them, as a
-# `bench` command's would (bench.kernels).
+# `bench` command's would (bench.recipe.kernels).
 put_in_force(FLOOR)
 
 import stores  # noqa: E402  tests/stores.py (rootdir-relative: tests/ is on sys.path)

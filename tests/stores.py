@@ -155,7 +155,7 @@ def build_data_store(root: Path) -> None:
     from mlflow.tracking import MlflowClient
 
     from bench.lifecycle import harness
-    from bench.train import decode_frames, prepare_data
+    from bench.recipe.prepare import decode_frames, prepare_data
 
     with pointed_at(root):
         MlflowClient().search_experiments()  # creates the database and its schema

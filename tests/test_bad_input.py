@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 from bench import registry
 from bench.cli import main
 from bench.lifecycle import harness
-from bench.tables import cli as table_cli
+from bench.tables import regeneration as table_cli
 from bench.tables.declarations import TABLES, Row
 
 MODELS = textwrap.dedent(
@@ -207,7 +207,7 @@ def test_a_model_that_breaks_the_output_contract_is_refused_before_a_run(
 
 
 def test_the_output_check_passes_a_contract_model_and_leaves_the_rng_alone():
-    from bench.runtime import Runtime
+    from bench.recipe.runtime import Runtime
 
     config = harness.resolve_config("tdl_simplified", profile="smoke")
     torch.manual_seed(123)
@@ -218,7 +218,7 @@ def test_the_output_check_passes_a_contract_model_and_leaves_the_rng_alone():
 
 def test_the_output_check_leaves_a_model_that_raises_to_the_run(monkeypatch):
     """Its error is the run's to record (FAILED, bench.error), as for any crash in training."""
-    from bench.runtime import Runtime
+    from bench.recipe.runtime import Runtime
 
     class Crashing(torch.nn.Module):
         def forward(self, clip):

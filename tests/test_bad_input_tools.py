@@ -14,6 +14,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
+from bench.commands import server as server_command_line
 from bench.store import server
 
 _LOGS = re.compile(r"^\d{4}/\d\d/\d\d [\d:]+ INFO mlflow")  # MLflow making a new store
@@ -51,7 +52,7 @@ def no_server(monkeypatch):
     def refuse(command, env=None):
         raise AssertionError(f"the server was started: {command}")
 
-    monkeypatch.setattr(server, "server_process_group", refuse)
+    monkeypatch.setattr(server_command_line, "server_process_group", refuse)
 
 
 def test_server_with_an_unreachable_database_says_so_at_once(no_server, tmp_path, capsys):

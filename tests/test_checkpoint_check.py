@@ -45,11 +45,11 @@ def test_a_torch_file_that_is_no_checkpoint_is_refused(tmp_path):
         verify_checkpoint(path, "r2", "KILLED")
 
 
-# ---- the checksum inside a checkpoint (bench.train.save_checkpoint) -----------------------
+# ---- the checksum inside a checkpoint (bench.recipe.checkpoint.save_checkpoint) -----------------------
 
 
 def _saved(tmp_path):
-    from bench.train import TrainState, save_checkpoint
+    from bench.recipe.checkpoint import TrainState, save_checkpoint
 
     model = torch.nn.Linear(4, 1)
     optimizer = torch.optim.Adam(model.parameters())
@@ -61,7 +61,7 @@ def _saved(tmp_path):
 def test_a_checkpoint_carries_the_sha256_of_its_contents_and_reads_back(tmp_path):
     import hashlib
 
-    from bench.train import CHECKPOINT_FORMAT, read_checkpoint
+    from bench.recipe.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 
     path, model = _saved(tmp_path)
     stored = torch.load(path, weights_only=False)
@@ -74,7 +74,7 @@ def test_a_checkpoint_carries_the_sha256_of_its_contents_and_reads_back(tmp_path
 
 
 def test_a_checkpoint_whose_contents_changed_is_refused_without_a_digest_beside_it(tmp_path):
-    from bench.train import CheckpointError, read_checkpoint
+    from bench.recipe.checkpoint import CheckpointError, read_checkpoint
 
     path, _ = _saved(tmp_path)
     stored = torch.load(path, weights_only=False)
@@ -90,6 +90,6 @@ def test_a_checkpoint_whose_contents_changed_is_refused_without_a_digest_beside_
 
 
 def test_a_checkpoint_from_before_the_checksum_still_loads(checkpoint):
-    from bench.train import read_checkpoint
+    from bench.recipe.checkpoint import read_checkpoint
 
     assert read_checkpoint(checkpoint)["state"] == {"epoch": 2}

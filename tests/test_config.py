@@ -5,8 +5,8 @@ from dataclasses import replace
 
 import pytest
 
-from bench import kernels
-from bench.config import (
+from bench.recipe import kernels
+from bench.recipe.config import (
     CONSTRAINTS,
     NOT_HASHED,
     PROFILES,
@@ -20,7 +20,7 @@ from bench.config import (
     parse_value,
     profile_values,
 )
-from bench.profiles_text import PROFILE_DESCRIPTIONS
+from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 
 
 def _config(**kw) -> RunConfig:

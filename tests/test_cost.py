@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bench import timing
 from bench.cli import main
+from bench.recipe import timing
 from bench.tables import cost
 
 

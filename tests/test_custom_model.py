@@ -9,8 +9,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench import registry
-from bench.fingerprint import code_files, code_version
 from bench.lifecycle import harness
+from bench.lifecycle.fingerprint import code_files, code_version
 
 pytestmark = pytest.mark.slow
 

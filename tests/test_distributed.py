@@ -13,7 +13,7 @@ import torch.nn as nn
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
-from bench.distributed import Distributed, loss_weight, merge_short_tail
+from bench.recipe.distributed import Distributed, loss_weight, merge_short_tail
 
 
 def test_shards_cover_each_global_batch_once_in_order():
@@ -67,7 +67,7 @@ def test_fewer_samples_than_ranks_is_refused():
 
 
 def test_steps_per_epoch_counts_the_merged_tail_by_hand():
-    from bench.distributed import steps_per_epoch
+    from bench.recipe.distributed import steps_per_epoch
 
     assert steps_per_epoch(17, 8, world=1) == 3  # 8 + 8 + 1
     assert steps_per_epoch(17, 8, world=2) == 2  # the tail of 1 joins the second batch
@@ -78,7 +78,7 @@ def test_steps_per_epoch_counts_the_merged_tail_by_hand():
 
 @pytest.mark.parametrize("world", [1, 2, 3, 4])
 def test_steps_per_epoch_is_the_number_of_batches_the_shards_train(world):
-    from bench.distributed import steps_per_epoch
+    from bench.recipe.distributed import steps_per_epoch
 
     for n in range(world, 60):
         for batch_size in (4, 5, 8):
@@ -89,9 +89,9 @@ def test_steps_per_epoch_is_the_number_of_batches_the_shards_train(world):
 def test_a_one_cycle_schedule_planned_for_a_merged_tail_ends_on_the_last_step():
     """Two ranks, 17 training clips in batches of 8: two steps an epoch, not three; the
     one-cycle schedule of 3 epochs reaches its final learning rate on the 6th step."""
-    from bench.distributed import steps_per_epoch
     from bench.lifecycle import harness
-    from bench.train import build_schedule
+    from bench.recipe.distributed import steps_per_epoch
+    from bench.recipe.train import build_schedule
 
     config = harness.resolve_config("resnet50", profile="smoke",
                                     sets={"schedule": "onecycle", "epochs": 3})  # fmt: skip

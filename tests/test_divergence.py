@@ -11,11 +11,11 @@ import torch
 import torch.nn as nn
 from mlflow.tracking import MlflowClient
 
-import bench.train
+import bench.recipe.train
 from bench.cli import main
 from bench.data.normalize import ImageStats
-from bench.runtime import Runtime
-from bench.train import TrainingDiverged, train_one_epoch
+from bench.recipe.runtime import Runtime
+from bench.recipe.train import TrainingDiverged, train_one_epoch
 
 
 def _only_run():
@@ -79,7 +79,7 @@ def test_any_other_error_keeps_its_traceback_and_type(store, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("boom in the loop")
 
-    monkeypatch.setattr(bench.train, "train_one_epoch", boom)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", boom)
     with pytest.raises(RuntimeError, match="boom in the loop"):
         main(["run", "--model", "vgg19", "--profile", "smoke", "--set", "epochs=1"])
     run = _only_run()

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
-from bench.evaluate import breakdown, final_metrics, regression_metrics
+from bench.recipe.evaluate import breakdown, final_metrics, regression_metrics
 
 
 def test_regression_metrics_by_hand():

@@ -15,10 +15,10 @@ from mlflow.tracking import MlflowClient
 
 from bench.cli import main
 from bench.lifecycle import harness
+from bench.recipe.prepare import decode_frames, prepare_data
 from bench.serving.engines import ExportedProgramModel, OnnxForceModel, load_exported, onnx_for_run
 from bench.serving.export import export_run
 from bench.serving.models import UsageError, logged_model_uri
-from bench.train import decode_frames, prepare_data
 
 pytestmark = pytest.mark.slow
 

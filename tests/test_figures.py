@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.figures import plot_loss_curve, plot_trace, select_trace
+from bench.lifecycle.figures import plot_loss_curve, plot_trace, select_trace
 
 
 def _predictions() -> pd.DataFrame:

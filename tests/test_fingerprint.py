@@ -9,17 +9,20 @@ from pathlib import Path
 
 import pytest
 
-from bench.fingerprint import PROJECT_ROOT, code_files, code_version
+from bench.lifecycle.fingerprint import PROJECT_ROOT, code_files, code_version
 
 #: Files that hold a step deciding a run's numbers: the optimiser and normalisation fitting
 #: (train), autocast and memory format (runtime), the logged timings (timing), metrics, the
 #: data pipeline, the model contract and the model itself.
 COVERED = (
-    "bench/train.py",
-    "bench/runtime.py",
-    "bench/timing.py",
-    "bench/evaluate.py",
-    "bench/config.py",
+    "bench/recipe/train.py",
+    "bench/recipe/prepare.py",
+    "bench/recipe/checkpoint.py",
+    "bench/recipe/kernels.py",
+    "bench/recipe/runtime.py",
+    "bench/recipe/timing.py",
+    "bench/recipe/evaluate.py",
+    "bench/recipe/config.py",
     "bench/registry.py",
     "bench/contract.py",
     "bench/data/normalize.py",
@@ -36,7 +39,7 @@ NOT_COVERED = (
     "bench/lifecycle/harness.py",
     "bench/store/tracking.py",
     "bench/cli.py",
-    "bench/figures.py",
+    "bench/lifecycle/figures.py",
     "bench/commands/perf.py",
     "bench/tables/__init__.py",
     "baselines/frame_cnn.py",  # another model's file
@@ -101,13 +104,13 @@ def test_a_model_covers_the_shared_modules_it_imports():
     ids=["comment", "blank lines", "trailing comment"],
 )
 def test_a_comment_or_layout_edit_keeps_the_fingerprint(copy_root, addition):
-    assert _edited(copy_root, "bench/train.py", addition) == code_version(
+    assert _edited(copy_root, "bench/recipe/train.py", addition) == code_version(
         "tdl_simplified", root=copy_root
     )
 
 
 def test_a_docstring_edit_keeps_the_fingerprint_and_a_statement_does_not(copy_root):
-    path = copy_root / "bench/train.py"
+    path = copy_root / "bench/recipe/train.py"
     original = path.read_text()
     base = code_version("tdl_simplified", root=copy_root)
     docstring = original.split('"""', 2)[1]
@@ -166,8 +169,16 @@ def test_a_moved_module_keeps_the_fingerprint(fresh_root):
 @pytest.mark.parametrize(
     ("relative", "old", "new"),
     [
-        ("bench/train.py", "a 10-fold split needs at least 10", "ten folds need ten targets"),
-        ("bench/config.py", 'help="Adam\'s learning rate"', 'help="the learning rate of Adam"'),
+        (
+            "bench/recipe/prepare.py",
+            "a 10-fold split needs at least 10",
+            "ten folds need ten targets",
+        ),
+        (
+            "bench/recipe/config.py",
+            'help="Adam\'s learning rate"',
+            'help="the learning rate of Adam"',
+        ),
         ("bench/data/layout.py", '"folder holds no images N.jpg"', '"no N.jpg image here"'),
         ("bench/contract.py", "must be", "has to be"),
     ],
@@ -182,11 +193,11 @@ def test_reworded_text_keeps_the_fingerprint(fresh_root, relative, old, new):
 @pytest.mark.parametrize(
     ("relative", "old", "new"),
     [
-        ("bench/config.py", "MAX_WINDOW = 32", "MAX_WINDOW = 33"),
-        ("bench/train.py", "def build_optimizer(config: RunConfig, model: nn.Module)",
+        ("bench/recipe/config.py", "MAX_WINDOW = 32", "MAX_WINDOW = 33"),
+        ("bench/recipe/train.py", "def build_optimizer(config: RunConfig, model: nn.Module)",
          "def build_optimizer(config: RunConfig, net: nn.Module)"),
-        ("bench/config.py", 'profiles=_every(1e-3)', 'profiles=_every(3e-4)'),
-        ("bench/train.py", "weight_decay=config.weight_decay)",
+        ("bench/recipe/config.py", 'profiles=_every(1e-3)', 'profiles=_every(3e-4)'),
+        ("bench/recipe/train.py", "weight_decay=config.weight_decay)",
          "weight_decay=2 * config.weight_decay)"),
     ],
     ids=["constant", "renamed argument", "default", "operator"],

@@ -1,4 +1,4 @@
-"""Only the frames a model reads are prepared (`bench.contract.frames_read`, `bench.train`).
+"""Only the frames a model reads are prepared (`bench.contract.frames_read`, `bench.recipe.train`).
 
 A single-frame model reads the window's last frame and TDL the frames its pathways sample
 (Eq. 4-5); the recipe standardises and warps those alone and hands the model zeros in the
@@ -15,8 +15,8 @@ from bench import registry
 from bench.contract import frames_read
 from bench.data.augment import HybridAugment
 from bench.data.normalize import ImageStats
-from bench.runtime import Runtime
-from bench.train import _prepare
+from bench.recipe.runtime import Runtime
+from bench.recipe.train import _prepare
 
 STATS = ImageStats(mean=(120.0, 110.0, 100.0), std=(50.0, 55.0, 60.0))
 SMALL = {"window": 32, "image_size": 32, "width": 0.125}

@@ -13,7 +13,7 @@ from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from bench.cli import main
 from bench.lifecycle import harness
-from bench.timing import model_summary
+from bench.recipe.timing import model_summary
 
 pytestmark = pytest.mark.slow
 
@@ -47,7 +47,7 @@ def test_run_logs_everything_and_metrics_match_predictions(module_store, capsys)
         "bench.libraries",
     ):
         assert tags.get(tag), tag
-    # The smoke profile pins the x86-64 floor (bench.kernels), and the run computed with it.
+    # The smoke profile pins the x86-64 floor (bench.recipe.kernels), and the run computed with it.
     assert tags["bench.cpu_kernels"] == "aten AVX2; onednn AVX2" and params["cpu_isa"] == "avx2"
     assert tags["bench.cpu"]
     assert tags["bench.libraries"].startswith("python ") and "; torch " in tags["bench.libraries"]
@@ -144,9 +144,9 @@ def test_repeat_reuses_and_force_reproduces_exactly(module_store, capsys):
 
 
 def test_interrupted_run_is_not_finished_and_resume_finishes(module_store, monkeypatch):
-    import bench.train
+    import bench.recipe.train
 
-    real = bench.train.train_one_epoch
+    real = bench.recipe.train.train_one_epoch
     calls = {"n": 0}
 
     def interrupt_second_epoch(*args, **kwargs):
@@ -155,7 +155,7 @@ def test_interrupted_run_is_not_finished_and_resume_finishes(module_store, monke
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(bench.train, "train_one_epoch", interrupt_second_epoch)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", interrupt_second_epoch)
     config = harness.resolve_config("tdl_simplified", profile="smoke", seed=7)
     with pytest.raises(KeyboardInterrupt):
         harness.run(config, progress=False)
@@ -173,7 +173,7 @@ def test_interrupted_run_is_not_finished_and_resume_finishes(module_store, monke
         )
         is None
     )
-    monkeypatch.setattr(bench.train, "train_one_epoch", real)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", real)
     # ... and --resume continues it from the checkpoint of epoch 1.
     outcome = harness.run(config, resume=interrupted.info.run_id, progress=False)
     assert outcome.run_id == interrupted.info.run_id and outcome.status == "FINISHED"

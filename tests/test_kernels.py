@@ -1,4 +1,4 @@
-"""The CPU kernels of a run (`cpu_isa`, bench.kernels): part of its configuration, put in
+"""The CPU kernels of a run (`cpu_isa`, bench.recipe.kernels): part of its configuration, put in
 force before torch loads, and refused in one line where they cannot hold."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from dataclasses import replace
 
 import pytest
 
-from bench import kernels
-from bench.config import PROFILES, config_hash
-from bench.kernels import KernelError
+from bench.recipe import kernels
+from bench.recipe.config import PROFILES, config_hash
+from bench.recipe.kernels import KernelError
 
 AVX2_FLAGS = frozenset({"sse4_2", "avx", "avx2", "fma"})
 AVX512_FLAGS = AVX2_FLAGS | {"avx512f", "avx512bw", "avx512vl", "avx512dq"}
@@ -92,7 +92,7 @@ def test_bench_puts_the_setting_in_force_before_torch_loads():
             "args = build_parser().parse_args(['run', '--model', 'resnet50', '--profile', "
             "'smoke'])\n"
             "print(put_kernels_in_force(args))\n"
-            "from bench import kernels; kernels.verify('avx2'); print(kernels.in_force())")  # fmt: skip
+            "from bench.recipe import kernels; kernels.verify('avx2'); print(kernels.in_force())")  # fmt: skip
     done = _python(code, ATEN_CPU_CAPABILITY="default", ONEDNN_MAX_CPU_ISA="SSE41")
     assert done.returncode == 0, done.stderr
     note, in_force = done.stdout.strip().splitlines()
@@ -135,7 +135,7 @@ def test_table_jobs_get_the_kernels_in_their_environment_and_setup(tmp_path):
 
 
 def test_check_tells_a_row_trained_with_other_kernels():
-    from bench.tables.cli import _other_kernels
+    from bench.tables.regeneration import _other_kernels
 
     assert _other_kernels("aten AVX2; onednn AVX2", "avx2") is None
     assert _other_kernels("", "avx2") is None  # a table from before the column: by hash alone

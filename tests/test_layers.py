@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.fingerprint import code_files
+from bench.lifecycle.fingerprint import code_files
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -25,12 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: results page (`bench.report`) is of the tables' layer: it reads the tables, never serving.
 LAYERS: tuple[tuple[str, int, tuple[str, ...]], ...] = (
     ("models", 0, ("bench.registry", "bench.contract")),
-    ("recipe and data core", 1, (
-        "bench", "bench.config", "bench.paths", "bench.runtime", "bench.distributed",
-        "bench.timing", "bench.evaluate", "bench.train", "bench.data", "bench.fingerprint",
-        "bench.figures", "bench.profiles_text", "bench.processes", "bench.arguments",
-        "bench.kernels",
-    )),
+    ("recipe and data core", 1, ("bench", "bench.recipe", "bench.data")),
     ("storage", 2, ("bench.store", "bench.force_model")),
     ("a run", 3, ("bench.lifecycle",)),
     ("tables", 4, ("bench.tables", "bench.report")),
@@ -224,7 +219,7 @@ def test_no_function_is_over_60_lines(name):
 
 
 def test_no_file_is_over_500_lines_but_the_fingerprinted_ones():
-    """A fingerprinted file (`bench.fingerprint.code_files`) keeps its path and its content:
+    """A fingerprinted file (`bench.lifecycle.fingerprint.code_files`) keeps its path and its content:
     splitting it would make every committed result stale (docs/architecture.md, "The
     layers", the edits that wait for the next change of the recipe)."""
     fingerprinted = {ROOT / name for name in code_files()}

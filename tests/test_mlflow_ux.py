@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 from bench.cli import main
 from bench.commands import run as run_commands
 from bench.lifecycle import describe, harness
-from bench.profiles_text import PROFILE_DESCRIPTIONS
+from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 
 
 @pytest.mark.slow

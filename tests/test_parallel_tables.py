@@ -101,7 +101,7 @@ class _CostlyConfig:
 
 
 def test_jobs_are_estimated_by_flops_x_clips_x_epochs():
-    from bench.timing import model_summary
+    from bench.recipe.timing import model_summary
 
     size = {"window": 32, "image_size": 32, "width": 0.125}
     vgg, resnet = (model_summary(m, **size)["gflops"] for m in ("vgg19_lstm", "resnet50"))

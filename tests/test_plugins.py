@@ -18,7 +18,7 @@ from mlflow.tracking import MlflowClient
 
 from bench import registry
 from bench.cli import main, split_model_files
-from bench.fingerprint import code_files
+from bench.lifecycle.fingerprint import code_files
 
 TINY = ["--window", "16", "--image-size", "32", "--width", "0.125"]
 SMOKE = ["--profile", "smoke"]

@@ -18,7 +18,7 @@ from bench.cli import main
 from bench.data.layout import load_dataset
 from bench.force_model import MODEL_NAME
 from bench.lifecycle import harness
-from bench.train import prepare_data
+from bench.recipe.prepare import prepare_data
 
 pytestmark = pytest.mark.slow
 

@@ -10,8 +10,8 @@ import torch.nn as nn
 
 import bench.registry as registry
 from bench.cli import build_parser, main
-from bench.config import PROFILES
-from bench.timing import count_gflops, count_parameters, model_summary
+from bench.recipe.config import PROFILES
+from bench.recipe.timing import count_gflops, count_parameters, model_summary
 
 PAPER_MODELS = {
     "vgg19",

@@ -22,8 +22,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.cli import main
-from bench.config import config_hash
 from bench.lifecycle import harness, identity
+from bench.recipe.config import config_hash
 
 
 @pytest.fixture(autouse=True)

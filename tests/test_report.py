@@ -280,7 +280,7 @@ def test_bench_report_refuses_a_bad_argument_naming_it(argv, named, capsys):
 
 def test_the_tables_check_is_read_back_per_file_and_row(monkeypatch, tmp_path):
     """The paper tables on the random split are checked in one `check("all")` call."""
-    import bench.tables.cli as tables_cli
+    import bench.tables.regeneration as tables_cli
     from bench.report.provenance import check_table
 
     calls = []

@@ -22,7 +22,8 @@ import pytest
 import stores  # tests/stores.py
 
 from bench.cli import main
-from bench.store import auth, server
+from bench.commands import server as server_command_line
+from bench.store import auth
 from bench.store.server import server_command
 
 ADMIN_PASSWORD = "an-admin-password-of-this-test"
@@ -128,7 +129,7 @@ def no_server(monkeypatch):
     def refuse(command, env=None):
         raise AssertionError(f"the server was started: {command}")
 
-    monkeypatch.setattr(server, "server_process_group", refuse)
+    monkeypatch.setattr(server_command_line, "server_process_group", refuse)
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "10.1.2.3", "::"])

@@ -25,7 +25,7 @@ from mlflow.tracking import MlflowClient
 
 from bench.force_model import MODEL_NAME, example_clip, pip_requirements
 from bench.lifecycle import harness
-from bench.train import prepare_data
+from bench.recipe.prepare import prepare_data
 
 pytestmark = [pytest.mark.slow, pytest.mark.venv, pytest.mark.server]
 

@@ -29,17 +29,17 @@ def test_the_timing_key_ignores_training_settings_and_keeps_the_architecture():
 def test_a_models_size_is_counted_once_per_model_and_again_when_it_is_registered_anew(
     monkeypatch,
 ):
-    import bench.timing
+    import bench.recipe.timing
     from bench import registry
 
     counted: list[tuple[str, float]] = []
-    real = bench.timing.model_summary
+    real = bench.recipe.timing.model_summary
 
     def counting(name, **kwargs):
         counted.append((name, kwargs["width"]))
         return real(name, **kwargs)
 
-    monkeypatch.setattr(bench.timing, "model_summary", counting)
+    monkeypatch.setattr(bench.recipe.timing, "model_summary", counting)
     monkeypatch.setattr(speed, "_SIZES", {})
     base = harness.resolve_config("resnet50", profile="smoke", seed=0)
     first = speed.model_size(base)

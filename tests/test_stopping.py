@@ -12,8 +12,9 @@ from mlflow.tracking import MlflowClient
 
 from bench.cli import main
 from bench.lifecycle import harness
+from bench.recipe.checkpoint import TrainState
+from bench.recipe.train import build_schedule
 from bench.registry import create_model
-from bench.train import TrainState, build_schedule
 
 #: The model of the runs whose stopping, schedule and resume are tested, not their network:
 #: resnet50 (a frame model) trains a smoke step in a third of tdl_simplified's time
@@ -90,12 +91,12 @@ def test_a_run_logs_how_it_stopped_and_its_history_agrees(store):
 
 @pytest.mark.slow
 def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypatch):
-    import bench.train
+    import bench.recipe.train
 
     sets = {"epochs": 3, "schedule": "onecycle"}
     config = harness.resolve_config(CHEAP, profile="smoke", sets=sets)
     whole = harness.run(config, progress=False).metrics
-    real, calls = bench.train.train_one_epoch, {"n": 0}
+    real, calls = bench.recipe.train.train_one_epoch, {"n": 0}
 
     def interrupt_second(*args, **kwargs):
         calls["n"] += 1
@@ -103,10 +104,10 @@ def test_resume_with_a_schedule_reproduces_an_uninterrupted_run(store, monkeypat
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(bench.train, "train_one_epoch", interrupt_second)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", interrupt_second)
     with pytest.raises(KeyboardInterrupt):
         harness.run(config, force=True, progress=False)
-    monkeypatch.setattr(bench.train, "train_one_epoch", real)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", real)
     client = MlflowClient()
     killed = [r for r in client.search_runs([harness.experiment_id("visforce-smoke")])
               if r.info.status == "KILLED"]  # fmt: skip
@@ -120,10 +121,10 @@ def test_a_table_continues_a_run_that_a_stop_cut_off(store, monkeypatch, capsys)
     """What a table's regeneration asks (`resume_killed`): a KILLED run of the configuration
     continues from its checkpoint as the same MLflow run, training only the epochs it had
     left; a checkpoint that fails its check is named and passed over."""
-    import bench.train
+    import bench.recipe.train
 
     config = harness.resolve_config(CHEAP, profile="smoke", sets={"epochs": 3})
-    real, calls = bench.train.train_one_epoch, {"n": 0}
+    real, calls = bench.recipe.train.train_one_epoch, {"n": 0}
 
     def counted(*args, **kwargs):
         calls["n"] += 1
@@ -131,7 +132,7 @@ def test_a_table_continues_a_run_that_a_stop_cut_off(store, monkeypatch, capsys)
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(bench.train, "train_one_epoch", counted)
+    monkeypatch.setattr(bench.recipe.train, "train_one_epoch", counted)
     with pytest.raises(KeyboardInterrupt):
         harness.run(config, progress=False, time_inference=False)
     exp_id = harness.experiment_id("visforce-smoke")
@@ -177,15 +178,15 @@ def test_anchor_end_puts_each_pathways_last_frame_on_the_labelled_frame():
 
 @pytest.mark.slow
 def test_bench_run_with_anchor_end_trains_and_records_it(store, monkeypatch):
-    import bench.train
+    import bench.recipe.train
 
-    built, real = [], bench.train.build_model
+    built, real = [], bench.recipe.train.build_model
 
     def recording(config, runtime):
         built.append(real(config, runtime))
         return built[-1]
 
-    monkeypatch.setattr(bench.train, "build_model", recording)
+    monkeypatch.setattr(bench.recipe.train, "build_model", recording)
     assert main(["run", "--model", "tdl_simplified", "--profile", "smoke",
                  "--set", "anchor=end"]) == 0  # fmt: skip
     client = MlflowClient()

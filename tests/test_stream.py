@@ -15,8 +15,8 @@ import torch.nn as nn
 
 from bench.data.normalize import ForceScaler, ImageStats
 from bench.force_model import ForceModel
+from bench.recipe.runtime import Runtime
 from bench.registry import create_model
-from bench.runtime import Runtime
 from bench.serving.incremental import IncrementalForce, incremental_parts
 from bench.serving.stream import (
     COLUMNS,

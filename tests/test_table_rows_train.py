@@ -11,9 +11,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bench.config import PROFILES
 from bench.lifecycle import harness
 from bench.lifecycle.preflight import output_problem
+from bench.recipe.config import PROFILES
 from bench.registry import create_model
 from bench.tables import TABLES
 

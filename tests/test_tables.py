@@ -21,9 +21,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench import tables
-from bench.config import PROFILES
-from bench.evaluate import final_metrics
 from bench.lifecycle import harness, identity
+from bench.recipe.config import PROFILES
+from bench.recipe.evaluate import final_metrics
 from bench.tables import (
     INFER_B1,
     PAPER_FINAL_TDL,

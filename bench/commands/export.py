@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bench.arguments import positive_int
 from bench.commands import reports_usage_errors
+from bench.commands.arguments import positive_int
 from bench.serving.engines import FORMATS
 from bench.serving.export import export_run
 from bench.serving.models import UsageError

@@ -8,8 +8,8 @@
   at a profile's settings, and the table's predicted wall time (`bench.tables.cost`).
 - ``bench time --model NAME``: one model's figures, logged as an MLflow run of its own.
 
-All three measure through `bench.timing.measure`, the path `bench run` uses after training,
-so they agree for the same model and settings (see `bench.timing` for what is counted).
+All three measure through `bench.recipe.timing.measure`, the path `bench run` uses after training,
+so they agree for the same model and settings (see `bench.recipe.timing` for what is counted).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from bench.arguments import (
+from bench.commands.arguments import (
     name_list,
     non_negative_int,
     positive_float,
@@ -38,8 +38,8 @@ RUNTIME_KEYS = ("amp", "channels_last")
 
 
 def quick_size() -> dict[str, float]:
-    """window, image_size and width of the quick profile (`bench.config.PROFILES["quick"]`)."""
-    from bench.config import PROFILES
+    """window, image_size and width of the quick profile (`bench.recipe.config.PROFILES["quick"]`)."""
+    from bench.recipe.config import PROFILES
 
     profile = PROFILES["quick"]
     return {"window": profile.window, "image_size": profile.image_size, "width": profile.width}
@@ -60,14 +60,14 @@ def benchmark_models(
 ) -> list[dict]:
     """One row per model: params, GFLOPs per clip and ``infer_ms_per_sample_b{N}``.
 
-    Measured by `bench.timing.measure` on a model built with seed 0, under a `Runtime` with
+    Measured by `bench.recipe.timing.measure` on a model built with seed 0, under a `Runtime` with
     the given memory format and autocast precision (`amp`: off | bf16 | fp16).
     """
     import torch
 
+    from bench.recipe.runtime import Runtime
+    from bench.recipe.timing import measure
     from bench.registry import get_entry
-    from bench.runtime import Runtime
-    from bench.timing import measure
 
     runtime = Runtime.create(device, amp, channels_last)
     rows = []
@@ -114,7 +114,7 @@ def runtime_sets(pairs: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
     """`--set KEY=VALUE` pairs as (amp and channels_last, checked as `bench run` checks them,
     each `RunConfig`'s default when not given; the other pairs, parsed). Raises ValueError
     naming the key."""
-    from bench.config import CONSTRAINTS, SETTINGS, parse_sets
+    from bench.recipe.config import CONSTRAINTS, SETTINGS, parse_sets
 
     rest = parse_sets(list(pairs))
     runtime = {key: SETTINGS[key].default for key in RUNTIME_KEYS}
@@ -146,8 +146,8 @@ def _run_list(args: argparse.Namespace) -> int:
     """Every model that builds at the size asked for; a model that does not (a plug-in
     whose factory breaks the contract) is left out with a one-line warning naming it and
     where it comes from, so one bad plug-in hides none of the others. Exit 1 if any was."""
+    from bench.recipe.timing import model_summary
     from bench.registry import list_models
-    from bench.timing import model_summary
 
     summaries, left_out = [], 0
     for name in list_models():
@@ -331,10 +331,10 @@ def _run_time(args: argparse.Namespace) -> int:
     import mlflow
     import torch
 
+    from bench.recipe.runtime import Runtime
+    from bench.recipe.timing import measure
     from bench.registry import get_entry
-    from bench.runtime import Runtime
     from bench.store.tracking import experiment_id, git_commit
-    from bench.timing import measure
 
     kwargs = {"window": args.window, "image_size": args.image_size, "width": args.width}
     try:

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from bench.arguments import at_least
+from bench.commands.arguments import at_least
 from bench.lifecycle.host import available_cores, load_average
 from bench.tables.cost import observed_rates, plan_tables, render
 
@@ -16,7 +16,7 @@ from bench.tables.cost import observed_rates, plan_tables, render
 def _checked(args: argparse.Namespace) -> tuple[dict, list[str], list[str] | None, Path | None]:
     """(sets, tables, models, the file `--write` writes) of `bench perf train`, each checked
     before anything is measured; a ValueError naming the argument otherwise."""
-    from bench.config import parse_sets
+    from bench.recipe.config import parse_sets
     from bench.registry import list_models
     from bench.tables.declarations import PAPER_TABLES, TABLES
 
@@ -49,7 +49,7 @@ def _checked(args: argparse.Namespace) -> tuple[dict, list[str], list[str] | Non
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from bench.config import PROFILES
+    from bench.recipe.config import PROFILES
 
     try:
         sets, tables, models, out = _checked(args)
@@ -96,7 +96,7 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "run's and each table's wall time on --jobs parallel one-thread processes. Writes "
         "<out>/<profile>/cost.md with --write.",
     )
-    from bench.config import PROFILES
+    from bench.recipe.config import PROFILES
 
     parser.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     parser.add_argument(

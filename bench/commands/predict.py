@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.arguments import frame_rate, non_negative_int, positive_float, positive_int
 from bench.commands import reports_usage_errors
+from bench.commands.arguments import frame_rate, non_negative_int, positive_float, positive_int
 from bench.serving.models import UsageError, logged_model_uri
 from bench.serving.predict import (
     dataset_trace,
@@ -162,7 +162,7 @@ def _write_trace(trace: pd.DataFrame, out: Path, *, title: str) -> Path:
 
 def _report_accuracy(trace: pd.DataFrame) -> None:
     """RMSE and R2 in newtons against the labels, when the trace has them."""
-    from bench.evaluate import regression_metrics
+    from bench.recipe.evaluate import regression_metrics
 
     if "force_true" not in trace or not np.isfinite(trace["force_true"]).all():
         return

@@ -10,7 +10,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from bench.commands import reports_usage_errors
-from bench.config import PROFILES
+from bench.recipe.config import PROFILES
 
 
 def http_url(text: str) -> str:

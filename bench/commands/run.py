@@ -3,7 +3,7 @@
 The commands parse their arguments and hand over: the configuration and its run to
 `resolve_config` (`bench.lifecycle.resolve`) and `run`, both looked up on
 `bench.lifecycle.harness` when called (tests replace them there), a server to
-`bench.processes`. `bench run --nproc N` starts this very command again under torchrun. Importing this module loads neither torch nor the recipe: only `bench run` needs them.
+`bench.lifecycle.processes`. `bench run --nproc N` starts this very command again under torchrun. Importing this module loads neither torch nor the recipe: only `bench run` needs them.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import json
 import os
 import sys
 
-from bench.arguments import positive_int
-from bench.config import PROFILES, parse_sets
-from bench.processes import server_process_group
+from bench.commands.arguments import positive_int
+from bench.lifecycle.processes import server_process_group
+from bench.recipe.config import PROFILES, parse_sets
 from bench.store.tracking import experiment_name
 
 
@@ -162,7 +162,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         return _torchrun(args.nproc, getattr(args, "argv", sys.argv[1:]))
     from bench.lifecycle import harness
-    from bench.train import TrainingDiverged
+    from bench.recipe.train import TrainingDiverged
 
     try:
         sets = parse_sets(args.set)

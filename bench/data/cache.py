@@ -46,7 +46,7 @@ def cache_paths(
 ) -> tuple[Path, Path]:
     """(data file, sidecar) of the cache for this dataset and resolution."""
     if cache_dir is None:
-        from bench.paths import cache_root
+        from bench.recipe.paths import cache_root
 
         cache_dir = cache_root() / "frames"
     stem = f"{content_hash}_{image_size}px"

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.paths import cache_root
+from bench.recipe.paths import cache_root
 
 OBJECTS = ("papercup", "sponge", "stapler", "tube")
 LUX_BY_CODE = {50: 350, 70: 550, 75: 550, 100: 750}

@@ -1,6 +1,6 @@
 """The reference a run names the built-in synthetic dataset by: `synthetic:<profile>:seed<N>`.
 
-A run's `data` is a dataset folder or such a reference (`bench.config.RunConfig.data`);
+A run's `data` is a dataset folder or such a reference (`bench.recipe.config.RunConfig.data`);
 `dataset_path` gives the folder either way, generating the synthetic dataset on first use.
 """
 

@@ -218,7 +218,7 @@ def load_or_make_split(
     """
     targets = _check_target_array(targets, len(frames))
     if cache_dir is None:
-        from bench.paths import cache_root
+        from bench.recipe.paths import cache_root
 
         cache_dir = cache_root() / "splits"
     cache_dir = Path(cache_dir)

@@ -8,9 +8,9 @@ import json
 import sys
 import time
 
-from bench.config import IN_RUN_NAME, PROFILES, RunConfig
 from bench.lifecycle.resolve import changed_settings, resume_command
-from bench.train import PreparedData
+from bench.recipe.config import IN_RUN_NAME, PROFILES, RunConfig
+from bench.recipe.prepare import PreparedData
 
 #: MLflow's limit on run names (characters).
 _MAX_RUN_NAME = 250
@@ -21,7 +21,7 @@ def differences(config: RunConfig) -> dict:
     that differs from the profile's value (or RunConfig's default), and a split other than
     `random`. Window and seed are left out (the run name shows them), and so are the
     settings that never change a name's meaning (threads, device, workers, data): the keys
-    of `bench.config.IN_RUN_NAME`."""
+    of `bench.recipe.config.IN_RUN_NAME`."""
     changed = {**config.model_args, **changed_settings(config, IN_RUN_NAME)}
     if config.split != "random":
         changed["split"] = config.split
@@ -83,7 +83,7 @@ def describe_new_run(config: RunConfig, data: PreparedData, exp_id: str, run_id:
     from mlflow.data.dataset_source_registry import get_dataset_source_from_json
     from mlflow.data.meta_dataset import MetaDataset
 
-    from bench.profiles_text import PROFILE_DESCRIPTIONS
+    from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 
     source = get_dataset_source_from_json(json.dumps({"uri": str(data.path)}), "local")
     dataset = MetaDataset(source, name=data.name, digest=data.content_hash[:16])

@@ -1,7 +1,7 @@
 """The code fingerprint of a run: a hash of exactly the code that can change its result.
 
-Covered: the recipe (`bench.train`), precision and memory format (`bench.runtime`), the
-measuring path (`bench.timing`, whose figures a run logs), the metrics, the model's own module
+Covered: the recipe (`bench.recipe.train`), precision and memory format (`bench.recipe.runtime`), the
+measuring path (`bench.recipe.timing`, whose figures a run logs), the metrics, the model's own module
 and, transitively, every module of the project that any of these imports, found by reading
 their `import` statements (module level and inside functions) without importing anything.
 A model defined outside this repository (a plug-in package or a single file) is covered the
@@ -12,11 +12,12 @@ the words it says (docs/architecture.md, "The code fingerprint"):
 
 - each covered file's syntax tree, without docstrings, comments or formatting;
 - without the project's module paths: an import of a project module names neither its
-  package nor its file (`from bench.config import X` and `from bench.recipe.config import X`
+  package nor its file (`from bench.recipe.config import X` and `from bench.recipe.config import X`
   read alike), nor does a string that is a project module's dotted name;
 - without message text: the arguments of a raised exception, of `print`, of a warning or a
   logging call, the `help=` / `description=` / `epilog=` / `message=` / `msg=` of any call,
-  and what is assigned to a variable `message` or `msg`;
+  what is assigned to a variable `message` or `msg`, and a `"__doc__"` entry of a dict (the
+  docstring of a class made by a call);
 - neither the files' paths nor their order: the hash is over the sorted normalised trees, and
   a file with no code left (a package's docstring-only `__init__`) adds nothing.
 
@@ -40,14 +41,19 @@ import sys
 from pathlib import Path
 
 #: Where the fingerprint starts; everything of the project they import follows.
-RECIPE_MODULES = ("bench.train", "bench.runtime", "bench.timing", "bench.evaluate")
+RECIPE_MODULES = (
+    "bench.recipe.train",
+    "bench.recipe.runtime",
+    "bench.recipe.timing",
+    "bench.recipe.evaluate",
+)
 #: Never followed, nor their submodules: their effect on a run is hashed another way (the
 #: dataset content hash).
 NOT_FOLLOWED = frozenset({"bench.data.synth"})
 #: Top-level packages of this project.
 PROJECT_PACKAGES = ("bench", "tdl", "baselines")
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _module_file(name: str, root: Path) -> Path | None:
@@ -174,6 +180,12 @@ class _CodeOnly(ast.NodeTransformer):
         self.generic_visit(node)
         if all(isinstance(t, ast.Name) and t.id in _TEXT_NAMES for t in node.targets):
             node.value = _as_message(node.value)
+        return node
+
+    def visit_Dict(self, node: ast.Dict) -> ast.AST:
+        self.generic_visit(node)  # a class made by a call: its "__doc__" is a docstring
+        node.values = [_as_message(v) if isinstance(k, ast.Constant) and k.value == "__doc__"
+                       else v for k, v in zip(node.keys, node.values)]  # fmt: skip
         return node
 
     def visit_Raise(self, node: ast.Raise) -> ast.AST:

@@ -1,15 +1,15 @@
 """One run: the run cache, the MLflow run's lifecycle and its artifacts.
 
-What decides a run's numbers is the recipe in `bench.train`; this module only orchestrates:
+What decides a run's numbers is the recipe in `bench.recipe.train`; this module only orchestrates:
 
   resolve the configuration -> prepare the data (checked, split, manifest on disk) ->
   config hash -> reuse a FINISHED run with the same hash, or decode the frames and start an
-  MLflow run -> the recipe (`bench.train.train_and_test`) -> measure (`bench.timing`) ->
+  MLflow run -> the recipe (`bench.recipe.train.train_and_test`) -> measure (`bench.recipe.timing`) ->
   log metrics and artifacts -> end the run FINISHED, KILLED (interrupted) or FAILED.
 Names of tags, metrics and artifacts are fixed: tables and the MLflow UI depend on them.
 
 The configuration comes from `bench.lifecycle.resolve` (`resolve_config`, re-exported here), the command
-lines from `bench.commands.run`, the signal handling from `bench.processes`. Tables, studies
+lines from `bench.commands.run`, the signal handling from `bench.lifecycle.processes`. Tables, studies
 and tests call `run`, `find_run` and `resolve_config` as attributes of this module, so that a
 test can replace them here.
 """
@@ -25,8 +25,6 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench import kernels
-from bench.config import RunConfig, flatten
 from bench.lifecycle.describe import describe_new_run, run_name
 from bench.lifecycle.host import cpu_kernels, cpu_model, library_versions, resolve_device_type
 from bench.lifecycle.identity import run_identity
@@ -36,9 +34,13 @@ from bench.lifecycle.preflight import (
     resumed_run,
     verify_checkpoint,
 )
+from bench.lifecycle.processes import Terminated, signals_as_interrupt
 from bench.lifecycle.resolve import resolve_config, resume_command
-from bench.paths import cache_root
-from bench.processes import Terminated, signals_as_interrupt
+from bench.recipe import kernels
+from bench.recipe.config import RunConfig, flatten
+from bench.recipe.paths import cache_root
+from bench.recipe.prepare import PreparedData, prepare_data
+from bench.recipe.train import trace_rows
 from bench.store.outage import EpochLog, end_run_or_keep, is_unreachable, store_uri
 from bench.store.tracking import (
     TAG_PREFIX,
@@ -47,7 +49,6 @@ from bench.store.tracking import (
     find_finished_run,
     git_commit,
 )
-from bench.train import PreparedData, prepare_data, trace_rows
 
 
 @dataclass
@@ -173,10 +174,10 @@ def run(
     table's regeneration does after a stop (one process only: torchrun's ranks are told
     `--resume` on their command line).
     """
-    from bench.distributed import Distributed
-    from bench.runtime import Runtime
+    from bench.recipe.distributed import Distributed
+    from bench.recipe.prepare import decode_frames
+    from bench.recipe.runtime import Runtime
     from bench.store.tracking import file_lock, open_store
-    from bench.train import decode_frames
 
     dist = Distributed.from_env(resolve_device_type(config.device))
     if not dist.is_main:
@@ -214,8 +215,9 @@ def run(
 def _follow_rank_zero(config: RunConfig, dist, resume: str | None) -> RunOutcome:
     """A rank other than 0 under torchrun: wait for rank 0's run (it prepared the data and
     the frame cache and started the MLflow run), then train this rank's shards of it."""
-    from bench.runtime import Runtime
-    from bench.train import decode_frames, train_and_test
+    from bench.recipe.prepare import decode_frames
+    from bench.recipe.runtime import Runtime
+    from bench.recipe.train import train_and_test
 
     run_id = dist.broadcast(None)
     if run_id is None:
@@ -276,7 +278,7 @@ def _end_after_failure(config: RunConfig, run_id: str, err: BaseException) -> No
     """End the active run after `err`: FAILED with its reason, or KILLED (resumable) when
     the tracking store stopped answering, which is no fault of the run; left RUNNING, and
     said so, when the store does not answer even now."""
-    from bench.train import TrainingDiverged
+    from bench.recipe.train import TrainingDiverged
 
     # A diverged run is an outcome of its settings, not a bug: its message says it all.
     diverged = isinstance(err, TrainingDiverged)
@@ -343,7 +345,7 @@ def _train_and_log(
     import mlflow
 
     from bench.lifecycle.speed import measure_alone, model_size
-    from bench.train import train_and_test
+    from bench.recipe.train import train_and_test
 
     # What the store does not take while it is down is kept and written when it answers
     # (bench.store.outage); on --resume, the epochs the checkpoint holds and it lacks.
@@ -394,8 +396,8 @@ def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, c
     import mlflow
     import torch
 
-    from bench.figures import plot_loss_curve, plot_trace
     from bench.force_model import log_force_model
+    from bench.lifecycle.figures import plot_loss_curve, plot_trace
 
     description = {
         "config": config.to_dict(),

@@ -47,8 +47,8 @@ LIBRARIES = ("torch", "torchvision", "numpy", "opencv-python-headless", "mlflow"
 def cpu_kernels() -> str:
     """Which CPU kernels compute a run in this process: ATen's CPU capability (AVX512, AVX2,
     ...) and oneDNN's ISA limit, `ONEDNN_MAX_CPU_ISA` (its default: the best the CPU has);
-    `bench.kernels.in_force`. A run's `cpu_isa` setting decides them (`bench.kernels`)."""
-    from bench.kernels import in_force
+    `bench.recipe.kernels.in_force`. A run's `cpu_isa` setting decides them (`bench.recipe.kernels`)."""
+    from bench.recipe.kernels import in_force
 
     return in_force()
 
@@ -69,7 +69,7 @@ def library_versions() -> str:
 def resolve_device_type(device: str) -> str:
     """ "cpu" or "cuda": the device type that `device` ("auto", "cpu", "cuda", "cuda:1")
     resolves to on this machine."""
-    from bench.runtime import resolve_device
+    from bench.recipe.runtime import resolve_device
 
     return resolve_device(device).type
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from bench.config import RunConfig, config_hash
-from bench.fingerprint import code_version
+from bench.lifecycle.fingerprint import code_version
+from bench.recipe.config import RunConfig, config_hash
+from bench.recipe.prepare import PreparedData, prepare_data
 from bench.store.tracking import experiment_name, find_finished_run
-from bench.train import PreparedData, prepare_data
 
 
 @dataclass(frozen=True)

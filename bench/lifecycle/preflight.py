@@ -12,9 +12,9 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from bench.config import RunConfig
+from bench.recipe.config import RunConfig
 
-#: The checkpoint's keys that `bench.train.load_checkpoint` reads.
+#: The checkpoint's keys that `bench.recipe.checkpoint.load_checkpoint` reads.
 CHECKPOINT_KEYS = ("model", "optimizer", "state", "torch_rng")
 
 
@@ -42,7 +42,7 @@ def verify_checkpoint(checkpoint: Path, run_id: str, state: str) -> None:
     does not load as a checkpoint, or its contents differ from the checksum written inside
     it (which guards every checkpoint, a digest beside it or not). The run keeps its state
     (`state`)."""
-    from bench.train import CheckpointError, read_checkpoint
+    from bench.recipe.checkpoint import CheckpointError, read_checkpoint
 
     def refuse(why: str) -> None:
         raise ValueError(f"--resume {run_id}: the checkpoint {checkpoint} {why}; the run stays "

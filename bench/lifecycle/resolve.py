@@ -1,7 +1,7 @@
 """A run's configuration from a command line: the profile's values, then the command's.
 
 `resolve_config` turns a model name, a profile and `--set key=value` pairs into a validated
-`bench.config.RunConfig`; `changed_settings` compares one with what its profile gives, the
+`bench.recipe.config.RunConfig`; `changed_settings` compares one with what its profile gives, the
 comparison behind a run's name and its resume command (docs/architecture.md, "The run
 cache": a model argument equal to its default is dropped, so it does not change the hash);
 `resume_command` is the inverse of resolution, the command line that gives a config again.
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bench.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
 from bench.data.reference import parse_reference, synthetic_reference
+from bench.recipe.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
 
 
 def _split_sets(model: str, sets: dict, values: dict) -> dict:

@@ -3,7 +3,7 @@
 Inference time depends on the architecture, the input size, the precision, the threads and
 the host, never on the trained weights. Runs trained side by side would time each other's
 contention, so `bench table` trains without timing and then, with nothing of the table
-running, measures each distinct timing configuration once (`bench.timing.measure`, a model
+running, measures each distinct timing configuration once (`bench.recipe.timing.measure`, a model
 built with seed 0) and logs the figures to every FINISHED run that shares it: all seeds of
 a row, and rows that differ only in training settings. A plain `bench run` times itself
 after training, as before, and records the same tags.
@@ -35,7 +35,7 @@ def timing_key(config) -> str:
     CPU and torch."""
     import torch
 
-    from bench.kernels import hash_value
+    from bench.recipe.kernels import hash_value
 
     payload = {
         "model": config.model, "model_args": config.model_args, "window": config.window,
@@ -61,13 +61,13 @@ _SIZES: dict[tuple, dict] = {}
 
 
 def model_size(config) -> dict:
-    """`bench.timing.model_summary` of the run's model at its size (params and GFLOPs per
+    """`bench.recipe.timing.model_summary` of the run's model at its size (params and GFLOPs per
     clip, counted on the meta device), counted once per process: the seeds and rows of a
     table share their models, and a count takes about 0.2 s at the smoke size. Keyed by the
     registered factory itself, so a name registered anew (a model file loaded again) is
     counted again."""
+    from bench.recipe.timing import model_summary
     from bench.registry import get_entry
-    from bench.timing import model_summary
 
     kwargs = config.model_kwargs()
     key = (get_entry(config.model).factory, json.dumps(kwargs, sort_keys=True, default=repr))
@@ -77,10 +77,10 @@ def model_size(config) -> dict:
 
 
 def measure_alone(config, runtime=None, model=None) -> tuple[dict[str, float], dict[str, str]]:
-    """`bench.timing.measure` of `config` under its runtime, and the tags that say where and
+    """`bench.recipe.timing.measure` of `config` under its runtime, and the tags that say where and
     under what load it was taken."""
-    from bench.runtime import Runtime
-    from bench.timing import measure
+    from bench.recipe.runtime import Runtime
+    from bench.recipe.timing import measure
 
     if runtime is None:
         runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads)

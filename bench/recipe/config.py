@@ -9,7 +9,7 @@ Every setting is declared once, in `SETTINGS`: its type and accepted values, its
 default, its value in each profile that sets one, whether it is hashed and what it means.
 `RunConfig`, `Profile`, `PROFILES`, `CONSTRAINTS`, `NOT_HASHED`, `SETTABLE` and
 `profile_values` are derived from that table. The profiles' descriptions in words are
-presentation and live in `bench.profiles_text`.
+presentation and live in `bench.recipe.profiles_text`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from fractions import Fraction
 from typing import Any
 
 from bench.data.reference import parse_reference
-from bench.kernels import CPU_ISAS, FLOOR, hash_value
+from bench.recipe.kernels import CPU_ISAS, FLOOR, hash_value
 
 #: Largest window in use: targets are the frames with this many frames behind them, so window
 #: 16 and window 32 runs see the same train/val/test targets (docs/architecture.md, "Splits").
@@ -228,7 +228,7 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     # The CPU kernels (ATen's capability, oneDNN's ISA): an AVX-512 host trains another
     # model than an AVX2 one from the same seed, so the set is part of the result, hashed
     # (native: with the host's capability) and put in force before torch loads
-    # (`bench.kernels`). The committed profiles pin the x86-64 floor; paper takes the host's.
+    # (`bench.recipe.kernels`). The committed profiles pin the x86-64 floor; paper takes the host's.
     Setting("cpu_isa", "str", Constraint("choice", choices=CPU_ISAS), help="CPU kernels of a run: "
             "avx2 (the x86-64 floor) | avx512 | native (the host's own)", default=FLOOR,
             profiles={"smoke": FLOOR, "quick": FLOOR, "paper": "native"}),
@@ -301,7 +301,7 @@ RunConfig = dataclasses.make_dataclass(
     [_field(s) for s in _RUN],
     namespace={"model_kwargs": _model_kwargs, "to_dict": _to_dict,
                "__doc__": "Everything that decides one run. Built by `resolve_config`, never "
-               "by hand; its fields are the run settings of `bench.config.SETTINGS`."},
+               "by hand; its fields are the run settings of `bench.recipe.config.SETTINGS`."},
     frozen=True,
 )  # fmt: skip
 RunConfig.__module__ = __name__  # pickled configs (job arguments) find it here
@@ -401,7 +401,7 @@ def parse_sets(pairs: list[str] | None) -> dict[str, Any]:
 
 def config_hash(config: RunConfig, *, data_hash: str, code: str) -> str:
     """Hash of everything that changes the result of `config` (the run cache key): its
-    fields, the dataset's content hash and the code fingerprint (`bench.fingerprint`)."""
+    fields, the dataset's content hash and the code fingerprint (`bench.lifecycle.fingerprint`)."""
     payload = {k: v for k, v in config.to_dict().items() if k not in NOT_HASHED}
     if parse_reference(payload["data"]) is None:
         payload["data"] = None  # a dataset is identified by its content, not its path

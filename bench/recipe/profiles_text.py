@@ -1,6 +1,6 @@
 """What each profile is for, in words: run descriptions in the MLflow UI and table headers.
 
-Presentation only, kept out of `bench.config`: that module is part of the run cache's code
+Presentation only, kept out of `bench.recipe.config`: that module is part of the run cache's code
 fingerprint, so rewording a description there would invalidate every run.
 """
 

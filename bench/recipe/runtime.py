@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn as nn
 
-from bench.distributed import Distributed
+from bench.recipe.distributed import Distributed
 
 AMP_MODES = ("off", "bf16", "fp16")
 

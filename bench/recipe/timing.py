@@ -23,8 +23,8 @@ import torch
 import torch.nn as nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from bench.recipe.runtime import Runtime
 from bench.registry import get_entry
-from bench.runtime import Runtime
 
 
 def count_parameters(model: nn.Module) -> int:

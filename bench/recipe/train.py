@@ -3,10 +3,12 @@
     data          prepare_data       read and check the dataset, pick targets, split (manifest)
     frames        decode_frames      decode every frame once into the uint8 cache
     normalise     fit_normalisation  force min-max and image mean/std from the training fold
+                                     (these three: `bench.recipe.prepare`)
     model         build_model        the registered model on the run's `Runtime`, seeded
     optimiser     build_optimizer    Adam on MSE (paper Sec. 4.1), and build_schedule (lr)
-    fit           fit                train, validate, checkpoint every epoch, keep the best,
-                                     until the stopping rule or the epoch budget ends it
+    fit           fit                train, validate, checkpoint every epoch (`bench.recipe.
+                                     checkpoint`), keep the best, until the stopping rule or
+                                     the epoch budget ends it
     test          test_best          best-validation weights on the test fold, Figure 4 trace
 
 `train_and_test` runs the steps after `decode_frames` top to bottom; the harness calls
@@ -21,9 +23,6 @@ on the device, as late as possible.
 
 from __future__ import annotations
 
-import copy
-import hashlib
-import io
 import random
 import time
 from collections.abc import Callable
@@ -36,99 +35,16 @@ import torch
 import torch.nn as nn
 from tqdm.auto import tqdm
 
-from bench.config import MAX_WINDOW, RunConfig
 from bench.contract import frames_read
 from bench.data.augment import HybridAugment, affine_warp
 from bench.data.loader import prefetched
-from bench.data.normalize import ForceScaler, ImageStats, standardize
-from bench.distributed import Distributed, loss_weight, steps_per_epoch
-from bench.evaluate import final_metrics, regression_metrics, trace_lag
-from bench.runtime import Runtime
-
-# --------------------------------------------------------------------------- data
-
-
-@dataclass
-class PreparedData:
-    """The dataset of a run, checked, with its targets split into folds (no decoding yet)."""
-
-    path: Path
-    name: str
-    content_hash: str
-    frames: pd.DataFrame
-    split: object  # bench.data.splits.Split
-    split_path: Path
-    split_hash: str
-    cache: np.ndarray | None = None  # (N, S, S, 3) uint8, set by `decode_frames`
-
-
-def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
-    """Load and check the dataset, pick the targets and the split (cheap: no decoding)."""
-    from bench.data.layout import load_dataset
-    from bench.data.reference import dataset_path, parse_reference
-    from bench.data.splits import load_or_make_split
-    from bench.data.windows import target_rows
-
-    synthetic = parse_reference(config.data)  # (profile, seed), or None for a folder
-    path = dataset_path(config.data, progress=progress)
-    name = f"synthetic-{synthetic[0]}" if synthetic else path.name
-    index = load_dataset(path, allow_gaps=config.allow_gaps)
-    content_hash = index.content_hash()
-    targets = target_rows(index.frames, max_window=MAX_WINDOW, stride=config.target_stride)
-    if len(targets) < 10:
-        raise ValueError(
-            f"{path}: only {len(targets)} target frames with {MAX_WINDOW} frames behind them "
-            f"(target_stride {config.target_stride}); a 10-fold split needs at least 10"
-        )
-    split, split_path, split_hash = load_or_make_split(
-        index.frames,
-        targets,
-        config.split,
-        seed=0,  # one split for every seed: seeds vary training, not the folds
-        content_hash=content_hash,
-        window=MAX_WINDOW,
-    )
-    if config.train_fraction < 1:
-        split = split.subsample_train(config.train_fraction, seed=config.seed)
-    return PreparedData(path, name, content_hash, index.frames, split, split_path, split_hash)
-
-
-def decode_frames(config: RunConfig, data: PreparedData, *, progress: bool = True) -> np.ndarray:
-    """Every frame at the run's resolution, decoded once into the memory-mapped cache."""
-    from bench.data.cache import build_frame_cache
-
-    data.cache = build_frame_cache(
-        data.frames, data.content_hash, config.image_size, progress=progress
-    )
-    return data.cache
-
-
-# --------------------------------------------------------------------------- normalisation
-
-
-@dataclass(frozen=True)
-class Normalisation:
-    """Force min-max and image statistics, both fitted on the training fold (paper 3.1)."""
-
-    force: ForceScaler
-    image: ImageStats
-
-    def to_dict(self) -> dict:
-        return {
-            "force_min": self.force.fmin,
-            "force_max": self.force.fmax,
-            "image_mean": list(self.image.mean),
-            "image_std": list(self.image.std),
-        }
-
-
-def fit_normalisation(data: PreparedData) -> Normalisation:
-    forces = data.frames["force"].to_numpy(np.float64)
-    return Normalisation(
-        force=ForceScaler.fit(forces[data.split.train]),
-        image=ImageStats.fit(data.cache, data.split.train, seed=0),
-    )
-
+from bench.data.normalize import ImageStats, standardize
+from bench.recipe.checkpoint import TrainState, load_checkpoint, save_checkpoint
+from bench.recipe.config import MAX_WINDOW, RunConfig
+from bench.recipe.distributed import Distributed, loss_weight, steps_per_epoch
+from bench.recipe.evaluate import final_metrics, regression_metrics, trace_lag
+from bench.recipe.prepare import Normalisation, PreparedData, fit_normalisation
+from bench.recipe.runtime import Runtime
 
 # --------------------------------------------------------------------------- model, optimiser
 
@@ -176,101 +92,6 @@ def build_schedule(config: RunConfig, optimizer, batches_per_epoch: int) -> Sche
         cycle = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=config.lr, total_steps=total)
         return Schedule(cycle, per_batch=True)
     return None
-
-
-# --------------------------------------------------------------------------- checkpoints
-
-
-@dataclass
-class TrainState:
-    """What a checkpoint holds: enough to continue a run where it stopped."""
-
-    epoch: int = 0  # epochs completed
-    best_val_loss: float = float("inf")
-    best_epoch: int = -1
-    best_weights: dict | None = None
-    history: list[dict] = field(default_factory=list)  # one record per completed epoch
-    train_seconds: float = 0.0
-    train_samples: int = 0
-    epochs_without_improvement: int = 0
-    stopped_by: str | None = None  # "rule" (early stopping) or "budget" (max epochs)
-
-    def end_epoch(self, record: dict, model: nn.Module, min_delta: float) -> None:
-        """Book a finished epoch; keep the weights when validation MSE improved by more
-        than `min_delta` (the stopping rule's notion of improvement)."""
-        self.epoch = record["epoch"] + 1
-        self.history.append(record)
-        self.train_seconds += record["epoch_seconds"]
-        if record["val_loss"] < self.best_val_loss - min_delta:
-            self.best_val_loss = record["val_loss"]
-            self.best_epoch = record["epoch"]
-            self.best_weights = copy.deepcopy({k: v.cpu() for k, v in model.state_dict().items()})
-            self.epochs_without_improvement = 0
-        else:
-            self.epochs_without_improvement += 1
-
-    def should_stop(self, patience: int, epochs: int) -> bool:
-        """The stopping rule (`patience` epochs without improvement), else the budget."""
-        if patience > 0 and self.epochs_without_improvement >= patience:
-            self.stopped_by = "rule"
-        elif self.epoch >= epochs:
-            self.stopped_by = "budget"
-        return self.stopped_by is not None
-
-
-#: A checkpoint written since it carries its own checksum: {"format": 2, "sha256": hex,
-#: "payload": the torch.save bytes of {model, optimizer, schedule, state, torch_rng}}.
-CHECKPOINT_FORMAT = 2
-
-
-class CheckpointError(ValueError):
-    """A checkpoint whose contents are not what was written (its checksum differs)."""
-
-
-def save_checkpoint(path: Path, model: nn.Module, optimizer, state: TrainState, schedule=None):
-    """Write the run's state to `path`, with the sha256 of its contents inside the file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    torch.save(
-        {
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "schedule": schedule.state_dict() if schedule is not None else None,
-            "state": state.__dict__,
-            "torch_rng": torch.get_rng_state(),
-        },
-        buffer,
-    )
-    payload = buffer.getvalue()
-    tmp = path.with_suffix(".tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
-                "payload": payload}, tmp)  # fmt: skip
-    tmp.replace(path)  # a crash mid-write never leaves a torn checkpoint
-
-
-def read_checkpoint(path: Path) -> dict:
-    """The contents of the checkpoint at `path`, checked against the checksum written inside
-    it (CheckpointError naming the file when they differ). A checkpoint from before the
-    checksum is read as it is."""
-    stored = torch.load(path, map_location="cpu", weights_only=False)
-    if not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
-        return stored
-    payload = stored.get("payload")
-    if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != stored.get(
-        "sha256"
-    ):
-        raise CheckpointError(f"{path}: its contents differ from the sha256 written inside it")
-    return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
-
-
-def load_checkpoint(path: Path, model: nn.Module, optimizer, schedule=None) -> TrainState:
-    payload = read_checkpoint(path)
-    model.load_state_dict(payload["model"])
-    optimizer.load_state_dict(payload["optimizer"])
-    if schedule is not None and payload.get("schedule") is not None:
-        schedule.load_state_dict(payload["schedule"])
-    torch.set_rng_state(payload["torch_rng"])
-    return TrainState(**payload["state"])
 
 
 # --------------------------------------------------------------------------- the loop

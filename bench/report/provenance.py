@@ -15,7 +15,7 @@ Checker = Callable[[str, str, int | None], dict[str, str]]
 
 
 def check_table(results: Path, profile: str) -> Checker:
-    """The tables' own check (`bench.tables.cli.check`, which trains nothing), read back per
+    """The tables' own check (`bench.tables.regeneration.check`, which trains nothing), read back per
     row; a table that cannot be checked gets one entry under "*", saying why. The paper's
     tables on the random split are checked in one call (`all`), which resolves the data once
     for all of them."""
@@ -41,7 +41,7 @@ def check_table(results: Path, profile: str) -> Checker:
 def _run_check(which: str, results: Path, profile: str, split: str,
                seeds: int | None) -> dict[str, dict[str, str]]:  # fmt: skip
     """{file stem: {row key: text}} of one `check` call; {"*": {"*": why}} if it failed."""
-    from bench.tables.cli import check
+    from bench.tables.regeneration import check
 
     lines: list[str] = []
     try:

@@ -338,9 +338,9 @@ def _test_clips(description: dict, window: int, image_size: int, max_clips: int)
     """The first `max_clips` test clips of the run `description` (its config.json) describes,
     uint8 (n, 3, T, S, S), each frame decoded as the frame cache decodes it; None when the
     dataset is missing, unreadable or not the content the run trained on."""
-    from bench.config import RunConfig
     from bench.data.cache import decode_frame
-    from bench.train import prepare_data
+    from bench.recipe.config import RunConfig
+    from bench.recipe.prepare import prepare_data
 
     known = {f.name for f in dataclasses.fields(RunConfig)}
     try:

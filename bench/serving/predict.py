@@ -131,7 +131,7 @@ def dataset_trace(model: LoadedModel, path: Path, batch_size: int, allow_gaps: b
 
 def plot_force_trace(trace: pd.DataFrame, path: Path, *, title: str) -> Path:
     """Predicted (and true, when known) force in newtons over the trace's frames, one
-    stretch per condition; matplotlib's object API on the Agg canvas, as `bench.figures`."""
+    stretch per condition; matplotlib's object API on the Agg canvas, as `bench.lifecycle.figures`."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

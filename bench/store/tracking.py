@@ -65,7 +65,7 @@ def find_finished_run(exp_id: str, chash: str):
 def _lock_file(name: str) -> Path:
     import hashlib
 
-    from bench.paths import cache_root
+    from bench.recipe.paths import cache_root
 
     folder = cache_root() / "locks"
     folder.mkdir(parents=True, exist_ok=True)

@@ -9,12 +9,11 @@ In the spirit of benchopt, the benchmark is declarations and the machinery is ge
   FINISHED runs read back, the Table 3 medium cross-check;
 - `bench.tables.render`: `table_frame` (the CSV) and `render_markdown`, the paper's value
   beside ours; `bench.tables.figures`: Figures 3 and 4;
-- `bench.tables.cli`: `regenerate` and the `bench table` command (`register`).
+- `bench.tables.regeneration`: `regenerate` and `check` (the command: `bench.commands.table`).
 
 Every name is re-exported here, so `from bench.tables import X` works for all of them.
 """
 
-from bench.tables.cli import regenerate, register
 from bench.tables.declarations import (
     FIGURE_ROW,
     INFER_B1,
@@ -38,6 +37,7 @@ from bench.tables.declarations import (
     table4_row,
 )
 from bench.tables.figures import write_figures
+from bench.tables.regeneration import regenerate
 from bench.tables.render import load_paper_table, output_suffix, render_markdown, table_frame
 from bench.tables.runbook import Attempt, RowResult, RunBook, check_medium, collect
 
@@ -69,7 +69,6 @@ __all__ = [
     "medium_column",
     "output_suffix",
     "regenerate",
-    "register",
     "render_markdown",
     "table4_row",
     "table_frame",

@@ -4,14 +4,14 @@ For every distinct configuration of the chosen tables (rows x the profile's sett
 process measures, alone and one model at a time, under the run's own `Runtime` (threads,
 precision, memory format):
 
-- the bare training step: `bench.train.train_one_epoch` (forward, MSE, backward and an Adam
+- the bare training step: `bench.recipe.train.train_one_epoch` (forward, MSE, backward and an Adam
   step, the clips standardised on the way) over uint8 batches as the loader hands them out,
   without augmentation (`train_step_seconds`);
 - the recipe's step: the same with the run's augmentation, exactly as a run pays it
   (`recipe_step_seconds`), its timed calls alternating with the bare step's; bare / recipe
   is the share of a run's training time spent in the step itself (`step_share`, 1.0 when
   augmentation costs nothing on the step's critical path);
-- one evaluation batch (`bench.train.predict`, no gradient, no augmentation).
+- one evaluation batch (`bench.recipe.train.predict`, no gradient, no augmentation).
 
 A run's wall time is then predicted from its split (steps per epoch, validation and test
 batches), the expected epochs (the budget, or `--expected-epochs`) and a fixed per-run
@@ -30,8 +30,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from bench.kernels import in_force, verify
 from bench.lifecycle.host import cpu_model
+from bench.recipe.kernels import in_force, verify
 
 #: A run's cost outside its epochs: start-up, data preparation, the frame cache check, MLflow
 #: logging and the logged model (seconds; measured on smoke and quick runs here).
@@ -140,9 +140,9 @@ def measure_step(
     from bench.contract import frames_read
     from bench.data.augment import HybridAugment
     from bench.data.normalize import ImageStats, standardize
-    from bench.runtime import Runtime
-    from bench.timing import median_seconds
-    from bench.train import build_model, build_optimizer, predict, train_one_epoch
+    from bench.recipe.runtime import Runtime
+    from bench.recipe.timing import median_seconds
+    from bench.recipe.train import build_model, build_optimizer, predict, train_one_epoch
 
     verify(config.cpu_isa)  # measured with the kernels its runs train with
     runtime = Runtime.create(config.device, config.amp, config.channels_last, config.threads)
@@ -208,7 +208,7 @@ class TablePlan:
 
 
 def _split_sizes(config) -> tuple[int, int, int]:
-    from bench.train import prepare_data
+    from bench.recipe.prepare import prepare_data
 
     data = prepare_data(config, progress=False)
     return len(data.split.train), len(data.split.val), len(data.split.test)
@@ -327,7 +327,7 @@ def _render_header(plan: TablePlan, settings: dict, load: tuple[float, float]) -
 
 def _render_steps(plan: TablePlan) -> list[str]:
     lines = ["## Measured steps (seconds, median of repeats after a warm-up, alone)", "",
-             "The recipe step is `bench.train.train_one_epoch` on uint8 batches: loading, "
+             "The recipe step is `bench.recipe.train.train_one_epoch` on uint8 batches: loading, "
              "standardisation and augmentation included as a run pays them. Step share = bare "
              "/ recipe: the part of a run's training time spent in the step itself; the two "
              "steps' timed calls alternate (bare, recipe, then recipe, bare, ...), so that "

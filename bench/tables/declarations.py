@@ -21,7 +21,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from bench.config import Profile
+from bench.recipe.config import Profile
 
 #: The paper's transcribed values (`results/paper/tableN.csv`).
 PAPER_DIR = Path(__file__).resolve().parents[2] / "results" / "paper"

@@ -13,7 +13,7 @@ from bench.tables.runbook import RunBook
 
 def write_figures(book: RunBook, folder: Path, suffix: str) -> list[Path]:
     """Figures 3 and 4 of the Table 1 (h) run (seed 0) into `folder`; none if it failed."""
-    from bench.figures import plot_loss_curve, plot_trace
+    from bench.lifecycle.figures import plot_loss_curve, plot_trace
 
     number, key = FIGURE_ROW
     attempt = book.attempt(TABLES[number].row(key), 0)
@@ -45,7 +45,7 @@ def write_figures(book: RunBook, folder: Path, suffix: str) -> list[Path]:
 def write_budget_figure(book: RunBook, folder: Path, suffix: str) -> Path | None:
     """`figure_budget{suffix}.png`: validation R2 against cumulative training seconds of
     every Table 1 row's seed-0 run, from its logged per-epoch metrics."""
-    from bench.figures import plot_budget
+    from bench.lifecycle.figures import plot_budget
 
     curves = {}
     for row in TABLES["1"].rows:

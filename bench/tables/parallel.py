@@ -14,7 +14,7 @@ ended, the ordinary serial regeneration finds their FINISHED runs and trains not
 (docs/architecture.md, "Runs, cache, tables" and "Scaling out"). A job that failed is
 recorded in the run book, so its rows render as failed, as a failed serial training does.
 
-Threads: `threads` is part of every run's configuration hash (`bench.config.RunConfig`). A
+Threads: `threads` is part of every run's configuration hash (`bench.recipe.config.RunConfig`). A
 profile that fixes it (one thread: smoke, quick) keeps it whatever the job count, so its
 numbers are the same on every machine. Otherwise K local jobs share this machine's cores,
 so each gets `max(1, cores // K)` threads (unless `--threads` says otherwise), as its
@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench import kernels
 from bench.lifecycle.host import available_cores
+from bench.recipe import kernels
 from bench.store.tracking import experiment_name
 from bench.tables.declarations import Row, Table
 from bench.tables.runbook import Attempt, RunBook
@@ -89,7 +89,7 @@ def default_jobs(profile: str) -> int:
     """Parallel local jobs of `bench table` without `--jobs`: one per usable core for a
     profile that fixes its runs' threads (cores // threads), else 1 (one run at a time,
     with the threads of the machine)."""
-    from bench.config import PROFILES
+    from bench.recipe.config import PROFILES
 
     fixed = PROFILES[profile].threads
     return max(1, available_cores() // fixed) if fixed else 1
@@ -105,7 +105,7 @@ def table_threads(
     job gets `--cpus-per-job` (else 1). Because `threads` is hashed, the rendering must ask
     for this same count.
     """
-    from bench.config import PROFILES
+    from bench.recipe.config import PROFILES
 
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -124,7 +124,7 @@ def describe_threads(
     options: ParallelOptions | None, threads: int | None, profile: str | None = None
 ) -> str:
     """One line for the console: the thread count of the table's runs, and why."""
-    from bench.config import PROFILES, default_threads
+    from bench.recipe.config import PROFILES, default_threads
 
     chosen = table_threads(options, threads, profile)
     fixed = PROFILES[profile].threads if profile is not None else None
@@ -193,7 +193,7 @@ def job_environment(threads: int, cpu_isa: str = kernels.FLOOR) -> dict[str, str
     working directory may differ), model files, threads and its runs' CPU kernels."""
     import mlflow
 
-    from bench.paths import cache_root
+    from bench.recipe.paths import cache_root
     from bench.registry import MODEL_FILES_ENV
 
     env = {"MLFLOW_TRACKING_URI": _absolute_uri(mlflow.get_tracking_uri()),
@@ -385,7 +385,7 @@ class Progress:
     def _hash(self, index: int) -> str | None:
         if index not in self.hashes:
             try:
-                from bench.config import RunConfig
+                from bench.recipe.config import RunConfig
                 from bench.tables.runbook import run_hash
 
                 self.hashes[index] = run_hash(RunConfig(**self.jobs[index].expected))[0]
@@ -458,7 +458,7 @@ def train_missing(
 ) -> list[str]:
     """Train the tables' missing configurations as submitit jobs and wait for them all; a
     failed job is recorded in `book`, so its rows render as failed. Returns the failures."""
-    from bench.paths import cache_root
+    from bench.recipe.paths import cache_root
     from bench.store.tracking import experiment_id, experiment_name, open_store
 
     open_store()  # a new SQLite store is initialised here, not by racing jobs

@@ -16,9 +16,9 @@ from typing import Any
 
 import pandas as pd
 
-from bench.config import Profile
 from bench.lifecycle.speed import is_loaded
-from bench.profiles_text import PROFILE_DESCRIPTIONS
+from bench.recipe.config import Profile
+from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
 from bench.tables.runbook import (

@@ -16,7 +16,7 @@ from typing import Any
 
 import pandas as pd
 
-from bench.config import PROFILES
+from bench.recipe.config import PROFILES
 from bench.store.runs_io import original_id
 from bench.tables.declarations import Row, Table
 
@@ -285,10 +285,10 @@ class RunBook:
         them (read once per dataset, allow_gaps and target stride)."""
         key = (config.data, config.allow_gaps, config.target_stride)
         if key not in self._targets:
-            from bench.config import MAX_WINDOW
             from bench.data.layout import load_dataset
             from bench.data.reference import dataset_path
             from bench.data.windows import target_rows
+            from bench.recipe.config import MAX_WINDOW
 
             path = dataset_path(config.data, progress=self.progress)
             frames = load_dataset(path, allow_gaps=config.allow_gaps).frames
@@ -368,7 +368,7 @@ def check_medium(book: RunBook, row: Row, run, values: dict[str, float]) -> list
     A metric the run did not log is taken from predictions.csv; a logged one that disagrees
     with it is reported (and the row is not shown as finished).
     """
-    from bench.evaluate import regression_metrics
+    from bench.recipe.evaluate import regression_metrics
 
     run_id = run.info.run_id
     try:
