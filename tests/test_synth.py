@@ -317,18 +317,74 @@ def test_the_renderers_power_equals_the_array_power_of_a_cpu_without_avx512():
     assert done.stdout != (x**0.8).tobytes() + (x**0.7).tobytes()  # the kernels do differ here
 
 
+# The frames of generator version 3, as the renderer gives them (not JPEG-encoded): frames
+# 1, 30, 45 and 60 of one condition of each object in the smoke profile (the first three at
+# rest, pressing and buckled or dented), their raw BGR bytes hashed in that order by
+# `_frame_digest` (the first 16 hex digits of the sha256), computed with numpy 2.4 on x86-64.
+FRAME_DIGESTS = {
+    "papercup_20": "a23d8096a8ed2fee",
+    "sponge_0": "2ca970e8930e42b5",
+    "stapler_0": "c224b324de6df732",
+    "tube_0": "de783d6e1f76bd85",
+}
+
+
+def _frame_digest(name: str) -> str:
+    import hashlib
+
+    from bench.data.synth.render import render_frames
+
+    spec = SYNTH_PROFILES["smoke"]
+    index = [f"{o}_{a}" for o, a, _ in spec.conditions()].index(name)
+    job = writer._render_jobs(spec, index, simulate_condition(spec, index), "unused")[0]
+    frames = list(render_frames(spec, index, 0, job.motion))
+    digest = hashlib.sha256()
+    for k in (0, 29, 44, 59):
+        assert frames[k].shape == (128, 128, 3) and frames[k].dtype == np.uint8
+        digest.update(frames[k].tobytes())
+    return digest.hexdigest()[:16]
+
+
+def test_the_renderer_draws_the_frames_it_drew():
+    """Any change to the renderer's arithmetic shows here: then it is a new generator
+    version (writer.GENERATOR_VERSION), new digests and a new quick dataset hash."""
+    assert {name: _frame_digest(name) for name in FRAME_DIGESTS} == FRAME_DIGESTS
+
+
+@pytest.mark.skipif(not _avx512_features(), reason="this CPU has no AVX-512: nothing to differ")
+def test_the_frames_are_the_same_without_avx512():
+    """The renderer gives the same frames with numpy's AVX-512 kernels turned off."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from tests.test_synth import FRAME_DIGESTS, _frame_digest; "
+            "print(' '.join(_frame_digest(name) for name in FRAME_DIGESTS))")  # fmt: skip
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_avx512_features())}
+    root = Path(__file__).resolve().parent.parent
+    done = subprocess.run([sys.executable, "-c", code], env=env, cwd=root,
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    assert done.stdout.split() == list(FRAME_DIGESTS.values())
+
+
+# results/quick was trained on the quick dataset 672f8c0c, drawn by generator version 2 (with
+# OpenCV); the committed quick runs are recomputed on this one, version 3's (numpy).
+QUICK_DATA_HASH = "17cba5ae3aaadece98e3064eea3b5b80d9aa59bc36c636449a16d3a47875d859"
+
+
 @pytest.mark.slow
-def test_the_quick_dataset_is_the_one_the_committed_quick_runs_trained_on(tmp_path):
-    """The quick profile's dataset, generated here, hashes to the data hash that every
-    committed quick run records (results/quick/runs/*/run.json)."""
+def test_the_quick_dataset_is_generator_version_3s(tmp_path):
+    """The quick profile's dataset, generated here, hashes to QUICK_DATA_HASH; its labels and
+    noise floor are those of version 2 (only the pictures changed)."""
     from bench.data.layout import scan_dataset
 
-    runs = Path(__file__).resolve().parent.parent / "results" / "quick" / "runs"
-    recorded = {json.loads(p.read_text())["tags"]["bench.data_hash"]
-                for p in runs.glob("*/run.json")}  # fmt: skip
-    assert len(recorded) == 1, recorded
-    generate(tmp_path / "quick", SYNTH_PROFILES["quick"], progress=False)
-    assert scan_dataset(tmp_path / "quick").content_hash() == recorded.pop()
+    assert GENERATOR_VERSION == "3"
+    meta = generate(tmp_path / "quick", SYNTH_PROFILES["quick"], progress=False)
+    assert scan_dataset(tmp_path / "quick").content_hash() == QUICK_DATA_HASH
+    floor = meta["noise_floor"]
+    assert (floor["force_min"], floor["force_max"]) == (-0.0464346, 4.32075)
+    assert floor["mse"] == pytest.approx(5.243205749911362e-06, rel=1e-12)
+    assert floor["mse_with_offsets"] == pytest.approx(8.449538719239323e-06, rel=1e-12)
 
 
 @pytest.mark.parametrize("data", ["synthetic:smoke", "synthetic:smoke:0", "synthetic:smoke:seedx",
@@ -353,3 +409,137 @@ def test_the_synthetic_reference_round_trips():
     assert synthetic_reference("quick", 3) == "synthetic:quick:seed3"
     assert parse_reference("synthetic:quick:seed3") == ("quick", 3)
     assert parse_reference("my_dataset") is None
+
+
+# --------------------------------------------------------------------------- the renderer's drawing
+
+
+def test_a_disc_colours_its_inside_half_its_edge_and_leaves_the_outside():
+    from bench.data.synth import raster
+
+    image = np.full((3, 9, 9), 100, np.uint8)  # BGR planes
+    raster.circle(image, (4.0, 4.0), 2.0, (200, 50, 0))
+    assert image[:, 4, 4].tolist() == [200, 50, 0]  # 2 px inside: the colour exactly
+    assert image[:, 3, 4].tolist() == [200, 50, 0]  # 1 px inside
+    assert image[:, 4, 6].tolist() == [150, 75, 50]  # its centre on the edge: half, 100 + d / 2
+    # (row 5, column 6): sqrt(5) - 2 = 0.236 px out, covered 0.5 - 0.236 = 0.264:
+    # 100 + 100 * 0.264 = 126.4, 100 - 50 * 0.264 = 86.8, 100 - 100 * 0.264 = 73.6.
+    assert image[:, 5, 6].tolist() == [126, 87, 74]
+    assert image[:, 4, 7].tolist() == [100, 100, 100]  # 1 px out: untouched
+    assert image[:, 2, 6].tolist() == [100, 100, 100]  # sqrt(8) - 2 = 0.83 px out
+    assert (image[:, 0, :] == 100).all() and (image[:, :, 0] == 100).all()
+
+
+def test_a_polygon_covers_pixels_on_its_edges_half_in_either_orientation():
+    from bench.data.synth import raster
+
+    square = [(2, 2), (6, 2), (6, 6), (2, 6)]  # edges through pixel centres
+    expected = np.zeros((9, 9))
+    expected[2:7, 2:7] = 0.5  # the edges and corners
+    expected[3:6, 3:6] = 1.0  # inside
+    for points in (square, square[::-1]):
+        plane = np.zeros((9, 9))
+        raster.convex_polygon(plane, points, 1.0)
+        assert plane.tolist() == expected.tolist()
+    grown = np.zeros((9, 9))
+    raster.convex_polygon(grown, square, 1.0, grow=0.5)  # the edges half a pixel further out
+    assert grown[2:7, 2:7].tolist() == np.ones((5, 5)).tolist() and grown.sum() == 25
+    # On an integer image a half is rounded half to even: 10 + (13 - 10) / 2 = 11.5 -> 12.
+    image = np.full((1, 9, 9), 10, np.uint8)
+    raster.convex_polygon(image, square, 13)
+    assert (image[0, 2, 3], image[0, 4, 4], image[0, 1, 4]) == (12, 13, 10)
+    with pytest.raises(ValueError, match="not a convex polygon"):
+        raster.convex_polygon(plane, [(0, 0), (4, 0), (1, 1), (0, 4)], 1.0)
+
+
+def test_a_line_is_a_band_of_its_thickness_with_round_ends():
+    from bench.data.synth import raster
+
+    plane = np.zeros((7, 10))
+    raster.line(plane, (2, 3), (7, 3), 2.0, 1.0)  # 1 px either side of row 3, columns 2..7
+    assert plane[3, 2:8].tolist() == [1.0] * 6  # on the line
+    assert plane[2, 2:8].tolist() == plane[4, 2:8].tolist() == [0.5] * 6  # 1 px off: its edge
+    assert plane[1].sum() == plane[5].sum() == 0.0  # 2 px off
+    assert (plane[3, 1], plane[3, 8], plane[3, 0], plane[3, 9]) == (0.5, 0.5, 0.0, 0.0)  # ends
+    # (row 2, column 1): sqrt(2) - 1 = 0.414 px beyond the round end, covered 0.086.
+    assert plane[2, 1] == pytest.approx(0.5 - (math.sqrt(2) - 1))
+
+
+def test_band_pixels_lists_every_pixel_within_reach_of_a_segment():
+    from bench.data.synth import raster
+
+    rng = np.random.default_rng(4)
+    x, y = np.meshgrid(np.arange(50.0), np.arange(40.0))
+    for _ in range(40):
+        p, q = tuple(rng.uniform(-20, 70, 2)), tuple(rng.uniform(-20, 70, 2))
+        reach = float(rng.uniform(0.5, 8))
+        rows, cols, bx, by = raster.band_pixels((40, 50), p, q, reach)
+        listed = set(zip(rows.tolist(), cols.tolist()))
+        assert len(listed) == len(rows)  # distinct
+        assert all(0 <= r < 40 and 0 <= c < 50 for r, c in listed)
+        near = np.argwhere(raster.segment_distance(x, y, p, q) < reach)
+        assert set(map(tuple, near.tolist())) <= listed
+        assert (bx == cols).all() and (by == rows).all()
+
+
+def test_the_resizes_on_numbers_worked_out_by_hand():
+    from bench.data.synth import raster
+
+    ramp = np.tile(np.arange(16, dtype=np.float32), (8, 1))  # value = column
+    # Output column j samples the input at x = (j + 0.5) * n_in / n_out - 0.5 (OpenCV's
+    # geometry). Linear: where both taps lie inside, a ramp comes back exactly; the borders
+    # are replicated.
+    linear = raster.resize(ramp[:4, :6], 4, 12, "linear")  # as the table's 6 streaks
+    assert linear.dtype == np.float32 and linear.shape == (4, 12)
+    assert (linear[:, 1:11] == np.arange(1, 11) / 2 - 0.25).all()
+    assert (linear[:, 0] == 0).all() and (linear[:, 11] == 5).all()
+    # Cubic, Keys' kernel with OpenCV's a = -0.75: a constant comes back exactly, and a ramp
+    # halfway between samples (x = 2j + 0.5 here) ...
+    assert (raster.resize(np.full((8, 8), 3.0, np.float32), 128, 128, "cubic") == 3.0).all()
+    assert (raster.resize(ramp, 4, 8, "cubic")[:, 1:7] == np.arange(1, 7) * 2 + 0.5).all()
+    # ... but a quarter of the way, with weights (-27, 225, 67, -9) / 256 on the taps at
+    # x - 1.25 .. x + 1.75, 3/64 off: the kernel reproduces a ramp only for a = -0.5.
+    cubic = raster.resize(ramp[:, :8], 8, 16, "cubic")
+    x = np.arange(3, 13) / 2 - 0.25
+    assert (cubic[:, 3:13] == x + np.where(x % 1 == 0.25, 3, -3) / 64).all()
+
+
+def test_the_resizes_and_the_remap_are_opencvs_up_to_float32_rounding():
+    """The same geometry and kernels as the OpenCV calls they replace (cv2.resize INTER_CUBIC
+    8x8 -> 128, INTER_LINEAR 128x6 -> 128, cv2.remap INTER_LINEAR at full precision as 5.x
+    does it, a constant 0 border): the pictures keep their look."""
+    import cv2
+
+    from bench.data.synth import raster
+
+    rng = np.random.default_rng(2)
+    low = rng.standard_normal((8, 8)).astype(np.float32)
+    ours = raster.resize(low, 128, 128, "cubic")
+    theirs = cv2.resize(low, (128, 128), interpolation=cv2.INTER_CUBIC)
+    assert np.abs(ours - theirs).max() < 1e-5
+    streaks = rng.standard_normal((128, 6)).astype(np.float32)
+    ours = raster.resize(streaks, 128, 128, "linear")
+    theirs = cv2.resize(streaks, (128, 128), interpolation=cv2.INTER_LINEAR)
+    assert np.abs(ours - theirs).max() < 1e-5
+    patch = rng.uniform(0, 255, (4, 20, 30)).astype(np.float32)
+    map_x = np.broadcast_to(np.arange(5, 25, dtype=np.float32), (20, 20))
+    map_y = rng.uniform(-3, 21, (20, 20)).astype(np.float32)
+    ours = raster.remap_bilinear(patch, map_x, map_y)
+    theirs = cv2.remap(np.ascontiguousarray(patch.transpose(1, 2, 0)), np.ascontiguousarray(map_x),
+                       map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=(0, 0, 0, 0))  # fmt: skip
+    difference = np.abs(ours.transpose(1, 2, 0) - theirs).max()
+    tolerance = 1e-3 if cv2.__version__ >= "5" else 8.0  # 4.x samples at 1/32 px steps
+    assert difference < tolerance
+
+
+def test_the_bilinear_remap_interpolates_inside_and_reads_0_outside():
+    from bench.data.synth import raster
+
+    src = np.arange(12, dtype=np.float32).reshape(1, 3, 4)  # value = 4 * row + column
+    map_x = np.array([[0.0, 1.5, 2.25, 3.0, -0.5, 3.5]], np.float32)
+    map_y = np.array([[0.0, 1.0, 0.5, 2.5, 1.0, 0.0]], np.float32)
+    out = raster.remap_bilinear(src, map_x, map_y)
+    # Inside: the ramp 4 y + x; beyond the last row or column, or before the first, the
+    # missing taps read 0: (3, 2.5) -> 11 / 2, (-0.5, 1) -> 4 / 2, (3.5, 0) -> 3 / 2.
+    assert out.tolist() == [[[0.0, 5.5, 4.25, 5.5, 2.0, 1.5]]]
