@@ -10,11 +10,13 @@ sensor noise, and the load cell adds noise and a per-group zero offset.
 - `laws`: the material contact laws of the four objects and their per-group variation;
 - `physics`: press cycles, the laws' integration, one `ConditionTrack` per condition;
 - `render`: one scene per object and the frames of a group;
+- `raster`: the anti-aliased shapes, resizes and remap that `render` draws with, in numpy;
 - `writer`: `generate` (labels, JPEGs by a process pool, meta.json) and `ensure_synthetic`.
 
 Determinism: each condition's physics and each group's rendering draw from a numpy Generator
 seeded with (seed, condition index[, group]), so a process pool gives the same bytes as one
-process.
+process; and the pictures are numpy arithmetic that IEEE 754 fixes, so every CPU, numpy and
+OpenCV release (4.8 to 5.x, which only encodes the JPEGs) gives the same bytes too.
 """
 
 from bench.data.synth.laws import PaperCupLaw, SpongeLaw, StaplerLaw, TubeLaw
