@@ -9,7 +9,7 @@ import pytest
 
 import bench.data.cache as frame_cache
 from bench.data.cache import build_frame_cache, cache_paths
-from bench.data.layout import DatasetError
+from bench.data.problems import DatasetError
 
 
 def write_frames(folder, n: int, height: int = 24, width: int = 24) -> pd.DataFrame:

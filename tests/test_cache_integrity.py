@@ -13,7 +13,7 @@ import pytest
 
 import bench.data.cache as frame_cache
 from bench.data.cache import build_frame_cache, cache_paths, file_sha256
-from bench.data.layout import DatasetError
+from bench.data.problems import DatasetError
 
 FRAME_BYTES = 4 * 4 * 3  # one 4x4 RGB frame in the cache
 

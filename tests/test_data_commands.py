@@ -158,8 +158,9 @@ def test_synth_then_check(tmp_path, capsys):
 
 
 def test_check_names_an_unreadable_frame_and_exits_1(dataset, capsys, monkeypatch):
-    # Tests run as root, who can read a chmod 000 file: make `open` refuse it instead.
-    from bench.data import layout
+    # Tests run as root, who can read a chmod 000 file: make `open` refuse it instead (the
+    # image checks open the frames).
+    from bench.data import images
 
     denied = str(dataset / "sponge_0_50" / "1.jpg")
     real_open = open
@@ -169,7 +170,7 @@ def test_check_names_an_unreadable_frame_and_exits_1(dataset, capsys, monkeypatc
             raise PermissionError(13, "Permission denied", denied)
         return real_open(file, *args, **kwargs)
 
-    monkeypatch.setattr(layout, "open", guarded_open, raising=False)
+    monkeypatch.setattr(images, "open", guarded_open, raising=False)
     assert run(["data", "check", str(dataset), "--json"]) == 1
     summary = json.loads(capsys.readouterr().out)
     assert summary["n_frames"] == 3

@@ -12,18 +12,11 @@ import numpy as np
 import pytest
 
 from bench.commands.data import check_summary, warning_json
-from bench.data import layout
-from bench.data.layout import (
-    FRAME_COLUMNS,
-    DatasetError,
-    Problem,
-    inspect_jpeg,
-    load_dataset,
-    parse_condition_name,
-    parse_labels,
-    read_labels,
-    scan_dataset,
-)
+from bench.data import images, layout
+from bench.data.images import inspect_jpeg
+from bench.data.labels import parse_labels, read_labels
+from bench.data.layout import FRAME_COLUMNS, load_dataset, parse_condition_name, scan_dataset
+from bench.data.problems import DatasetError, Problem
 
 
 def jpeg_bytes(value: int = 128, size: int = 8) -> bytes:
@@ -397,7 +390,8 @@ def test_content_hash_sees_a_content_swap_that_restores_mtimes(tmp_path):
 
 
 def deny(monkeypatch, *paths: Path) -> None:
-    """`open` in bench.data.layout and `os.scandir` raise PermissionError for `paths`."""
+    """`open` in bench.data.layout and bench.data.images (the folder scan and the image
+    checks) and `os.scandir` raise PermissionError for `paths`."""
     denied = {str(p) for p in paths}
     real_open, real_scandir = open, os.scandir
 
@@ -412,6 +406,7 @@ def deny(monkeypatch, *paths: Path) -> None:
         return real_scandir(path)
 
     monkeypatch.setattr(layout, "open", guarded_open, raising=False)
+    monkeypatch.setattr(images, "open", guarded_open, raising=False)
     monkeypatch.setattr(os, "scandir", guarded_scandir)
 
 

@@ -11,15 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench.data.layout import (
-    LUX_BY_CODE,
-    OBJECTS,
-    decode_jpeg,
-    inspect_jpeg,
-    parse_condition_name,
-    parse_labels,
-    read_labels,
-)
+from bench.data.images import decode_jpeg, inspect_jpeg
+from bench.data.labels import parse_labels, read_labels
+from bench.data.layout import LUX_BY_CODE, OBJECTS, parse_condition_name
 
 FUZZ = settings(max_examples=300, deadline=None)
 LINE_BREAK = re.compile(r"\r\n|\r|\n")

@@ -394,7 +394,7 @@ def test_a_malformed_synthetic_reference_is_named_before_anything_is_made(data, 
     import dataclasses
 
     from bench.lifecycle import harness
-    from bench.train import prepare_data
+    from bench.recipe.prepare import prepare_data
 
     monkeypatch.setenv("VISFORCE_CACHE", str(tmp_path / "cache"))
     config = dataclasses.replace(harness.resolve_config("resnet50", profile="smoke"), data=data)

@@ -130,7 +130,8 @@ def _print(line: str) -> None:
 
 
 def run_index(args: argparse.Namespace) -> int:
-    from bench.data.layout import DatasetError, load_dataset
+    from bench.data.layout import load_dataset
+    from bench.data.problems import DatasetError
 
     try:
         index = load_dataset(args.path, allow_gaps=args.allow_gaps, decode=args.decode)
@@ -176,14 +177,14 @@ def run_synth(args: argparse.Namespace) -> int:
 def warning_json(warning) -> dict:
     """One `DataWarning` in the JSON summary: kind, path, message, how many files and the
     first few of them."""
-    from bench.data.layout import _FILES_NAMED
+    from bench.data.frame_warnings import FILES_NAMED
 
     return {
         "kind": warning.kind,
         "path": warning.path,
         "message": warning.message,
         "n_files": len(warning.files),
-        "files": list(warning.files[:_FILES_NAMED]),
+        "files": list(warning.files[:FILES_NAMED]),
     }
 
 

@@ -154,7 +154,7 @@ def _torchrun(nproc: int, given: list[str]) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from bench.data.layout import DatasetError
+    from bench.data.problems import DatasetError
 
     if args.nproc < 1:
         print(f"error: --nproc must be >= 1, got {args.nproc}", file=sys.stderr)

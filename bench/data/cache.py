@@ -28,7 +28,8 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from bench.data.layout import DatasetError, Problem, decode_jpeg, describe_os_error
+from bench.data.images import decode_jpeg
+from bench.data.problems import DatasetError, Problem, describe_os_error
 
 CACHE_FORMAT = 2  # 2: the sidecar holds `data_sha256`; older caches are rebuilt
 _CHUNK = 64  # frames per decoding task
@@ -70,7 +71,7 @@ def build_frame_cache(
     (condition, frame) rows, else the cache is rebuilt; and the data file must have the size
     and the sha256 the sidecar records, else it is corrupt: said on stderr and rebuilt. JPEGs
     that do not decode, are truncated or cannot be read raise
-    `bench.data.layout.DatasetError` (a ValueError) naming every such file.
+    `bench.data.problems.DatasetError` (a ValueError) naming every such file.
     """
     if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
         raise ValueError(f"image_size: expected a positive integer, got {image_size!r}")
@@ -90,7 +91,7 @@ def build_frame_cache(
 
 def decode_frame(path: str, image_size: int) -> np.ndarray | None:
     """One JPEG as RGB uint8 (S, S, 3), INTER_AREA-resized; None if it cannot be read, does
-    not decode or is truncated (`bench.data.layout.decode_jpeg`)."""
+    not decode or is truncated (`bench.data.images.decode_jpeg`)."""
     try:
         with open(path, "rb") as fh:
             data = fh.read()

@@ -46,7 +46,8 @@ from bench.data.clocks import (
     numeric_column,
     read_csv_columns,
 )
-from bench.data.layout import LABEL_FILE, OBJECTS, parse_condition_name
+from bench.data.labels import LABEL_FILE
+from bench.data.layout import OBJECTS, parse_condition_name
 from bench.data.synth.spec import CODE_BY_LUX
 
 IMPORT_FILE = "import.json"

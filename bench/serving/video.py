@@ -95,7 +95,8 @@ def capture_fps(capture) -> float:
 def dataset_segments(path: Path, *, allow_gaps: bool) -> tuple[pd.DataFrame, list[np.ndarray]]:
     """(the frames table of a dataset folder, the rows of each segment: one condition with
     consecutive frame numbers, so no window crosses a condition change or a gap)."""
-    from bench.data.layout import DatasetError, load_dataset
+    from bench.data.layout import load_dataset
+    from bench.data.problems import DatasetError
     from bench.data.windows import segment_ids
 
     try:

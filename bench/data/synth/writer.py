@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.data.layout import LABEL_FILE
+from bench.data.labels import LABEL_FILE
 from bench.data.synth.physics import ConditionTrack, simulate_condition
 from bench.data.synth.render import GroupMotion, render_frames
 from bench.data.synth.spec import CODE_BY_LUX, SYNTH_PROFILES, SynthSpec, validate_spec
