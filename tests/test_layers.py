@@ -242,3 +242,27 @@ def test_bench_help_loads_no_torch():
                           cwd=ROOT, timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "loaded: []"
+
+
+#: The most modules bench/'s top level may hold besides `__init__` and `__main__`: the
+#: rest of the tree lives in the packages of its layers.
+MAX_TOP_LEVEL_MODULES = 8
+
+
+def test_benchs_top_level_holds_at_most_eight_modules():
+    top = sorted(p.name for p in (ROOT / "bench").glob("*.py")
+                 if p.name not in ("__init__.py", "__main__.py"))  # fmt: skip
+    assert len(top) <= MAX_TOP_LEVEL_MODULES, top
+
+
+def test_no_argument_parser_is_built_outside_the_commands():
+    found = []
+    for name, path in modules(ROOT).items():
+        if name == "bench.cli" or name.startswith("bench.commands"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Attribute) and node.attr in (
+                "ArgumentParser", "add_parser", "add_argument", "add_subparsers"
+            ):  # fmt: skip
+                found.append(f"{name}:{node.lineno} {node.attr}")
+    assert found == []

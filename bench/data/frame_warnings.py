@@ -7,13 +7,8 @@ import math
 import os
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from bench.data.problems import DataWarning
-
-if TYPE_CHECKING:
-    from bench.data.layout import _ConditionScan
-
 
 FILES_NAMED = 5  # a warning names this many files, then gives a count
 
@@ -38,10 +33,11 @@ def _frames_are(paths: list[str]) -> str:
     return f"{len(paths)} frame{' is' if len(paths) == 1 else 's are'}"
 
 
-def frame_warnings(root: Path, scans: list[_ConditionScan]) -> list[DataWarning]:
+def frame_warnings(root: Path, scans: list) -> list[DataWarning]:
     """Frames of another size than the dataset's most common, non-square or grayscale
     frames (per condition), then conditions whose usual frame sizes differ (all are squashed
-    to squares in the cache, docs/architecture.md "Data")."""
+    to squares in the cache, docs/architecture.md "Data"). `scans`: the folder scan's
+    conditions (`bench.data.layout`), each with its `condition`, frame `paths` and `infos`."""
     counts = Counter(info.size for scan in scans for info in scan.infos if info.size)
     if not counts:
         return []
