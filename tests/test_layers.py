@@ -60,9 +60,13 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
             if node.level:
                 parts = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(p for p in [*parts, node.module or ""] if p)
-            # `from bench.serving import models` imports the module bench.serving.models
-            wanted.update(f"{base}.{alias.name}" for alias in node.names)
-            wanted.add(base)
+            # `from bench.serving import models` imports the module bench.serving.models; the
+            # package itself only when a name is not a module of it (the package's __init__
+            # runs first either way, which is not an edge: see `import_graph`)
+            named = [f"{base}.{alias.name}" for alias in node.names]
+            wanted.update(named)
+            if not all(n in known for n in named):
+                wanted.add(base)
     found = set()
     for target in wanted:
         while target and target not in known:
@@ -163,7 +167,7 @@ def test_the_checker_finds_a_circle_through_an_import_inside_a_function(tmp_path
         "pkg/low/c.py": "import pkg.low.a\n",
     })  # fmt: skip
     graph = import_graph(root, "pkg")
-    assert graph["pkg.low.a"] == {"pkg.low", "pkg.low.b"}
+    assert graph["pkg.low.a"] == {"pkg.low.b"}  # a module of the package, not the package
     assert graph["pkg.low.b"] == {"pkg.low.a"}
     assert circles(graph) == [["pkg.low.a", "pkg.low.b"]]
 
@@ -179,11 +183,10 @@ def test_the_checker_finds_an_upward_and_a_sideways_import_and_nothing_else(tmp_
         "pkg/side/s.py": "from pkg.low import base\n",
     })  # fmt: skip
     graph = import_graph(root, "pkg")
-    # `from pkg.side import s` imports the package and its module, both of the side layer.
+    # `from pkg.side import s` imports the module s of the side layer (its package's
+    # __init__ runs first, as for any import of a module: not an edge).
     assert violations(graph, TOY_LAYERS) == [
-        "pkg.high.top (high) imports pkg.side (side)",
         "pkg.high.top (high) imports pkg.side.s (side)",
-        "pkg.low.base (low) imports pkg.high (high)",
         "pkg.low.base (low) imports pkg.high.top (high)",
     ]
     assert layer_of("pkg.side.s", TOY_LAYERS) == ("side", 1) and layer_of("pkg", TOY_LAYERS) is None
