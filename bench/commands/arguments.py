@@ -1,8 +1,10 @@
-"""Argument types of the `bench` commands: one check per kind of number, named once.
+"""Argument types and shared options of the `bench` commands: one check per kind of number,
+and each option several commands take, declared once.
 
-Each is an `argparse` type: given to `add_argument(type=...)`, a value it refuses makes
+Each type is an `argparse` type: given to `add_argument(type=...)`, a value it refuses makes
 argparse exit with status 2 and `argument --NAME: expected ..., got ...`, naming the option
-and the value as typed. Nothing here imports anything beyond the standard library.
+and the value as typed. `add_profile` is the one `--profile` option. Nothing here imports
+torch or the recipe's heavy modules.
 """
 
 from __future__ import annotations
@@ -84,3 +86,11 @@ def name_list(text: str) -> list[str]:
 
 __all__ = ["MAX_FRAME_RATE", "at_least", "frame_rate", "name_list", "non_negative_int", "positive_float", "positive_int",
            "positive_int_list"]  # fmt: skip
+
+
+def add_profile(parser: argparse.ArgumentParser, help: str | None = None) -> None:
+    """`--profile {smoke,quick,paper}` (default quick), as every command spells it."""
+    from bench.recipe.config import PROFILE_NAMES
+
+    parser.add_argument("--profile", default="quick", choices=PROFILE_NAMES,
+                        help=help or "the profile of the runs' scale (default quick)")  # fmt: skip

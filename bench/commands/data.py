@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench.commands.arguments import add_profile
+
 # A human summary lists at most this many problems; `--json` always lists them all.
 _PROBLEMS_SHOWN = 100
 
@@ -54,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Write the synthetic dataset (the real layout plus meta.json).",
     )
     synth.add_argument("--out", type=Path, required=True, help="folder to write (new or empty)")
-    synth.add_argument("--profile", default="quick", choices=("smoke", "quick", "paper"))
+    add_profile(synth, "the synthetic dataset's profile (default quick)")
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--image-size", type=int, default=None, help="pixels (default: 128)")
     synth.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from bench.commands.arguments import at_least
+from bench.commands.arguments import add_profile, at_least
 from bench.lifecycle.host import available_cores, load_average
 from bench.tables.cost import observed_rates, plan_tables, render
 
@@ -96,9 +96,8 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "run's and each table's wall time on --jobs parallel one-thread processes. Writes "
         "<out>/<profile>/cost.md with --write.",
     )
-    from bench.recipe.config import PROFILES
 
-    parser.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    add_profile(parser)
     parser.add_argument(
         "--tables", default="1,2",
         help="comma-separated tables, or all (default 1,2: every model of the paper)",

@@ -10,7 +10,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from bench.commands import reports_usage_errors
-from bench.recipe.config import PROFILES
+from bench.commands.arguments import add_profile
 
 
 def http_url(text: str) -> str:
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
         "(MLFLOW_TRACKING_URI; `bench runs import results/<profile>/runs` fills an empty one). "
         "The page opens from the file system, with no server and no network.",
     )
-    r.add_argument("--profile", default="quick", choices=list(PROFILES))
+    add_profile(r)
     r.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default <results>/<profile>/report)")  # fmt: skip
     r.add_argument("--tracking-ui", type=http_url, default=None, metavar="URL",

@@ -13,9 +13,9 @@ import json
 import os
 import sys
 
-from bench.commands.arguments import positive_int
+from bench.commands.arguments import add_profile, positive_int
 from bench.lifecycle.processes import server_process_group
-from bench.recipe.config import PROFILES, parse_sets
+from bench.recipe.config import parse_sets
 from bench.store.tracking import experiment_name
 
 
@@ -34,7 +34,7 @@ def _add_run_parser(subparsers) -> None:
         "with the same configuration unless --force).",
     )
     p.add_argument("--model", required=True, help="a registered model (see `bench list`)")
-    p.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    add_profile(p)
     p.add_argument(
         "--data", default=None, help="dataset folder (default: the built-in synthetic data)"
     )
@@ -78,7 +78,7 @@ def _add_ui_parser(subparsers) -> None:
     u.add_argument(
         "--workers", type=positive_int, default=None, help="server workers (MLflow's default)"
     )
-    u.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    add_profile(u, "show this profile's experiment (default quick)")
     u.add_argument(
         "--experiment", default=None, help="show this experiment (default visforce-<profile>)"
     )
@@ -99,7 +99,7 @@ def _add_runs_parser(subparsers) -> None:
         "metric history) and its small artifacts (config.json, predictions.csv, trace.csv, "
         "the split manifest; no weights, models or figures), and index.csv.",
     )
-    e.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    add_profile(e, "export the runs of results/<profile>/ (default quick)")
     e.add_argument("--results", default="results", help="tables folder (default results)")
     e.add_argument("--out", default=None, help="default <results>/<profile>/runs")
     e.add_argument("--keep-host", action="store_true",

@@ -9,7 +9,7 @@ import contextlib
 import sys
 from pathlib import Path
 
-from bench.commands.arguments import at_least
+from bench.commands.arguments import add_profile, at_least
 from bench.recipe.config import PROFILES
 from bench.store.runs_io import export_threads, imported_store
 from bench.tables.custom import load_rows_table
@@ -145,7 +145,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a table of your own: one row per line (key, label, model, window, settings); "
         "written as <out>/<profile>/<file stem>.csv and .md",
     )
-    parser.add_argument("--profile", default="quick", choices=list(PROFILES))
+    add_profile(parser)
     parser.add_argument("--data", default=None, help="dataset folder (default: synthetic)")
     parser.add_argument(
         "--seeds",
