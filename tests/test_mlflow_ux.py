@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
+from postgres import free_port  # tests/postgres.py
 
 from bench.cli import main
 from bench.commands import run as run_commands
@@ -81,14 +82,6 @@ def test_a_very_long_run_name_is_cut_to_mlflows_limit_and_stays_distinct():
     assert "more-" in names[0]
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _no_server(*args, **kwargs):
     raise AssertionError("bench ui started a server although a tracking server serves the UI")
 
@@ -120,7 +113,7 @@ def test_bench_ui_with_a_tracking_server_prints_its_url_and_starts_nothing(monke
 def test_bench_ui_with_a_tracking_server_that_is_down_prints_the_experiments_list(
     monkeypatch, capsys
 ):
-    uri = f"http://127.0.0.1:{_free_port()}"
+    uri = f"http://127.0.0.1:{free_port()}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.setattr("subprocess.Popen", _no_server)
     assert main(["ui", "--port", "5999"]) == 0

@@ -33,7 +33,6 @@ import os
 import re
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -46,6 +45,7 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
+from postgres import free_port  # tests/postgres.py
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 #: A fenced code block: its language and its text.
@@ -199,12 +199,6 @@ def _env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _answers(port: int) -> bool:
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5) as reply:
@@ -235,7 +229,7 @@ def as_run_here(argv: list[str], reader: Reader) -> list[str]:
     if command[:1] and command[0] in PROFILED and "--profile" not in argv:
         argv = [*argv, "--profile", SMOKE]
     if command[:1] and command[0] in SERVING and "--port" not in argv:
-        argv = [*argv, "--port", str(_free_port())]
+        argv = [*argv, "--port", str(free_port())]
     if command[:1] and command[0] in SERVING and "--workers" not in argv:
         argv = [*argv, "--workers", "1"]  # one request at a time; each worker costs a start
     _make_inputs(argv, reader)

@@ -20,6 +20,7 @@ from pathlib import Path
 import psutil
 import pytest
 from mlflow.tracking import MlflowClient
+from postgres import free_port  # tests/postgres.py
 
 from bench.cli import main
 from bench.lifecycle import harness, identity
@@ -190,17 +191,11 @@ def test_thread_count_is_part_of_the_configuration(store, monkeypatch):
     assert harness.resolve_config("tdl_simplified", profile="paper").threads == 2
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.mark.slow
 @pytest.mark.server
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
 def test_bench_ui_leaves_no_server_behind(store, stop):
-    port = _free_port()
+    port = free_port()
     ui = _bench("ui", "--port", str(port), "--workers", "1")
     deadline = time.time() + 300
     while True:

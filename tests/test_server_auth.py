@@ -9,7 +9,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from types import SimpleNamespace
 
 import pytest
 import stores  # tests/stores.py
+from postgres import free_port  # tests/postgres.py
 
 from bench.cli import main
 from bench.commands import server as server_command_line
@@ -160,12 +160,6 @@ def test_a_refused_request_is_named_in_one_line(monkeypatch):
 # --------------------------------------------------------------------------- a real server
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _request(url: str, user: str | None = None, password: str | None = None,
              body: dict | None = None) -> int:  # fmt: skip
     """The HTTP status of a GET (no body) or POST (JSON body) to the server."""
@@ -192,7 +186,7 @@ def auth_server(tmp_path_factory, smoke_data):
     root = tmp_path_factory.mktemp("auth-server")
     config = _config(root)
     stores.copy_cache(smoke_data / "cache", root / "cache")
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
     env.update(OMP_NUM_THREADS="1", MPLBACKEND="Agg", VISFORCE_CACHE=str(root / "cache"))

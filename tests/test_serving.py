@@ -9,7 +9,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
+from postgres import free_port  # tests/postgres.py
 
 from bench.force_model import MODEL_NAME, example_clip, pip_requirements
 from bench.lifecycle import harness
@@ -30,12 +30,6 @@ from bench.recipe.prepare import prepare_data
 pytestmark = [pytest.mark.slow, pytest.mark.venv, pytest.mark.server]
 
 SERVE_WAIT = 240  # seconds for the server to answer /ping
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _post(url: str, payload: dict) -> dict:
@@ -110,7 +104,7 @@ def test_a_logged_model_serves_in_an_environment_of_its_own_requirements(request
                              capture_output=True, text=True)  # fmt: skip
     assert checked.returncode == 0 and "Would install" not in checked.stdout, checked.stdout
 
-    port = _free_port()
+    port = free_port()
     log = (outside / "serve.log").open("w")
     server = subprocess.Popen(
         [str(mlflow_cli), "models", "serve", "-m", str(local), "--env-manager", "local",

@@ -19,7 +19,6 @@ import contextlib
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from postgres import free_port  # tests/postgres.py
 
 if not os.environ.get("VISFORCE_E2E"):
     pytest.skip(
@@ -70,12 +70,6 @@ def two_runs(module_store):
     return root, experiment.experiment_id, runs
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _wait_for_server(ui: subprocess.Popen, log: Path, port: int) -> str:
     """The URL `bench ui` printed, once its server answers /health."""
     deadline = time.monotonic() + SERVER_WAIT
@@ -99,7 +93,7 @@ def ui(two_runs):
     """`bench ui --port FREE` as a subprocess: (process, printed URL, its server processes).
     Stopped at the end whatever happened (the last test stops it with SIGTERM itself)."""
     root, _, _ = two_runs
-    port, log = _free_port(), root / "ui.log"
+    port, log = free_port(), root / "ui.log"
     with open(log, "w") as out:
         ui = subprocess.Popen([sys.executable, "-m", "bench", "ui", "--port", str(port),
                                "--workers", "1"],
