@@ -14,6 +14,8 @@ from types import SimpleNamespace
 import pytest
 from mlflow.tracking import MlflowClient
 
+from bench.tables import ranking
+
 SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "studies.py"
 _spec = importlib.util.spec_from_file_location("studies", SCRIPT)
 studies = importlib.util.module_from_spec(_spec)
@@ -21,15 +23,15 @@ _spec.loader.exec_module(studies)
 
 
 def test_kendall_tau_by_hand():
-    assert studies.kendall_tau(["a", "b", "c"], ["a", "b", "c"]) == 1.0
-    assert studies.kendall_tau(["a", "b", "c"], ["c", "b", "a"]) == -1.0
+    assert ranking.kendall_tau(["a", "b", "c"], ["a", "b", "c"]) == 1.0
+    assert ranking.kendall_tau(["a", "b", "c"], ["c", "b", "a"]) == -1.0
     # (a, b) swapped, (a, c) and (b, c) kept: (2 - 1) / 3
-    assert studies.kendall_tau(["a", "b", "c"], ["b", "a", "c"]) == pytest.approx(1 / 3)
+    assert ranking.kendall_tau(["a", "b", "c"], ["b", "a", "c"]) == pytest.approx(1 / 3)
     # four items, one adjacent swap: 5 concordant of 6 pairs -> (5 - 1) / 6
-    assert studies.kendall_tau(list("abcd"), list("abdc")) == pytest.approx(4 / 6)
-    assert math.isnan(studies.kendall_tau(["a"], ["a"]))  # one item: no pair to order
+    assert ranking.kendall_tau(list("abcd"), list("abdc")) == pytest.approx(4 / 6)
+    assert math.isnan(ranking.kendall_tau(["a"], ["a"]))  # one item: no pair to order
     with pytest.raises(ValueError, match="two rankings of the same distinct items"):
-        studies.kendall_tau(["a", "b"], ["a", "c"])
+        ranking.kendall_tau(["a", "b"], ["a", "c"])
 
 
 def test_precision_rule_by_hand():
@@ -189,7 +191,7 @@ def test_the_budget_report_ranks_both_budgets_and_compares_them(smoke_studies):
         row = (f"| {m} | {short[m][0]:.4f} | {SMOKE_EPOCHS} | {rank_short.index(m) + 1} | "
                f"{long[m][0]:.4f} | {2 * SMOKE_EPOCHS} | {rank_long.index(m) + 1} |")  # fmt: skip
         assert row in smoke_studies.budget
-    tau = studies.kendall_tau(rank_short, rank_long)
+    tau = ranking.kendall_tau(rank_short, rank_long)
     assert f"Kendall's tau between the two rankings: **{tau:+.3f}**" in smoke_studies.budget
 
 
@@ -202,7 +204,7 @@ WIDER = {"a": [0.5, 0.5], "b": [0.7, 0.7], "c": [0.0, 0.0]}
 
 
 def test_compare_rankings_by_hand():
-    c = studies.compare_rankings(QUICK, CONVERGED)
+    c = ranking.compare_rankings(QUICK, CONVERGED)
     # seed 0: a > b > c against b > a > c; seed 1: b > a > c against a > b > c: one pair of
     # three swapped each time, (2 - 1) / 3. Means: a 0.7 > b 0.6 > c 0.2 against 0.9 > 0.85
     # > 0.3, the same order.
@@ -211,7 +213,7 @@ def test_compare_rankings_by_hand():
     assert c["gaps"] == pytest.approx({"a": 0.2, "b": 0.25, "c": 0.1})
     assert c["spread"]["a"] == pytest.approx(math.sqrt(0.02))  # stdev of 0.8 and 0.6
     assert c["flips"] == []
-    w = studies.compare_rankings(QUICK, WIDER)
+    w = ranking.compare_rankings(QUICK, WIDER)
     # seed 0: a > b > c against b > a > c (1/3); seed 1: b > a > c against the same (1.0).
     assert w["per_seed"] == pytest.approx([1 / 3, 1.0])
     assert w["means"] == pytest.approx(1 / 3)
@@ -224,10 +226,10 @@ def test_compare_rankings_by_hand():
 def test_scores_tau_counts_a_tie_as_neither_concordant_nor_discordant():
     # x = (0.7, 0.6, 0.2), y = (0.9, 0.9, 0.3): (a, b) tied in y; (a, c), (b, c) concordant.
     # tau-b = (2 - 0) / sqrt(3 * 2)
-    tau = studies.scores_tau({"a": 0.7, "b": 0.6, "c": 0.2}, {"a": 0.9, "b": 0.9, "c": 0.3})
+    tau = ranking.scores_tau({"a": 0.7, "b": 0.6, "c": 0.2}, {"a": 0.9, "b": 0.9, "c": 0.3})
     assert tau == pytest.approx(2 / math.sqrt(6))
     with pytest.raises(ValueError, match="two scorings of the same models"):
-        studies.scores_tau({"a": 1.0, "b": 0.0}, {"a": 1.0, "c": 0.0})
+        ranking.scores_tau({"a": 1.0, "b": 0.0}, {"a": 1.0, "c": 0.0})
 
 
 def test_convergence_lines_name_each_reference_its_taus_goal_and_flips():

@@ -13,6 +13,7 @@ from scipy import stats
 
 from bench.report.bootstrap import Comparison, compare_rows
 from bench.report.runs import ReportRow, ReportTable
+from bench.tables.ranking import scores_tau
 
 
 @dataclass
@@ -89,8 +90,9 @@ def kendall(report: ReportTable) -> tuple[float, int] | None:
     both = [(a, b) for a, b in both if math.isfinite(a) and math.isfinite(b)]
     if len(both) < 3:
         return None
-    tau = stats.kendalltau([a for a, _ in both], [b for _, b in both]).statistic
-    return float(tau), len(both)
+    ours = {str(i): a for i, (a, _) in enumerate(both)}
+    paper = {str(i): b for i, (_, b) in enumerate(both)}
+    return scores_tau(ours, paper), len(both)
 
 
 #: Pairs named in one sentence; the rest are counted (the comparisons table lists them all).
