@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "bench.commands.run",  # bench run, bench runs [export|import], bench ui
     "bench.commands.table",  # bench table N
     "bench.commands.report",  # bench report (the results page)
+    "bench.commands.study",  # bench study precision|fidelity|budget
     "bench.commands.predict",  # bench register, bench predict
     "bench.commands.export",  # bench export (ONNX / torch.export files of a run's model)
     "bench.commands.server",  # bench server (shared MLflow tracking server)

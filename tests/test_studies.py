@@ -1,25 +1,20 @@
-"""The two studies of benchmarks/studies.py: the rank agreement and the precision rule by
-hand, and both studies run at smoke scale into a temporary results folder (slow)."""
+"""The studies of `bench study` (bench.tables.studies): the rank agreement and the precision
+rule by hand, the studies run at smoke scale into a temporary results folder and checked
+(slow)."""
 
 from __future__ import annotations
 
-import importlib.util
+import csv
 import math
 import re
 import statistics
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench.tables import ranking
-
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "studies.py"
-_spec = importlib.util.spec_from_file_location("studies", SCRIPT)
-studies = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(studies)
+from bench.cli import main
+from bench.tables import ranking, studies
 
 
 def test_kendall_tau_by_hand():
@@ -56,13 +51,18 @@ def test_precision_rule_by_hand():
         (["budget", "--models", "resnet50"], "budget ranks models, it needs at least two"),
     ],
 )
-def test_bad_models_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, argv, named):
-    monkeypatch.setattr(sys, "argv", ["studies.py", *argv, "--out", str(tmp_path)])
-    with pytest.raises(SystemExit) as stopped:
-        studies.main()
-    assert stopped.value.code == 2
-    assert f"--models: {named}" in capsys.readouterr().err
+def test_bad_models_are_refused_before_anything_runs(tmp_path, capsys, argv, named):
+    assert main(["study", *argv, "--out", str(tmp_path)]) == 2
+    assert f"bench study: error: --models: {named}" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # no report written
+
+
+def test_the_commands_help_names_each_studys_own_models(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "500")  # argparse breaks a word longer than the width
+    assert main(["study", "--help"]) == 0
+    shown = " ".join(capsys.readouterr().out.split())
+    for name, study in studies.STUDIES.items():
+        assert f"{name} {','.join(study.models)}" in shown
 
 
 # --------------------------------------------------------------------------- smoke scale
@@ -93,12 +93,10 @@ def smoke_studies(module_trained_store):
     # models costs 5-30x its fp32 step, minutes per smoke run.
     precision = ["precision", "--seeds", "2", "--models", ",".join(PRECISION_MODELS)]
     budget = ["budget", "--factor", "2", "--jobs", "1", "--models", ",".join(FIDELITY_MODELS)]
-    # Each study runs in this process as `python benchmarks/studies.py ...` runs it (its
-    # process is not what is tested; the precision study's local jobs have their own).
+    # Each study runs in this process as `bench study ...` runs it (its process is not what
+    # is tested; the precision study's local jobs have their own).
     for argv in (precision, budget):
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(sys, "argv", [str(SCRIPT), *argv, "--profile", "smoke", "--out", str(out)])
-            studies.main()
+        assert main(["study", *argv, "--profile", "smoke", "--out", str(out)]) == 0
     runs = client.search_runs([experiment.experiment_id])
     return SimpleNamespace(
         precision=(out / "smoke" / "precision.md").read_text(),
@@ -261,6 +259,7 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
             out.append({"test_r2": scores[side][model][seed], "epochs_trained": 7.0,
                         "epoch_minutes": 2.5,
                         "run_id": f"{side}-{model}-{seed}", "params": {"epochs": "x", "width": "y"},
+                        "sets": dict(sets),
                         "tags": {"bench.model": model, "bench.seed": str(seed),
                                  "bench.stopped_by": stopped}})  # fmt: skip
         return out
@@ -281,9 +280,10 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
     assert [r["run_ids"] for r in rows] == [f"{side}-{m}-{s}" for side in ("quick", "converged",
                                             "wide") for m in "abc" for s in (0, 1)]  # fmt: skip
     assert rows[6] == {"run": "a epochs=x width=y", "model": "a", "seed": "0",
-                       "test_r2": 0.9, "epochs_trained": "7", "stopped_by": "rule",
-                       "epoch_minutes": "2.5", "config_hash": "?",
-                       "run_ids": "converged-a-0"}  # fmt: skip
+                       "sets": '{"epochs": 60, "patience": 5}', "test_r2": 0.9,
+                       "epochs_trained": "7", "stopped_by": "rule", "epoch_minutes": "2.5",
+                       "config_hash": "?", "code_versions": "", "data_hashes": "",
+                       "cpu_kernels": "", "run_ids": "converged-a-0"}  # fmt: skip
     assert "| a epochs=x width=y | 0 | 0.9000 | 7 | rule | 2.5 | ? | converged-a-0 |" in text
 
 
@@ -299,3 +299,29 @@ def test_epoch_minutes_count_each_epoch_once_across_the_sittings_of_a_continued_
             return [Metric(0, 30.0), Metric(1, 45.0), Metric(1, 60.0), Metric(2, 90.0)]
 
     assert studies._epoch_minutes(Client(), "r1") == (30 + 60 + 90) / 60
+
+
+@pytest.mark.slow
+def test_check_says_each_committed_run_is_current_and_names_a_stale_one(smoke_studies, capsys):
+    out = smoke_studies.folder.parent
+    assert main(["study", "budget", "--profile", "smoke", "--out", str(out), "--check"]) == 0
+    said = capsys.readouterr().out.splitlines()
+    assert said[0] == f"{smoke_studies.folder / 'budget.csv'}:"
+    assert len(said) == 1 + 2 * 3 and all(line.endswith(": current") for line in said[1:])
+    # A run whose committed code fingerprint and hash are not what the code gives now.
+    path = smoke_studies.folder / "budget.csv"
+    original = path.read_text()
+    rows = list(csv.DictReader(original.splitlines()))
+    rows[0]["config_hash"], rows[0]["code_versions"] = "0" * 20, "feedfeedfeedfeed"
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    try:
+        assert main(["study", "budget", "--profile", "smoke", "--out", str(out), "--check"]) == 1
+        line = capsys.readouterr().out.splitlines()[1]
+        assert (
+            line.startswith("  line 2 (") and ": stale (code fingerprint changed (feedfeed" in line
+        )
+    finally:
+        path.write_text(original)

@@ -31,7 +31,7 @@ from bench.report.page import (
 from bench.report.provenance import Checker, apply_checks, check_table, facts
 from bench.report.runs import MlflowSource, ReportTable, SeedRun, Source, read_tables
 
-#: The studies shown when their Markdown is present (benchmarks/studies.py, bench perf train):
+#: The studies shown when their Markdown is present (`bench study`, `bench perf train`):
 #: file stem -> section id (the budget study's is not `budget`, the budget curves' section).
 STUDIES = {"fidelity": "fidelity", "budget": "budget-study", "precision": "precision",
            "cost": "cost"}  # fmt: skip

@@ -1,6 +1,6 @@
 """Rankings compared: Kendall's tau between two orders or two scorings of the same models
 (`scipy.stats.kendalltau`), and how a reference ranks models against a profile's ranking.
-The one place that ranks: the studies (`benchmarks/studies.py`) and the results page's
+The one place that ranks: the studies (`bench.tables.studies`) and the results page's
 comparison with the paper's order (`bench.report.compare`) both use it."""
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
-"""Three studies that say how far the reduced quick profile can be believed.
+"""Three studies that say how far the reduced quick profile can be believed, run by
+`bench study` (`bench.commands.study`) as the tables are run by `bench table`:
 
-    python benchmarks/studies.py precision   [--profile quick] [--seeds 3] [--models a,b]
-    python benchmarks/studies.py fidelity    [--profile quick] [--seeds 2] [--models a,b]
-    python benchmarks/studies.py budget      [--profile quick] [--factor 4] [--models a,b]
+    bench study precision   [--profile quick] [--seeds 3] [--models a,b]
+    bench study fidelity    [--profile quick] [--seeds 2] [--models a,b]
+    bench study budget      [--profile quick] [--factor 4] [--models a,b]
+    bench study fidelity --check                 # each committed run: current, or stale and why
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
   the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
@@ -22,37 +24,33 @@ budget: resnet50, c3d_densenet3d, tdl_full and tdl_simplified (or --models) at t
   each; Kendall's tau of the two rankings. Writes `results/<profile>/budget.md`.
 
 Every number comes from a FINISHED MLflow run (same cache as `bench run` and `bench table`), and
-each report lists its run ids, also in `<study>.csv` beside it (one row per run, a `run_ids`
-column), so that `bench runs export` carries a study's runs with the tables'. A study first
-resolves all its configurations; those without a FINISHED run are trained as the tables train
-theirs (`bench.tables.parallel`): one local job per usable core for a one-thread profile,
-longest first, `--jobs 1` one after another in this process. The inference times are then
-measured alone (`bench.lifecycle.speed`).
+each report lists its run ids, also in `<study>.csv` beside it (one row per run: its model,
+seed and settings, and the identity columns of the tables' CSVs), so that `bench runs export`
+carries a study's runs with the tables' and `check_study` tells, as `bench table --check`
+does, whether the current code and data still give each run's configuration hash. A study
+first resolves all its configurations; those without a FINISHED run are trained as the tables
+train theirs (`bench.tables.parallel`): one local job per usable core for a one-thread
+profile, longest first, `jobs=1` one after another in this process. The inference times are
+then measured alone (`bench.lifecycle.speed`).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
+import json
 import os
 import statistics
-import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from bench.lifecycle import harness
+from bench.lifecycle.identity import find_run
 from bench.recipe.config import PROFILES
-from bench.recipe.kernels import FLOOR, put_in_force
-
-# The quick profile's CPU kernels, in force before anything below loads torch: the studies
-# train in this process, as `bench` would (bench.recipe.kernels).
-put_in_force(FLOOR)
-
-from bench.lifecycle import harness  # noqa: E402
-from bench.lifecycle.identity import find_run  # noqa: E402
-from bench.store.runs_io import original_id  # noqa: E402
-from bench.store.tracking import git_commit  # noqa: E402
-from bench.tables import parallel  # noqa: E402
-from bench.tables.ranking import compare_rankings, kendall_tau  # noqa: E402
+from bench.store.runs_io import original_id
+from bench.store.tracking import git_commit
+from bench.tables import parallel
+from bench.tables.ranking import compare_rankings, kendall_tau
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
@@ -86,13 +84,13 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
 
     client = mlflow.MlflowClient()
     results = []
-    for config in configs:
+    for config, (_, _, sets) in zip(configs, wanted):
         # Reuses, or trains here with --jobs 1 (a run a stop cut off continues).
         outcome = harness.run(config, progress=False, resume_killed=True)
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
         results.append({**run.data.metrics, **outcome.metrics, "run_id": original_id(run),
-                        "tags": run.data.tags, "params": run.data.params,
+                        "tags": run.data.tags, "params": run.data.params, "sets": dict(sets),
                         "epoch_minutes": _epoch_minutes(client, run.info.run_id)})  # fmt: skip
     return results
 
@@ -127,20 +125,27 @@ def identity(profile: str, runs: list[dict]) -> list[str]:
 
 #: The columns of `<study>.csv`: one row per run a report lists. Its `run_ids` column is what
 #: `bench runs export` reads from every CSV of the results folder, so an export carries a
-#: study's runs with the tables' and `bench runs import` brings the study back.
-RUN_COLUMNS = ("run", "model", "seed", "test_r2", "epochs_trained", "stopped_by",
-               "epoch_minutes", "config_hash", "run_ids")  # fmt: skip
+#: study's runs with the tables' and `bench runs import` brings the study back; `sets` (the
+#: study's settings of the run, JSON) and the identity columns are what `check_study` reads.
+RUN_COLUMNS = ("run", "model", "seed", "sets", "test_r2", "epochs_trained", "stopped_by",
+               "epoch_minutes", "config_hash", "code_versions", "data_hashes", "cpu_kernels",
+               "run_ids")  # fmt: skip
 
 
 def run_rows(runs: list[dict], label) -> list[dict]:
-    """Every run of a study as a row of RUN_COLUMNS: what it is (`label(run)`), its seed,
-    test R2, epochs, how it ended, its configuration hash and run id."""
+    """Every run of a study as a row of RUN_COLUMNS: what it is (`label(run)`), its seed and
+    settings, test R2, epochs, how it ended, its identity (configuration hash, code
+    fingerprint, data hash, CPU kernels) and run id."""
     return [{"run": label(r), "model": r["tags"].get("bench.model", "?"),
-             "seed": r["tags"].get("bench.seed", "?"), "test_r2": r["test_r2"],
+             "seed": r["tags"].get("bench.seed", "?"),
+             "sets": json.dumps(r.get("sets", {}), sort_keys=True), "test_r2": r["test_r2"],
              "epochs_trained": f"{r.get('epochs_trained', float('nan')):.0f}",
              "stopped_by": r["tags"].get("bench.stopped_by", "budget"),
              "epoch_minutes": f"{r.get('epoch_minutes', float('nan')):.1f}",
-             "config_hash": r["tags"].get("bench.config_hash", "?"), "run_ids": r["run_id"]}
+             "config_hash": r["tags"].get("bench.config_hash", "?"),
+             "code_versions": r["tags"].get("bench.code_version", ""),
+             "data_hashes": r["tags"].get("bench.data_hash", ""),
+             "cpu_kernels": r["tags"].get("bench.cpu_kernels", ""), "run_ids": r["run_id"]}
             for r in runs]  # fmt: skip
 
 
@@ -170,7 +175,7 @@ def _train_side_by_side(profile: str, arguments: list[dict], configs: list, coun
     threads = parallel.table_threads(options, None, profile)
     open_store()  # a new SQLite store is initialised here, not by racing jobs
     experiment_id(f"visforce-{profile}")
-    env = parallel.job_environment(threads)
+    env = parallel.job_environment(threads, PROFILES[profile].cpu_isa)
     jobs = [parallel.Job(f"{c.model} seed {c.seed} amp={c.amp}" + (f" epochs={c.epochs}"
                          if c.epochs != PROFILES[profile].epochs else ""),
                          a, c.to_dict(), None, dict(env), parallel.estimated_cost(c))
@@ -377,67 +382,97 @@ def budget(
     return lines, rows
 
 
-def _models(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
-    """The comma-separated `--models`, each a known model, else a usage error naming it."""
-    from bench.registry import list_models
-
-    models = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
-    unknown = [m for m in models if m not in list_models()]
-    if not models or unknown:
-        parser.error(f"--models: unknown model(s) {', '.join(unknown) or repr(text)}; known: "
-                     f"{', '.join(list_models())}")  # fmt: skip
-    return models
+# --------------------------------------------------------------------------- the runner
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("study", choices=("precision", "fidelity", "budget"))
-    parser.add_argument("--profile", default="quick", choices=list(PROFILES))
-    parser.add_argument(
-        "--seeds", type=int, default=None, help="seeds 0..N-1 (default: precision 3, fidelity 2)"
-    )
-    parser.add_argument("--factor", type=int, default=4)
-    parser.add_argument("--models", default=None,
-                        help="comma-separated models (default: precision "
-                        f"{','.join(PRECISION_MODELS)}; fidelity "
-                        f"{','.join(CONVERGENCE_MODELS)}; budget {','.join(FIDELITY_MODELS)})")  # fmt: skip
-    parser.add_argument("--max-run-min", type=float, default=60.0,
-                        help="precision: a model's bf16 runs are trained only if one is "
-                        "predicted under this many minutes (default: %(default)s)")  # fmt: skip
-    parser.add_argument("--jobs", type=int, default=None,
-                        help="local jobs side by side (default: one per usable core for a "
-                        "one-thread profile; 1: one run after another in this process)")  # fmt: skip
-    parser.add_argument("--out", default="results")
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Study:
+    """One study, declared: its default models and seeds, and what the models must be."""
+
+    name: str
+    models: tuple[str, ...]
+    seeds: int  # the default number of seeds (budget: seed 0 alone)
+    ranks: bool  # a study that ranks models needs at least two
+
+
+STUDIES = {
+    "precision": Study("precision", PRECISION_MODELS, 3, ranks=False),
+    "fidelity": Study("fidelity", CONVERGENCE_MODELS, 2, ranks=True),
+    "budget": Study("budget", FIDELITY_MODELS, 1, ranks=True),
+}
+
+
+def run_study(name: str, *, profile: str = "quick", seeds: int | None = None, factor: int = 4,
+              models: tuple[str, ...] | None = None, max_run_min: float = 60.0,
+              jobs: int | None = None, out: Path | str = "results",
+              command: str | None = None) -> Path:  # fmt: skip
+    """Train (or find) the runs of study `name` and write `<out>/<profile>/<name>.md` and
+    `.csv`; returns the Markdown's path. Raises ValueError naming a bad argument."""
+    study = STUDIES[name]
+    models = study.models if models is None else models
+    if study.ranks and len(models) < 2:
+        raise ValueError(f"--models: {name} ranks models, it needs at least two")
+    if seeds is not None and seeds < 1:
+        raise ValueError(f"--seeds: expected at least 1, got {seeds}")
     started = time.monotonic()
-    default = {"precision": PRECISION_MODELS, "budget": FIDELITY_MODELS,
-               "fidelity": CONVERGENCE_MODELS}[args.study]  # fmt: skip
-    models = default if args.models is None else _models(parser, args.models)
-    if args.seeds is not None and args.seeds < 1:
-        parser.error(f"--seeds: expected at least 1, got {args.seeds}")
-    if args.study == "precision":
-        lines, rows = precision(args.profile, args.seeds or 3, args.jobs, models, args.max_run_min)
-    elif args.study == "fidelity":
-        if len(models) < 2:
-            parser.error("--models: fidelity ranks models, it needs at least two")
-        lines, rows = convergence(args.profile, args.seeds or 2, args.jobs, models)
+    if name == "precision":
+        lines, rows = precision(profile, seeds or study.seeds, jobs, models, max_run_min)
+    elif name == "fidelity":
+        lines, rows = convergence(profile, seeds or study.seeds, jobs, models)
     else:
-        if len(models) < 2:
-            parser.error("--models: budget ranks models, it needs at least two")
-        lines, rows = budget(args.profile, args.factor, args.jobs, models)
-    command = " ".join(["python benchmarks/studies.py", *sys.argv[1:]])
+        lines, rows = budget(profile, factor, jobs, models)
+    command = command or f"bench study {name} --profile {profile}"
     lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
                  "time (training the runs it found missing, then timing them alone).")  # fmt: skip
     lines.insert(3, "")
-    path = Path(args.out) / args.profile / f"{args.study}.md"
+    path = Path(out) / profile / f"{name}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     with path.with_suffix(".csv").open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=RUN_COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    print(path.read_text())
+    return path
 
 
-if __name__ == "__main__":
-    main()
+def check_study(name: str, *, profile: str = "quick", out: Path | str = "results",
+                say=print) -> bool:  # fmt: skip
+    """Each run a committed `<name>.csv` lists: its configuration hash recomputed under the
+    current code and data (nothing is trained) and said `current`, or `stale` and why, as
+    `bench table --check` says it of a table's rows. False if one is stale or the file is
+    missing."""
+    from bench.lifecycle.identity import run_identity
+    from bench.tables.regeneration import _other_kernels, _what_changed
+
+    path = Path(out) / profile / f"{name}.csv"
+    if not path.is_file():
+        say(f"{path}: missing (run `bench study {name} --profile {profile}`)")
+        return False
+    with path.open(newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    say(f"{path}:")
+    current = True
+    for number, row in enumerate(rows, start=2):
+        what = f"  line {number} ({row.get('run', '?')}, seed {row.get('seed', '?')})"
+        if "sets" not in row:
+            say(f"{what}: stale (written before studies recorded their settings)")
+            current = False
+            continue
+        try:
+            config = harness.resolve_config(row["model"], profile=profile,
+                                            seed=int(row["seed"]), sets=json.loads(row["sets"]))  # fmt: skip
+            ident = run_identity(config)
+        except Exception as err:  # a run that no longer resolves is stale, not a crash
+            say(f"{what}: stale (its configuration does not resolve now: {err})")
+            current = False
+            continue
+        problems = []
+        if ident.config_hash != row["config_hash"]:
+            problems.append(_what_changed(row.get("code_versions", ""), ident.code,
+                                          row.get("data_hashes", ""), ident.data_hash))  # fmt: skip
+        other = _other_kernels(row.get("cpu_kernels", ""), config.cpu_isa)
+        if other:
+            problems.append(other)
+        current = current and not problems
+        say(f"{what}: " + (f"stale ({'; '.join(problems)})" if problems else "current"))
+    return current
