@@ -311,6 +311,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from bench.commands.perf_train import register as register_train_cost
 
     register_train_cost(perf_subparsers)
+    _register_latency(perf_subparsers)
 
     time_parser = subparsers.add_parser(
         "time", help="time a model's inference alone, logged as a run"
@@ -378,3 +379,37 @@ def _run_time(args: argparse.Namespace) -> int:
 
 
 __all__ = ["benchmark_models", "quick_size", "runtime_sets"]
+
+
+#: The sizes `bench perf latency` times (`bench.serving.latency.SIZES`, which imports torch).
+LATENCY_SIZES = ("quick", "paper")
+
+
+def _register_latency(perf_subparsers) -> None:
+    """`bench perf latency [--models ...] [--sizes ...] [--threads ...] [--out FILE]`."""
+    p = perf_subparsers.add_parser(
+        "latency",
+        help="per-frame latency of every model, engine by engine: which runs live",
+        description="Time every model's per-frame force at the quick and the paper size, "
+        "batch 1, window 32, on eager fp32 (and bf16 where the CPU has it), ONNX Runtime and "
+        "incremental inference, on 1 and 2 threads; p50, p99 and the camera rate each "
+        "sustains (bench.serving.latency).",
+    )
+    p.add_argument("--models", nargs="+", default=None, help="default: every model")
+    p.add_argument("--sizes", nargs="+", choices=LATENCY_SIZES, default=list(LATENCY_SIZES))
+    p.add_argument("--threads", nargs="+", type=positive_int, default=[1, 2])
+    p.add_argument("--budget-s", type=float, default=1.5, help="seconds per cell")
+    p.add_argument("--min-calls", type=positive_int, default=5)
+    p.add_argument("--out", type=Path, default=None, help="write the Markdown report")
+    p.add_argument("--untimed-over", type=float, default=None, metavar="GFLOPS",
+                   help="list models over GFLOPS per clip with their FLOP floor only, untimed "
+                   "(their arithmetic alone rules out the camera's rate)")  # fmt: skip
+    p.set_defaults(func=_run_latency)
+
+
+def _run_latency(args: argparse.Namespace) -> int:
+    from bench.serving.latency import measure_all
+
+    report = measure_all(args)
+    print(f"wrote {args.out}" if args.out else report)
+    return 0

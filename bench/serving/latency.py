@@ -1,8 +1,9 @@
 """Per-frame latency of every model on this CPU, engine by engine: can it run live?
+(`bench perf latency`, `bench.commands.perf`)
 
-    python benchmarks/latency.py                      # every model, quick and paper size
-    python benchmarks/latency.py --models tdl_simplified resnet50_lstm --sizes paper
-    python benchmarks/latency.py --out results/latency.md
+    bench perf latency                      # every model, quick and paper size
+    bench perf latency --models tdl_simplified resnet50_lstm --sizes paper
+    bench perf latency --out results/latency.md
 
 For each model at the quick profile's size (32 px, width 0.125) and at the paper's (112 px,
 width 1.0), window 32, batch 1, each engine is timed in one process, one after another with
@@ -32,8 +33,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -41,32 +40,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from bench.data.normalize import ForceScaler, ImageStats  # noqa: E402
-from bench.force_model import ForceModel  # noqa: E402
-from bench.recipe.runtime import Runtime  # noqa: E402
-from bench.recipe.timing import count_gflops, model_summary  # noqa: E402
-from bench.registry import create_model, list_models  # noqa: E402
-from bench.serving.engines import OnnxForceModel  # noqa: E402
-from bench.serving.export import export_model  # noqa: E402
-from bench.serving.incremental import IncrementalForce, incremental_parts  # noqa: E402
+from bench.data.normalize import ForceScaler, ImageStats
+from bench.force_model import ForceModel
+from bench.lifecycle.host import cpu_model
+from bench.recipe.runtime import Runtime
+from bench.recipe.timing import count_gflops, model_summary
+from bench.registry import create_model, list_models
+from bench.serving.engines import OnnxForceModel
+from bench.serving.export import export_model
+from bench.serving.incremental import IncrementalForce, incremental_parts
 
 SIZES = {"quick": (32, 0.125), "paper": (112, 1.0)}
 WINDOW = 32
 CAMERA_FPS = 120.0  # the real dataset's camera
-
-
-def host_cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def native_bf16() -> bool:
@@ -212,7 +198,7 @@ def render(rows, args, machine, wall_min, untimed=()) -> str:
         ort_version = onnxruntime.__version__
     except ImportError:  # pragma: no cover - a dependency of the project
         ort_version = "?"
-    command = " ".join(["python benchmarks/latency.py", *args.argv])
+    command = " ".join(["bench", *args.argv])
     lines = [
         "# Per-frame latency: which model runs live on this CPU",
         "",
@@ -316,23 +302,14 @@ def verdict(best: dict, machine: dict) -> list[str]:
     return lines
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--models", nargs="+", default=None, help="default: every model")
-    parser.add_argument("--sizes", nargs="+", choices=tuple(SIZES), default=list(SIZES))
-    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
-    parser.add_argument("--budget-s", type=float, default=1.5, help="seconds per cell")
-    parser.add_argument("--min-calls", type=int, default=5)
-    parser.add_argument("--out", type=Path, default=None, help="write the Markdown report")
-    parser.add_argument("--untimed-over", type=float, default=None, metavar="GFLOPS",
-                        help="list models over GFLOPS per clip with their FLOP floor only, "
-                        "untimed (their arithmetic alone rules out the camera's rate)")  # fmt: skip
-    args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+def measure_all(args: argparse.Namespace) -> str:
+    """Every model of `args.models` (default: every registered one) at each of `args.sizes`
+    on each of `args.threads`, engine by engine, and the Markdown report of it (written to
+    `args.out` when given)."""
     models = args.models or [m for m in list_models() if not m.startswith("_")]
     started = time.perf_counter()
     machine = {
-        "cpu": host_cpu(),
+        "cpu": cpu_model(),
         "bf16": native_bf16(),
         "gflops": {t: measured_gflops(t) for t in (1, 2)},
     }
@@ -354,11 +331,4 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(report)
-        print(f"wrote {args.out}")
-    else:
-        print(report)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return report
