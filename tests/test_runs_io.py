@@ -250,7 +250,11 @@ def test_an_export_without_inputs_gets_them_from_the_runs_tags(exported, empty_s
     )]  # fmt: skip
 
 
-def test_a_table_rendered_from_imported_runs_logs_nothing_on_them(exported, empty_store):
+def test_a_table_rendered_from_imported_runs_logs_nothing_on_them(exported, tmp_path, monkeypatch):
+    # A store of its own in which `bench table` may train (the empty_store fixture refuses):
+    # it finds the imported run by its configuration hash and trains nothing.
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/imported.db")
+    monkeypatch.chdir(tmp_path)
     assert main(["runs", "import", str(exported.folder)]) == 0
     (imported,) = _all_runs()
     client = MlflowClient()
@@ -259,8 +263,9 @@ def test_a_table_rendered_from_imported_runs_logs_nothing_on_them(exported, empt
     assert before["infer_ms_per_sample_b1"] == 1
     # `bench table` trains what is missing (nothing here) and times the runs without timing
     # (none: the imported run came with its figures, though not with the host that took them).
-    out = empty_store / "rendered"
+    out = tmp_path / "rendered"
     assert main(["table", "3", "--profile", "smoke", "--out", str(out)]) == 0
+    assert [r.info.run_id for r in _all_runs()] == [imported.info.run_id]  # nothing trained
     after = client.get_run(imported.info.run_id)
     assert after.data.metrics == imported.data.metrics
     assert {k: len(client.get_metric_history(imported.info.run_id, k))

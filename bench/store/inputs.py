@@ -13,6 +13,7 @@ dataset's reference (`NAME@HASH12`) as the source.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 #: MLflow's input tag that holds the context of a dataset input (training, a split name...).
@@ -21,16 +22,26 @@ CONTEXT_TAG = "mlflow.data.context"
 FIELDS = ("name", "digest", "source_type", "source", "tags")
 
 
-def exported(run) -> list[dict]:
-    """The dataset inputs of an MLflow run as run.json's `inputs` (not yet redacted)."""
+def exported(run, keep_host: bool = False) -> list[dict]:
+    """The dataset inputs of an MLflow run as run.json's `inputs`. A local source (the
+    dataset's folder on the machine that trained the run) becomes the dataset's reference,
+    `{"uri": "NAME@HASH12"}` (`reference`), unless `keep_host`."""
     inputs = getattr(run, "inputs", None)
     found = []
     for item in getattr(inputs, "dataset_inputs", None) or []:
-        dataset = item.dataset
+        dataset, tags = item.dataset, {tag.key: tag.value for tag in item.tags or []}
+        source = dataset.source
+        if dataset.source_type == "local" and not keep_host:
+            source = reference(dataset.name, tags.get("bench.data_hash") or dataset.digest)
         found.append({"name": dataset.name, "digest": dataset.digest,
-                      "source_type": dataset.source_type, "source": dataset.source,
-                      "tags": {tag.key: tag.value for tag in item.tags or []}})  # fmt: skip
+                      "source_type": dataset.source_type, "source": source, "tags": tags})  # fmt: skip
     return found
+
+
+def reference(name: str, content_hash: str) -> str:
+    """A local dataset source that names the dataset, not a folder: `NAME@HASH12`, as an
+    export names the dataset everywhere (`bench.store.redact`)."""
+    return json.dumps({"uri": f"{name}@{content_hash[:12]}"})
 
 
 def check(path: Path, value) -> None:
@@ -62,7 +73,7 @@ def from_tags(meta: dict) -> list[dict]:
     if tags.get("bench.split"):
         input_tags[CONTEXT_TAG] = tags["bench.split"]
     return [{"name": name, "digest": digest[:16], "source_type": "local",
-             "source": f'{{"uri": "{name}@{digest[:12]}"}}', "tags": input_tags}]  # fmt: skip
+             "source": reference(name, digest), "tags": input_tags}]  # fmt: skip
 
 
 def log(client, run_id: str, meta: dict) -> None:
@@ -80,4 +91,4 @@ def log(client, run_id: str, meta: dict) -> None:
         client.log_inputs(run_id, datasets=datasets)
 
 
-__all__ = ["CONTEXT_TAG", "FIELDS", "check", "exported", "from_tags", "log"]
+__all__ = ["CONTEXT_TAG", "FIELDS", "check", "exported", "from_tags", "log", "reference"]

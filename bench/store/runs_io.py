@@ -193,7 +193,7 @@ def _export_run(client, original: str, run, folder: Path, keep_host: bool = Fals
         "params": dict(run.data.params),
         "tags": tags,
         "artifacts": exported,
-        "inputs": inputs.exported(run),
+        "inputs": inputs.exported(run, keep_host),
     }
     (folder / "run.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     with (folder / "metrics.csv").open("w", newline="", encoding="utf-8") as handle:
