@@ -13,6 +13,9 @@ from mlflow.tracking import MlflowClient
 from bench.lifecycle import harness, identity, speed
 from bench.store.runs_io import INDEX_COLUMNS, SOURCE_TAG, import_runs
 
+#: Three committed runs imported per test: about 7 s each, setup included.
+pytestmark = pytest.mark.slow
+
 COMMITTED = Path(__file__).resolve().parent.parent / "results" / "quick" / "runs"
 #: A few committed runs of Table 1 and of the fidelity study (any three folders would do).
 SOME = 3

@@ -86,6 +86,7 @@ def _python(code: str, **env) -> subprocess.CompletedProcess:
                           env={**os.environ, **env}, timeout=300)  # fmt: skip
 
 
+@pytest.mark.slow  # a process that loads torch: about 8 s
 @pytest.mark.skipif(kernels.host_capability() == "DEFAULT", reason="a CPU without AVX2")
 def test_bench_puts_the_setting_in_force_before_torch_loads():
     code = ("from bench.cli import build_parser, put_kernels_in_force\n"
@@ -102,6 +103,7 @@ def test_bench_puts_the_setting_in_force_before_torch_loads():
     assert in_force == "aten AVX2; onednn AVX2"
 
 
+@pytest.mark.slow  # a `bench run` process that prepares the data first: about 20 s
 @pytest.mark.skipif(kernels.host_capability() == "DEFAULT", reason="a CPU without AVX2")
 def test_a_run_in_a_process_whose_torch_has_other_kernels_is_refused_before_it_trains(store):
     # torch loaded first, under other kernels: `bench` cannot change them any more, and the

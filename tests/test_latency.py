@@ -39,5 +39,7 @@ def test_a_models_engines_are_timed_and_reported(tmp_path):
     engine, p99, fps, live = best.groups()
     assert float(p99) == pytest.approx(min(p for _, p in engines.values()), abs=0.006)
     assert engines[engine][1] == pytest.approx(float(p99), abs=0.006)
-    assert float(fps) == pytest.approx(1000 / float(p99), rel=0.01)
+    # p99 is shown to 0.01 ms and the rate to 0.1 fps: the rate lies within what the rounded
+    # p99 allows.
+    assert 1000 / (float(p99) + 0.005) - 0.05 <= float(fps) <= 1000 / (float(p99) - 0.005) + 0.05
     assert live == ("yes" if float(p99) < 1000 / 120 else "no")

@@ -190,6 +190,8 @@ def measure_model(name, size_name, threads_list, budget_s, min_calls, bf16, tmp)
 
 
 def render(rows, args, machine, wall_min, untimed=()) -> str:
+    """The Markdown report: the setup, a table per size, the best engine per model, the
+    verdict on the camera's rate and the models left untimed."""
     import torch as _torch
 
     try:
@@ -218,6 +220,28 @@ def render(rows, args, machine, wall_min, untimed=()) -> str:
         f"camera runs at {CAMERA_FPS:.0f} fps: p99 under {1e3 / CAMERA_FPS:.2f} ms.",
         "",
     ]
+    lines += _size_tables(rows, machine)
+    best = {}
+    for r in rows:
+        key = (r["model"], r["size"])
+        if key not in best or r["p99_ms"] < best[key]["p99_ms"]:
+            best[key] = r
+    lines += ["## Best engine per model", "",
+              "| model | size | best engine | threads | p99 ms | sustains fps | 120 fps? |",
+              "|---|---|---|---:|---:|---:|---|"]  # fmt: skip
+    for (name, size_name), r in best.items():
+        ok = "yes" if r["p99_ms"] < 1e3 / CAMERA_FPS else "no"
+        lines.append(f"| {name} | {size_name} | {r['engine']} | {r['threads']} | "
+                     f"{r['p99_ms']:.2f} | {r['sustains_fps']:.1f} | {ok} |")  # fmt: skip
+    lines.append("")
+    lines += verdict(best, machine)
+    lines += _untimed_section(untimed, machine)
+    return "\n".join(lines)
+
+
+def _size_tables(rows, machine) -> list[str]:
+    """One table per size: every model and engine, p50 and p99 on 1 and 2 threads."""
+    lines: list[str] = []
     for size_name in [s for s in SIZES if any(r["size"] == s for r in rows)]:
         size, width = SIZES[size_name]
         lines += [f"## {size_name} size ({size} px, width {width})", ""]
@@ -244,20 +268,12 @@ def render(rows, args, machine, wall_min, untimed=()) -> str:
                     f"{sustains} | {shown_floor} |"
                 )
         lines.append("")
-    best = {}
-    for r in rows:
-        key = (r["model"], r["size"])
-        if key not in best or r["p99_ms"] < best[key]["p99_ms"]:
-            best[key] = r
-    lines += ["## Best engine per model", "",
-              "| model | size | best engine | threads | p99 ms | sustains fps | 120 fps? |",
-              "|---|---|---|---:|---:|---:|---|"]  # fmt: skip
-    for (name, size_name), r in best.items():
-        ok = "yes" if r["p99_ms"] < 1e3 / CAMERA_FPS else "no"
-        lines.append(f"| {name} | {size_name} | {r['engine']} | {r['threads']} | "
-                     f"{r['p99_ms']:.2f} | {r['sustains_fps']:.1f} | {ok} |")  # fmt: skip
-    lines.append("")
-    lines += verdict(best, machine)
+    return lines
+
+
+def _untimed_section(untimed, machine) -> list[str]:
+    """The models left untimed, with the FLOP floor that rules the camera's rate out."""
+    lines: list[str] = []
     if untimed:
         budget_s = 1 / CAMERA_FPS
         peak = max(machine["gflops"].values())
@@ -269,7 +285,7 @@ def render(rows, args, machine, wall_min, untimed=()) -> str:
                          f"{gflops / machine['gflops'][2] * 1e3:.0f} | "
                          f"{gflops / budget_s:,.0f} (measured peak {peak:.0f}) |")  # fmt: skip
         lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def verdict(best: dict, machine: dict) -> list[str]:
