@@ -12,20 +12,21 @@ import pytest
 import torch
 
 from bench.lifecycle import host
+from bench.recipe import kernels
 
 
 def test_cpu_kernels_names_atens_capability_and_onednns_limit(monkeypatch):
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     aten = torch.backends.cpu.get_cpu_capability()
-    assert host.cpu_kernels() == f"aten {aten}; onednn default"
+    assert kernels.in_force() == f"aten {aten}; onednn default"
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
-    assert host.cpu_kernels() == f"aten {aten}; onednn AVX2"
+    assert kernels.in_force() == f"aten {aten}; onednn AVX2"
 
 
 @pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
                     reason="needs an x86-64 CPU with AVX2")  # fmt: skip
 def test_cpu_kernels_follows_the_capability_aten_was_held_to():
-    code = "from bench.lifecycle.host import cpu_kernels; print(cpu_kernels())"
+    code = "from bench.recipe.kernels import in_force; print(in_force())"
     env = {**os.environ, "ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                           text=True, check=True)  # fmt: skip
@@ -33,7 +34,7 @@ def test_cpu_kernels_follows_the_capability_aten_was_held_to():
 
 
 def test_library_versions_name_python_and_each_library_or_its_absence(monkeypatch):
-    assert "opencv-python-headless" in host.LIBRARIES  # it draws the synthetic frames
+    assert "opencv-python-headless" in host.LIBRARIES  # it encodes the synthetic frames
     monkeypatch.setattr(host, "LIBRARIES", ("torch", "numpy", "no-such-distribution-here"))
     assert host.library_versions() == (
         f"python {platform.python_version()}; torch {metadata.version('torch')}; "

@@ -26,7 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.lifecycle.describe import describe_new_run, run_name
-from bench.lifecycle.host import cpu_kernels, cpu_model, library_versions, resolve_device_type
+from bench.lifecycle.host import cpu_model, library_versions, resolve_device_type
 from bench.lifecycle.identity import run_identity
 from bench.lifecycle.preflight import (
     check_model_output,
@@ -322,7 +322,7 @@ def _tags(config: RunConfig, data: PreparedData, runtime, chash: str, code: str,
         "bench.device": runtime.device_name(),
         "bench.torch_version": torch.__version__,
         "bench.threads": str(torch.get_num_threads()),
-        "bench.cpu_kernels": cpu_kernels(),
+        "bench.cpu_kernels": kernels.in_force(),
         "bench.cpu": cpu_model(),
         "bench.libraries": library_versions(),
         "bench.checkpoint": str(checkpoint_path(run_id)),

@@ -1,9 +1,10 @@
 """Facts of the machine a run is timed on: its cores, processor, load and device type, and
-what a run's numbers depend on beyond its configuration: the CPU kernels and the libraries.
+the libraries a run's numbers depend on beyond its configuration.
 
 A timing is filed under them (`bench.lifecycle.speed`), and the cost model names them
-(`bench.tables.cost`); every run records `cpu_kernels` and `library_versions` as tags
-(`bench.lifecycle.harness`). Nothing here imports torch at module level.
+(`bench.tables.cost`); every run records `library_versions` as a tag, beside the CPU kernels
+it computed with (`bench.recipe.kernels.in_force`; `bench.lifecycle.harness`). Nothing here
+imports torch at module level.
 """
 
 from __future__ import annotations
@@ -44,15 +45,6 @@ def load_average() -> float:
 LIBRARIES = ("torch", "torchvision", "numpy", "opencv-python-headless", "mlflow")
 
 
-def cpu_kernels() -> str:
-    """Which CPU kernels compute a run in this process: ATen's CPU capability (AVX512, AVX2,
-    ...) and oneDNN's ISA limit, `ONEDNN_MAX_CPU_ISA` (its default: the best the CPU has);
-    `bench.recipe.kernels.in_force`. A run's `cpu_isa` setting decides them (`bench.recipe.kernels`)."""
-    from bench.recipe.kernels import in_force
-
-    return in_force()
-
-
 def library_versions() -> str:
     """`python X; name version; ...` of `LIBRARIES` (a missing one as "absent")."""
     from importlib import metadata
@@ -75,6 +67,6 @@ def resolve_device_type(device: str) -> str:
 
 
 __all__ = [
-    "LIBRARIES", "available_cores", "cpu_kernels", "cpu_model", "library_versions",
+    "LIBRARIES", "available_cores", "cpu_model", "library_versions",
     "load_average", "resolve_device_type",
 ]  # fmt: skip
