@@ -102,25 +102,19 @@ def _is_project_path(name: str | None) -> bool:
     return parts[0] in PROJECT_PACKAGES and all(p.isidentifier() for p in parts)
 
 
+class _Text(ast.NodeTransformer):
+    """Every string and f-string of a tree as `_MESSAGE`."""
+
+    def visit_JoinedStr(self, node: ast.JoinedStr) -> ast.AST:
+        return ast.Constant(_MESSAGE)
+
+    def visit_Constant(self, node: ast.Constant) -> ast.AST:
+        return ast.Constant(_MESSAGE) if isinstance(node.value, str) else node
+
+
 def _as_message(node: ast.AST) -> ast.AST:
     """`node` with every string and f-string in it replaced by `_MESSAGE`."""
-    for child in ast.walk(node):
-        for field, value in ast.iter_fields(child):
-            if isinstance(value, ast.JoinedStr) or (
-                isinstance(value, ast.Constant) and isinstance(value.value, str)
-            ):
-                setattr(child, field, ast.Constant(_MESSAGE))
-            elif isinstance(value, list):
-                setattr(child, field, [
-                    ast.Constant(_MESSAGE) if isinstance(v, ast.JoinedStr) or (
-                        isinstance(v, ast.Constant) and isinstance(v.value, str)) else v
-                    for v in value
-                ])  # fmt: skip
-    if isinstance(node, ast.JoinedStr) or (
-        isinstance(node, ast.Constant) and isinstance(node.value, str)
-    ):
-        return ast.Constant(_MESSAGE)
-    return node
+    return _Text().visit(node)
 
 
 def _sorted_imports(tree: ast.AST) -> ast.AST:
