@@ -27,6 +27,14 @@ class RunIdentity:
     code: str
 
 
+def data_key(config: RunConfig) -> tuple:
+    """What `prepare_data` of `config` depends on: configurations with the same key read the
+    same prepared data (the seed and the training settings never change it), so a caller
+    that identifies many runs prepares it once per key."""
+    return (config.data, config.allow_gaps, config.target_stride, config.split,
+            config.train_fraction)  # fmt: skip
+
+
 def run_identity(config: RunConfig, data: PreparedData | None = None) -> RunIdentity:
     """The identity of `config`'s run, on `data` (prepared here, quietly, when not given)."""
     if data is None:

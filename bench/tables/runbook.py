@@ -256,8 +256,7 @@ class RunBook:
         them (a configuration whose data does not load raises here, as it would there)."""
         from bench.lifecycle import identity  # its `prepare_data`, as `run_identity` calls it
 
-        key = (config.data, config.allow_gaps, config.target_stride, config.split,
-               config.train_fraction)  # fmt: skip
+        key = identity.data_key(config)
         if key not in self._prepared:
             self._prepared[key] = identity.prepare_data(config, progress=False)
         return self._prepared[key]

@@ -441,7 +441,7 @@ def check_study(name: str, *, profile: str = "quick", out: Path | str = "results
     current code and data (nothing is trained) and said `current`, or `stale` and why, as
     `bench table --check` says it of a table's rows. False if one is stale or the file is
     missing."""
-    from bench.lifecycle.identity import run_identity
+    from bench.lifecycle import identity
     from bench.tables.regeneration import _other_kernels, _what_changed
 
     path = Path(out) / profile / f"{name}.csv"
@@ -451,7 +451,7 @@ def check_study(name: str, *, profile: str = "quick", out: Path | str = "results
     with path.open(newline="", encoding="utf-8") as handle:
         rows = list(csv.DictReader(handle))
     say(f"{path}:")
-    current = True
+    current, prepared = True, {}  # the data prepared once per `identity.data_key`
     for number, row in enumerate(rows, start=2):
         what = f"  line {number} ({row.get('run', '?')}, seed {row.get('seed', '?')})"
         if "sets" not in row:
@@ -461,7 +461,10 @@ def check_study(name: str, *, profile: str = "quick", out: Path | str = "results
         try:
             config = harness.resolve_config(row["model"], profile=profile,
                                             seed=int(row["seed"]), sets=json.loads(row["sets"]))  # fmt: skip
-            ident = run_identity(config)
+            key = identity.data_key(config)
+            if key not in prepared:
+                prepared[key] = identity.prepare_data(config, progress=False)
+            ident = identity.run_identity(config, prepared[key])
         except Exception as err:  # a run that no longer resolves is stale, not a crash
             say(f"{what}: stale (its configuration does not resolve now: {err})")
             current = False
