@@ -33,6 +33,7 @@ Nothing here imports torch at module level.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import sys
@@ -64,8 +65,10 @@ class KernelError(ValueError):
     """A run's `cpu_isa` cannot hold in this process or on this CPU; the message is one line."""
 
 
+@functools.lru_cache(maxsize=4)
 def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU's feature flags (x86 `flags`, ARM `Features`); empty where none are listed."""
+    """The CPU's feature flags (x86 `flags`, ARM `Features`); empty where none are listed.
+    Read once per process: every hash of a native run and every check asks for them."""
     try:
         text = cpuinfo.read_text()
     except OSError:
