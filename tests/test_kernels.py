@@ -137,11 +137,11 @@ def test_table_jobs_get_the_kernels_in_their_environment_and_setup(tmp_path):
 
 
 def test_check_tells_a_row_trained_with_other_kernels():
-    from bench.tables.regeneration import _other_kernels
+    from bench.tables.regeneration import other_kernels
 
-    assert _other_kernels("aten AVX2; onednn AVX2", "avx2") is None
-    assert _other_kernels("", "avx2") is None  # a table from before the column: by hash alone
-    assert _other_kernels("aten AVX512; onednn default", "avx2") == (
+    assert other_kernels("aten AVX2; onednn AVX2", "avx2") is None
+    assert other_kernels("", "avx2") is None  # a table from before the column: by hash alone
+    assert other_kernels("aten AVX512; onednn default", "avx2") == (
         "trained with other CPU kernels (aten AVX512; onednn default; cpu_isa=avx2 computes "
         "with aten AVX2; onednn AVX2)")  # fmt: skip
 

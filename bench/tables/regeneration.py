@@ -218,15 +218,15 @@ def _check_row(
                             f"({type(err).__name__}: {err})")  # fmt: skip
             continue
         if now != chash:
-            why = _what_changed(codes[seed], code, datas[seed], data_hash)
+            why = what_changed(codes[seed], code, datas[seed], data_hash)
             problems.append(f"seed {seed}: {why}")
-        other = _other_kernels(kernels[seed], book(count).profile.cpu_isa)
+        other = other_kernels(kernels[seed], book(count).profile.cpu_isa)
         if other:
             problems.append(f"seed {seed}: {other}")
     return (False, f"stale ({'; '.join(problems)})") if problems else (True, "current")
 
 
-def _other_kernels(recorded: str, cpu_isa: str) -> str | None:
+def other_kernels(recorded: str, cpu_isa: str) -> str | None:
     """Why a seed's run, trained with the CPU kernels `recorded` (its `bench.cpu_kernels`),
     is not the run its configuration gives here, or None (the same kernels, or none
     recorded: such a row is judged by its hash alone)."""
@@ -238,7 +238,7 @@ def _other_kernels(recorded: str, cpu_isa: str) -> str | None:
     return f"trained with other CPU kernels ({recorded}; cpu_isa={cpu_isa} computes with {want})"
 
 
-def _what_changed(old_code: str, code: str, old_data: str, data: str) -> str:
+def what_changed(old_code: str, code: str, old_data: str, data: str) -> str:
     """Why a configuration hash moved, as far as the committed row tells."""
     changed = []
     if old_code and old_code != code:

@@ -442,7 +442,7 @@ def check_study(name: str, *, profile: str = "quick", out: Path | str = "results
     `bench table --check` says it of a table's rows. False if one is stale or the file is
     missing."""
     from bench.lifecycle import identity
-    from bench.tables.regeneration import _other_kernels, _what_changed
+    from bench.tables.regeneration import other_kernels, what_changed
 
     path = Path(out) / profile / f"{name}.csv"
     if not path.is_file():
@@ -471,9 +471,9 @@ def check_study(name: str, *, profile: str = "quick", out: Path | str = "results
             continue
         problems = []
         if ident.config_hash != row["config_hash"]:
-            problems.append(_what_changed(row.get("code_versions", ""), ident.code,
+            problems.append(what_changed(row.get("code_versions", ""), ident.code,
                                           row.get("data_hashes", ""), ident.data_hash))  # fmt: skip
-        other = _other_kernels(row.get("cpu_kernels", ""), config.cpu_isa)
+        other = other_kernels(row.get("cpu_kernels", ""), config.cpu_isa)
         if other:
             problems.append(other)
         current = current and not problems
