@@ -64,6 +64,41 @@ def test_the_timing_loop_alternates_its_calls(monkeypatch):
     assert timing.median_seconds([step("C", 0.5)], Runtime(), 3, 1) == [0.5]  # no spell
 
 
+def _clock(monkeypatch, module):
+    """A fake `perf_counter` that only a call moves: `tick(s)` makes a call of `s` seconds."""
+    now = [0.0]
+    monkeypatch.setattr(module.time, "perf_counter", lambda: now[0])
+
+    def tick(seconds: float):
+        def call() -> None:
+            now[0] += seconds
+
+        return call
+
+    return tick
+
+
+class _NoDevice:
+    def synchronize(self) -> None:
+        pass
+
+
+def test_the_timing_loop_times_rounds_until_its_budget_and_no_more_than_its_cap(monkeypatch):
+    tick = _clock(monkeypatch, timing)
+    # 1-second calls, at least 2 rounds, a 5-second budget: rounds start at 0, 1, 2, 3, 4 s.
+    (times,) = timing.timed_seconds([tick(1.0)], _NoDevice(), repeats=2, warmup=1, budget_s=5.0)
+    assert times == [1.0] * 5
+    capped = timing.timed_seconds([tick(1.0)], _NoDevice(), repeats=2, warmup=0, budget_s=5.0,
+                                  max_repeats=3)  # fmt: skip
+    assert capped == [[1.0] * 3]
+    # The minimum holds however long a call is.
+    assert timing.timed_seconds([tick(9.0)], _NoDevice(), repeats=2, warmup=0, budget_s=5.0) == [
+        [9.0, 9.0]
+    ]
+    with pytest.raises(ValueError, match="max_repeats must be >= repeats"):
+        timing.timed_seconds([tick(1.0)], _NoDevice(), repeats=3, warmup=0, max_repeats=2)
+
+
 def test_a_table_plan_counts_seeds_and_shared_runs_once():
     a = cost.RunCost("a", _step(), 10, 0, 0, 1)  # 1.25 s + overhead
     b = cost.RunCost("b", _step(), 20, 0, 0, 1)  # 2.5 s + overhead

@@ -17,6 +17,39 @@ def test_the_commands_sizes_are_the_measured_ones():
     assert LATENCY_SIZES == tuple(SIZES) == ("quick", "paper")
 
 
+@pytest.mark.parametrize(
+    ("seconds", "budget_s", "min_calls", "expected"),
+    [
+        # Fast calls: the first and 2 more warm up; 200 calls at most within a long budget.
+        (0.001, 10.0, 5, (3, 200)),
+        # Over half a second: the first call alone warms up; rounds start at 0, 0.6, ...,
+        # 9.6 s, 17 of them before the budget.
+        (0.6, 10.0, 5, (1, 17)),
+        # The minimum holds past a small budget ...
+        (0.6, 1.0, 5, (1, 5)),
+        # ... and falls to 3 for calls over a second.
+        (1.1, 1.0, 50, (1, 3)),
+    ],
+)
+def test_latency_calls_are_timed_by_the_recipes_loop(
+    monkeypatch, seconds, budget_s, min_calls, expected
+):
+    from bench.recipe import timing
+    from bench.serving import latency
+
+    now, calls = [0.0], []
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: now[0])
+
+    def step() -> None:
+        calls.append(now[0])
+        now[0] += seconds
+
+    times = latency.time_calls(step, budget_s=budget_s, min_calls=min_calls)
+    warm, timed = expected
+    assert len(calls) == warm + timed and len(times) == timed
+    assert times == pytest.approx([seconds * 1e3] * timed)
+
+
 @pytest.mark.slow  # an ONNX export and four engines timed: about 20 s
 def test_a_models_engines_are_timed_and_reported(tmp_path):
     out = tmp_path / "latency.md"

@@ -78,26 +78,49 @@ def model_summary(
     }
 
 
-def median_seconds(calls, runtime: Runtime, repeats: int, warmup: int) -> list[float]:
-    """Median wall seconds of each of `calls` after `warmup` calls of each, the timed calls
-    alternating (A B, B A, A B, ...) so that a spell of load from the rest of the machine
-    falls on all alike, not on one block; the device synchronised around each timed call (a
-    GPU runs asynchronously). The one timing loop of runs (`time_inference`) and of the cost
-    model (`bench.tables.cost`)."""
+def timed_seconds(
+    calls,
+    runtime: Runtime,
+    *,
+    repeats: int,
+    warmup: int,
+    budget_s: float = 0.0,
+    max_repeats: int | None = None,
+) -> list[list[float]]:
+    """Wall seconds of every timed call of each of `calls`: `warmup` untimed calls of each,
+    then rounds of one timed call of each, alternating (A B, B A, A B, ...) so that a spell of
+    load from the rest of the machine falls on all alike, not on one block; the device
+    synchronised around each timed call (a GPU runs asynchronously). At least `repeats`
+    rounds, then more while the timed rounds have lasted under `budget_s`, at most
+    `max_repeats`. The one timing loop of runs (`time_inference`), of the cost model
+    (`bench.tables.cost`) and of the latency report (`bench.serving.latency`)."""
     if repeats < 1 or warmup < 0:
         raise ValueError(f"repeats must be >= 1 and warmup >= 0, got {repeats} and {warmup}")
+    if max_repeats is not None and max_repeats < repeats:
+        raise ValueError(f"max_repeats must be >= repeats ({repeats}), got {max_repeats}")
     for _ in range(warmup):
         for call in calls:
             call()
     timings: list[list[float]] = [[] for _ in calls]
-    for repeat in range(repeats):
-        order = range(len(calls)) if repeat % 2 == 0 else reversed(range(len(calls)))
+    started, rounds = time.perf_counter(), 0
+    while rounds < repeats or (
+        time.perf_counter() - started < budget_s and (max_repeats is None or rounds < max_repeats)
+    ):
+        order = range(len(calls)) if rounds % 2 == 0 else reversed(range(len(calls)))
         for index in order:
             runtime.synchronize()
             start = time.perf_counter()
             calls[index]()
             runtime.synchronize()
             timings[index].append(time.perf_counter() - start)
+        rounds += 1
+    return timings
+
+
+def median_seconds(calls, runtime: Runtime, repeats: int, warmup: int) -> list[float]:
+    """Median wall seconds of each of `calls` over `repeats` alternating timed rounds after
+    `warmup` calls of each (`timed_seconds`)."""
+    timings = timed_seconds(calls, runtime, repeats=repeats, warmup=warmup)
     return [statistics.median(t) for t in timings]
 
 

@@ -44,7 +44,7 @@ from bench.data.normalize import ForceScaler, ImageStats
 from bench.force_model import ForceModel
 from bench.lifecycle.host import cpu_model
 from bench.recipe.runtime import Runtime
-from bench.recipe.timing import count_gflops, model_summary
+from bench.recipe.timing import count_gflops, model_summary, timed_seconds
 from bench.registry import create_model, list_models
 from bench.serving.engines import OnnxForceModel
 from bench.serving.export import export_model
@@ -89,22 +89,16 @@ def force_model(name: str, size: int, width: float, amp: str) -> ForceModel:
 
 
 def time_calls(step, budget_s: float, min_calls: int) -> np.ndarray:
-    """Milliseconds of each timed call: after warm-up (3 calls, 1 when a call takes over
-    half a second), until `budget_s` or 200 calls, at least `min_calls` (3 for calls over a
-    second: the p99 of a slow model is then its slowest call)."""
-    started = time.perf_counter()
-    step()
-    first = time.perf_counter() - started
-    for _ in range(2 if first < 0.5 else 0):
-        step()
+    """Milliseconds of each timed call (`bench.recipe.timing.timed_seconds`): after warm-up
+    (the first call, and 2 more when it took under half a second), until `budget_s` or 200
+    calls, at least `min_calls` (3 for calls over a second: the p99 of a slow model is then
+    its slowest call)."""
+    cpu = Runtime(torch.device("cpu"))
+    (first,) = timed_seconds([step], cpu, repeats=1, warmup=0)[0]
     if first > 1.0:
         min_calls = min(min_calls, 3)
-    times = []
-    start = time.perf_counter()
-    while len(times) < 200 and (len(times) < min_calls or time.perf_counter() - start < budget_s):
-        t = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t)
+    (times,) = timed_seconds([step], cpu, repeats=min_calls, warmup=2 if first < 0.5 else 0,
+                             budget_s=budget_s, max_repeats=max(200, min_calls))  # fmt: skip
     return np.array(times) * 1e3
 
 
