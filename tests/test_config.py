@@ -96,7 +96,7 @@ def test_flatten_model_args():
 KEYS = (
     "model profile data window split seed epochs batch_size lr image_size width target_stride "
     "weight_decay dropout train_fraction augment rotation_deg shift amp channels_last patience "
-    "min_delta schedule allow_gaps data_seed timing_repeats threads cpu_isa world_size sync_bn "
+    "min_delta budgets schedule allow_gaps data_seed timing_repeats threads cpu_isa world_size sync_bn "
     "model_args device num_workers"
 ).split()
 
@@ -104,17 +104,17 @@ KEYS = (
 @pytest.mark.parametrize(
     ("arguments", "expected"),
     [
-        ({"model": "tdl_simplified", "profile": "smoke"}, "a2354e25acaa32c49cf4"),
+        ({"model": "tdl_simplified", "profile": "smoke"}, "1e53a9a7312af5277e0c"),
         (
             {"model": "tdl_full", "profile": "quick",
              "sets": {"lr": 0.01, "amp": "off", "alpha": 8, "beta": 2}},
-            "a7f42578d42cce2193a7",  # quick at 32 px, width 0.125, a 12-epoch budget
+            "491cbef22adb6d24f908",  # quick at 32 px, width 0.125, a 12-epoch budget
         ),
         (
             {"model": "tdl_simplified", "profile": "paper", "window": 16, "seed": 3,
              "split": "grouped", "sets": {"schedule": "cosine", "train_fraction": 0.5,
                                           "gamma": 0.25}},
-            "544f4aa40605859fb7f5",
+            "60cb15b2275f272e02bf",
         ),
     ],
 )  # fmt: skip

@@ -359,7 +359,7 @@ def _train_and_log(
 
     trained = train_and_test(config, data, runtime, checkpoint=checkpoint_path(run_id),
                              resume=resume is not None, on_epoch_end=log_epoch,
-                             progress=progress)  # fmt: skip
+                             progress=progress, on_budget=log_budget)  # fmt: skip
     if resume is not None:
         epochs.add_missing(trained.state.history)
     epochs.flush()
@@ -389,6 +389,25 @@ def _train_and_log(
     mlflow.set_tag("bench.stopped_by", state.stopped_by or "budget")
     _log_artifacts(config, data, trained, chash, code)
     return metrics
+
+
+def budget_key(epochs: int, metric: str) -> str:
+    """The MLflow key of `metric` of the run read at budget `epochs`: `budget_12/test_r2`."""
+    return f"budget_{epochs}/{metric}"
+
+
+def log_budget(epochs: int, result, state) -> None:
+    """One budget of `config.budgets`: its test metrics and best epoch as `budget_E/...`, its
+    test predictions as `budgets/e<E>/predictions.csv` (what the tables and the results page
+    read of the run at that budget)."""
+    import mlflow
+
+    metrics = {**result.metrics, "best_epoch": float(state.best_epoch), "epochs_trained": epochs}
+    mlflow.log_metrics({budget_key(epochs, k): float(v) for k, v in metrics.items()})
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "predictions.csv"
+        result.predictions.to_csv(path, index=False)
+        mlflow.log_artifact(str(path), artifact_path=f"budgets/e{epochs}")
 
 
 def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, code: str) -> None:

@@ -53,7 +53,7 @@ class Constraint:
     """What one configuration key accepts (scikit-learn's `_parameter_constraints` idea):
     its type, checked first, then its range. `check` raises one message template."""
 
-    kind: str  # "int", "number", "bool", "choice" or "text"
+    kind: str  # "int", "number", "bool", "choice", "text" or "ints" (ascending, distinct)
     low: float | None = None
     high: float | None = None
     low_open: bool = False  # low < value instead of low <= value
@@ -65,7 +65,7 @@ class Constraint:
         if self.kind == "choice":
             return "one of " + ", ".join(self.choices)
         words = {"int": "an integer", "number": "a finite number", "bool": "true or false",
-                 "text": "a string"}[self.kind]  # fmt: skip
+                 "text": "a string", "ints": "ascending distinct integers"}[self.kind]  # fmt: skip
         if self.low is not None and self.high is not None:
             left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
             words += f" in {left}{_num(self.low)}, {_num(self.high)}{right}"
@@ -80,6 +80,10 @@ class Constraint:
             raise ValueError(f"{name} must be {self.describe()}, got {value!r}")
 
     def _type_ok(self, value: Any) -> bool:
+        if self.kind == "ints":
+            return isinstance(value, tuple) and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in value
+            )
         if self.kind == "bool":
             return isinstance(value, bool)
         if isinstance(value, bool):
@@ -93,6 +97,9 @@ class Constraint:
     def _range_ok(self, value: Any) -> bool:
         if self.kind == "choice":
             return value in self.choices
+        if self.kind == "ints":
+            low = -math.inf if self.low is None else self.low
+            return list(value) == sorted(set(value)) and all(v >= low for v in value)
         if self.kind not in ("int", "number"):
             return True
         if self.low is not None and (value <= self.low if self.low_open else value < self.low):
@@ -209,6 +216,14 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
             "training (0: never)", default=0, profiles={"quick": 3}),
     Setting("min_delta", "float", Constraint("number", 0), help="the improvement of validation MSE "
             "that counts", default=0.0, profiles={"quick": 1e-4}),
+    # The budgets a run reads itself at: after epoch E of `budgets`, the best-validation
+    # weights so far are tested too and logged as `budget_E/...` (one training, every budget,
+    # `bench.recipe.train.fit`). Testing changes nothing of the training that follows, so with
+    # no stopping rule and a constant learning rate, budget E of a long run is the run
+    # trained for E epochs (docs/architecture.md, "One training, every budget").
+    Setting("budgets", "tuple[int, ...]", Constraint("ints", 1), help="epochs after which the best "
+            "weights so far are tested too, e.g. 6,12,24 (each at most the epoch budget)",
+            default=()),
     Setting("schedule", "str", Constraint("choice", choices=SCHEDULES), help="learning rate: none | "
             "cosine (per epoch) | onecycle (per batch)", default="none", profiles={}),
     Setting("allow_gaps", "bool", Constraint("bool"), help="accept a dataset with missing frames",
@@ -294,12 +309,28 @@ def _to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
 
 
+def parse_budgets(value: Any) -> Any:
+    """`budgets` as a tuple: `--set budgets=6,12,24` arrives as the text "6,12,24" (a resume
+    command writes the tuple, "(6, 12, 24)"), one budget as an int, a list from JSON; anything
+    else is left for `validate` to refuse by name."""
+    if isinstance(value, str):
+        parts = [part.strip() for part in value.strip("()[] ").split(",") if part.strip()]
+        return tuple(int(part) if part.lstrip("-").isdigit() else part for part in parts)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return (value,)
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _post_init(self) -> None:
+    object.__setattr__(self, "budgets", parse_budgets(self.budgets))
+
+
 #: Everything that decides one run, one field per run setting of `SETTINGS`, in its order.
 #: Built by `resolve_config`, never by hand.
 RunConfig = dataclasses.make_dataclass(
     "RunConfig",
     [_field(s) for s in _RUN],
-    namespace={"model_kwargs": _model_kwargs, "to_dict": _to_dict,
+    namespace={"model_kwargs": _model_kwargs, "to_dict": _to_dict, "__post_init__": _post_init,
                "__doc__": "Everything that decides one run. Built by `resolve_config`, never "
                "by hand; its fields are the run settings of `bench.recipe.config.SETTINGS`."},
     frozen=True,
@@ -358,6 +389,10 @@ def validate(config: RunConfig) -> None:
         raise ValueError(
             f"batch_size must be at least the number of processes ({config.world_size}): the "
             f"global batch is split across them, got {config.batch_size}"
+        )
+    if config.budgets and config.budgets[-1] > config.epochs:
+        raise ValueError(
+            f"budgets must be at most the epoch budget ({config.epochs}), got {config.budgets}"
         )
     split = config.split
     if split not in {"random", "grouped"} and not (

@@ -321,6 +321,7 @@ def fit(
     schedule: Schedule | None = None,
     trainer: nn.Module | None = None,
     progress: bool = True,
+    on_budget: Callable[[TrainState], None] | None = None,
 ) -> TrainState:
     """Train from `state.epoch` until the stopping rule or the budget (`config.epochs`) ends
     it, validating and checkpointing after every epoch.
@@ -328,7 +329,8 @@ def fit(
     `trainer` is the module the training pass runs (the DDP wrapper of `model` under
     torchrun; `model` itself otherwise). `on_epoch_end(record)` receives each epoch's record
     (train_loss, val_loss, val_rmse, val_r2, epoch_seconds, lr) after the checkpoint is
-    written, so a crash in logging never loses a finished epoch.
+    written, so a crash in logging never loses a finished epoch. After an epoch that ends
+    one of `config.budgets`, rank 0 calls `on_budget(state)` (`budget_test`).
     """
     augment = HybridAugment(config.rotation_deg, config.shift) if config.augment else None
     val_loader = batches.loader(batches.data.split.val)
@@ -356,6 +358,8 @@ def fit(
         if dist.is_main:
             save_checkpoint(checkpoint, model, optimizer, state, schedule)
             on_epoch_end(record)
+            if on_budget is not None and state.epoch in config.budgets:
+                on_budget(state)
         dist.barrier()
         bar.update(1)
         bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val['mse']:.4f}", r2=f"{val['r2']:.3f}")
@@ -451,6 +455,19 @@ def test_best(
 test_best.__test__ = False  # not a pytest test
 
 
+def budget_test(
+    model: nn.Module, state: TrainState, batches: Batches, runtime: Runtime, norm: Normalisation
+) -> TestResult:
+    """`test_best` in the middle of training: the best-validation weights so far on the test
+    fold, then the model's own weights put back exactly, so that the epochs after it train
+    as they would have without it (one training read at every budget of `config.budgets`)."""
+    current = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    try:
+        return test_best(model, state, batches, runtime, norm, progress=False)
+    finally:
+        model.load_state_dict(current)
+
+
 # --------------------------------------------------------------------------- the recipe
 
 
@@ -475,11 +492,13 @@ def train_and_test(
     on_epoch_end: Callable[[dict], None] = lambda record: None,
     dist: Distributed | None = None,
     progress: bool = True,
+    on_budget: Callable[[int, TestResult, TrainState], None] | None = None,
 ) -> Trained:
     """Normalise, build, fit and test one run (after `prepare_data` and `decode_frames`).
 
     Under torchrun (`dist` active) every rank trains its shard through DDP; rank 0 alone
-    tests, and the other ranks hand back no test result."""
+    tests, and the other ranks hand back no test result. `on_budget(epochs, result, state)`
+    receives the test of each budget of `config.budgets` as training reaches it."""
     dist = dist or runtime.dist
     norm = fit_normalisation(data)
     targets = np.asarray(norm.force.transform(data.frames["force"].to_numpy(np.float64)),
@@ -492,10 +511,15 @@ def train_and_test(
     batches_per_epoch = steps_per_epoch(len(data.split.train), config.batch_size, dist.world)
     schedule = build_schedule(config, optimizer, batches_per_epoch)
     state = load_checkpoint(checkpoint, model, optimizer, schedule) if resume else TrainState()
+
+    def tested(state: TrainState) -> None:
+        if on_budget is not None:
+            on_budget(state.epoch, budget_test(model, state, batches, runtime, norm), state)
+
     start = time.perf_counter()
     state = fit(model, optimizer, state, config=config, batches=batches, runtime=runtime,
                 stats=norm.image, checkpoint=checkpoint, on_epoch_end=on_epoch_end,
-                schedule=schedule, trainer=trainer, progress=progress)  # fmt: skip
+                schedule=schedule, trainer=trainer, progress=progress, on_budget=tested)  # fmt: skip
     train_wall = time.perf_counter() - start
     result = (
         test_best(model, state, batches, runtime, norm, progress=progress) if dist.is_main else None
