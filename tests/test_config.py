@@ -108,7 +108,7 @@ KEYS = (
         (
             {"model": "tdl_full", "profile": "quick",
              "sets": {"lr": 0.01, "amp": "off", "alpha": 8, "beta": 2}},
-            "491cbef22adb6d24f908",  # quick at 32 px, width 0.125, a 12-epoch budget
+            "75fab6cda2a8df4b60c4",  # quick at 32 px, width 0.125, a 12-epoch budget
         ),
         (
             {"model": "tdl_simplified", "profile": "paper", "window": 16, "seed": 3,
@@ -154,7 +154,8 @@ def test_profiles_take_their_values_from_the_table(monkeypatch):
     assert (smoke.amp, quick.amp, paper.amp) == ("off", "off", "off")  # fp32 everywhere
     assert (smoke.seeds, quick.seeds, paper.seeds) == (1, 3, 1)
     assert (smoke.threads, quick.threads, paper.threads) == (1, 1, None)
-    assert paper.synth == "paper" and quick.patience == 3 and quick.min_delta == 1e-4
+    assert paper.synth == "paper" and quick.patience == 0 and quick.min_delta == 1e-4
+    assert quick.reference_budgets == (6, 12, 24, 48, 96)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     monkeypatch.setenv("WORLD_SIZE", "2")
     values = profile_values("paper")

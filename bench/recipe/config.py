@@ -211,9 +211,11 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     Setting("channels_last", "bool", Constraint("bool"), help="channels_last(_3d) memory format",
             default=False, profiles={"quick": True}),
     # The stopping rule: stop when validation loss has not improved by more than `min_delta`
-    # for `patience` epochs (0: train the whole budget); `epochs` is the budget.
+    # for `patience` epochs (0: train the whole budget); `epochs` is the budget. No profile
+    # stops by the rule: it stopped runs inside a plateau of the validation curve, and a run
+    # without it is a prefix of its longer reference run (`bench.tables.reference`).
     Setting("patience", "int", Constraint("int", 0), help="epochs without improvement that stop "
-            "training (0: never)", default=0, profiles={"quick": 3}),
+            "training (0: never)", default=0, profiles={}),
     Setting("min_delta", "float", Constraint("number", 0), help="the improvement of validation MSE "
             "that counts", default=0.0, profiles={"quick": 1e-4}),
     # The budgets a run reads itself at: after epoch E of `budgets`, the best-validation
@@ -224,6 +226,12 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in (
     Setting("budgets", "tuple[int, ...]", Constraint("ints", 1), help="epochs after which the best "
             "weights so far are tested too, e.g. 6,12,24 (each at most the epoch budget)",
             default=()),
+    # The certified reference's budgets (`bench.tables.reference`): a row's reference run
+    # trains to the last and is read at each; quick's last is eight times its budget.
+    Setting("reference_budgets", "tuple[int, ...]", Constraint("ints", 1), help="the budgets a "
+            "row's reference run is read at; it trains to the last", default=(),
+            profiles={"smoke": (1, 2, 4, 8), "quick": (6, 12, 24, 48, 96), "paper": (200,)},
+            run=False),
     Setting("schedule", "str", Constraint("choice", choices=SCHEDULES), help="learning rate: none | "
             "cosine (per epoch) | onecycle (per batch)", default="none", profiles={}),
     Setting("allow_gaps", "bool", Constraint("bool"), help="accept a dataset with missing frames",

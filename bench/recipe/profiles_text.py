@@ -9,6 +9,7 @@ from __future__ import annotations
 PROFILE_DESCRIPTIONS: dict[str, str] = {
     "smoke": "seconds per model; for tests and CI",
     "quick": "Table 1 at reduced scale on a 2-core CPU (32 px, width 0.125, every 8th target, "
-    "one thread per run): three seeds, each to the stopping rule or a 12-epoch budget",
+    "one thread per run): three seeds, each a 12-epoch budget (read from the certified reference "
+    "runs where they are in the store)",
     "paper": "the paper's Sec. 4.1 settings (112x112, full width, Adam 1e-3, batch 32, 200 epochs)",
 }

@@ -19,6 +19,7 @@ import pandas as pd
 from bench.recipe.config import PROFILES
 from bench.store.runs_io import original_id
 from bench.tables.declarations import Row, Table
+from bench.tables.reference import as_reference, read_at_budget
 
 # `bench.lifecycle.harness` and `bench.lifecycle.identity` are imported in the functions
 # that call them: they load torch and the recipe, which importing the tables (for every
@@ -38,6 +39,7 @@ class Attempt:
     run: Any = None  # mlflow.entities.Run, FINISHED
     missing: bool = False  # not trained on purpose (rendering only) and no run found
     threads: int | None = None  # the configuration's `threads` (part of its hash)
+    budget: int | None = None  # read from a reference run at this budget (`BudgetRun`)
 
     def tag(self, name: str) -> str:
         """A tag of the run ("" without a run): `bench.config_hash`, `bench.data_hash`..."""
@@ -121,6 +123,7 @@ class RunBook:
         progress: bool,
         threads: int | None = None,
         train: bool = True,
+        reference: bool = False,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
@@ -133,6 +136,10 @@ class RunBook:
         self.threads = threads
         # False: only look runs up (`find_run`), never train; a row without one is missing.
         self.train = train
+        # True: every row is its reference run (`bench.tables.reference`), trained to the
+        # reference's budget; False: a row is read from its reference run at the profile's
+        # budget where that run is in the store, and trained itself where not.
+        self.reference = reference
         # When this regeneration began (ms since the epoch, as MLflow's start times): a run
         # that started later was trained by it, in this process or as one of its jobs.
         self.started_ms = time.time() * 1000
@@ -159,7 +166,8 @@ class RunBook:
         arguments = self._arguments(row, sets, seed, split)
         key = repr(sorted(arguments.items()))  # repr: a setting may be a list
         if key not in self._configs:
-            self._configs[key] = harness.resolve_config(**arguments)
+            config = harness.resolve_config(**arguments)
+            self._configs[key] = as_reference(config) if self.reference else config
         return self._configs[key]
 
     def config(self, row: Row, seed: int):
@@ -207,6 +215,11 @@ class RunBook:
         try:
             config = self._config(row, sets, seed, split)
             attempt.threads = getattr(config, "threads", None)
+            read = None if self.reference else read_at_budget(config, self.experiment)
+            if read is not None:  # its reference run, at this configuration's budget
+                attempt.run_id, attempt.reused = read.info.run_id, True
+                attempt.run, attempt.budget = read, read.budget
+                return attempt
             if not self.train:
                 return self._look_up(config, attempt)
             # A run that a stop cut off continues from its checkpoint.
@@ -239,13 +252,16 @@ class RunBook:
         attempt.run_id, attempt.reused, attempt.run = run.info.run_id, True, run
         return attempt
 
-    def current_hash(self, row: Row, seed: int) -> tuple[str, str, str]:
-        """`run_hash` of `row` at `seed` as this book would resolve it now (no training)."""
+    def current_hash(self, row: Row, seed: int, budget: int | None = None) -> tuple[str, str, str]:
+        """`run_hash` of `row` at `seed` as this book would resolve it now (no training); with
+        `budget`, of the reference run it is read from at that budget."""
         from bench.lifecycle import harness
 
-        key = (*self.key(row, seed), self.threads)
+        key = (*self.key(row, seed), self.threads, budget)
         if key not in self._hashes:
             config = harness.resolve_config(**self.arguments(row, seed))
+            if self.reference or budget is not None:
+                config = as_reference(config)
             self._hashes[key] = run_hash(config, self._prepared_data(config))
         return self._hashes[key]
 
@@ -368,10 +384,11 @@ def check_medium(book: RunBook, row: Row, run, values: dict[str, float]) -> list
     with it is reported (and the row is not shown as finished).
     """
     from bench.recipe.evaluate import regression_metrics
+    from bench.tables.reference import predictions_artifact
 
     run_id = run.info.run_id
     try:
-        predictions = book.predictions(run_id)
+        predictions = book.predictions(run_id, predictions_artifact(run))
     except Exception as err:
         return [f"run {run_id}: cannot read predictions.csv ({type(err).__name__}: {err})"]
     subset = predictions[predictions["object"].astype(str) == row.medium]

@@ -1,0 +1,199 @@
+"""The certified reference: every row trained once to convergence, read at every budget.
+
+A row's reference run is its profile's configuration with a longer budget and the budgets
+it is read at (`bench.recipe.config`, setting `budgets`): the best-validation weights so far
+are tested after each. With no stopping rule and a constant learning rate, budget E of the
+reference run is the run trained for E epochs, to the last digit (tests/test_budgets.py), so
+
+- the profile's own table is read from the reference runs at the profile's budget where
+  they exist (`BudgetRun`), without a second training, and is the same table as if trained;
+- the ranking's budget curve (Kendall's tau of each budget's ranking against the final
+  one) comes from the same runs (`budget_curve`);
+- each row carries its certificate (`certificate`): the last doubling of the budget moved
+  the seed-mean test R2 by less than the row's seed spread at the final budget.
+
+The data-efficiency row (Table 1 (f), a tenth of the targets) takes as many optimiser
+steps as a full row, its budgets scaled by 1 / train_fraction, so that it measures data,
+not steps (docs/architecture.md, "The certified reference").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+from types import SimpleNamespace
+
+#: A profile's reference budgets are its setting `reference_budgets` (quick: 6 to 96 epochs,
+#: the last eight times its budget: resnet50 seed 0 still gained 0.030 test R2 from 48 to 96
+#: epochs on the early-stopped recipe).
+#: With one seed there is no seed spread: the last doubling must then move the test R2 by
+#: less than this.
+ONE_SEED_TOLERANCE = 0.01
+#: The prefix of the metrics of a run read at budget E (`bench.lifecycle.harness.budget_key`).
+PREFIX = "budget_{epochs}/"
+#: What a run read at a budget does not keep of the whole run's metrics: its length.
+WHOLE_RUN_ONLY = ("train_minutes", "converged")
+
+
+def base_budgets(profile: str) -> tuple[int, ...]:
+    """The reference budgets of `profile` at the full training fold."""
+    from bench.recipe.config import PROFILES
+
+    return tuple(PROFILES[profile].reference_budgets)
+
+
+def row_budgets(config) -> tuple[int, ...]:
+    """The budgets of `config`'s reference run: its profile's, scaled by 1 / train_fraction
+    (`scale`), with its own budget among them so that its table can be read."""
+    factor = scale(config)
+    return tuple(sorted({b * factor for b in base_budgets(config.profile)} | {config.epochs}))
+
+
+def readable(config) -> str | None:
+    """Why `config` cannot be read from a reference run (None: it can): a stopping rule, a
+    schedule over the budget or budgets of its own make its run no prefix of a longer one."""
+    if config.patience:
+        return f"patience {config.patience}: the stopping rule ends a run before its budget"
+    if config.schedule != "none":
+        return f"schedule {config.schedule}: the learning rate depends on the budget"
+    if config.budgets:
+        return "the configuration is itself read at budgets"
+    return None
+
+
+def reference_config(config):
+    """`config`'s reference run configuration (the same with the budget of `row_budgets`),
+    or None where `readable` refuses."""
+    if readable(config) is not None:
+        return None
+    budgets = row_budgets(config)
+    return dataclasses.replace(config, epochs=budgets[-1], budgets=budgets)
+
+
+def as_reference(config):
+    """`reference_config` of `config`; ValueError, saying why, where it has none."""
+    found = reference_config(config)
+    if found is None:
+        raise ValueError(f"{config.model}: no reference run: {readable(config)}")
+    return found
+
+
+def read_at_budget(config, experiment: str | None = None) -> BudgetRun | None:
+    """`config`'s reference run read at `config.epochs` (`BudgetRun`), when the store holds
+    a FINISHED one that logged that budget; None otherwise (nothing is trained)."""
+    from bench.lifecycle import identity
+
+    longer = reference_config(config)
+    if longer is None:
+        return None
+    run = identity.find_run(longer, experiment=experiment)
+    if run is None or not has_budget(run, config.epochs):
+        return None
+    return BudgetRun(run, config.epochs)
+
+
+def has_budget(run, epochs: int) -> bool:
+    """Whether the FINISHED `run` logged its test metrics at budget `epochs`."""
+    return PREFIX.format(epochs=epochs) + "test_r2" in run.data.metrics
+
+
+class BudgetRun:
+    """A FINISHED reference run read at one of its budgets: MLflow's `Run` as the tables
+    read it (`info`, `data.metrics`, `data.params`, `data.tags`), its metrics those of the
+    budget, its predictions the budget's (`predictions_artifact`)."""
+
+    def __init__(self, run, epochs: int) -> None:
+        if not has_budget(run, epochs):
+            raise ValueError(f"run {run.info.run_id} logged no test metrics at budget {epochs}")
+        prefix = PREFIX.format(epochs=epochs)
+        metrics = {k: v for k, v in run.data.metrics.items()
+                   if not k.startswith("budget_") and k not in WHOLE_RUN_ONLY}  # fmt: skip
+        metrics.update({k[len(prefix) :]: v for k, v in run.data.metrics.items()
+                        if k.startswith(prefix)})  # fmt: skip
+        params = {**run.data.params, "epochs": str(epochs), "budgets": "()"}
+        tags = {**run.data.tags, "bench.stopped_by": "budget", "bench.read_at_budget": str(epochs)}
+        self.source, self.budget, self.info = run, epochs, run.info
+        self.data = SimpleNamespace(metrics=metrics, params=params, tags=tags)
+        self.predictions_artifact = f"budgets/e{epochs}/predictions.csv"
+
+
+def predictions_artifact(run) -> str:
+    """The artifact that holds `run`'s test predictions (a `BudgetRun`'s are its budget's)."""
+    return getattr(run, "predictions_artifact", "predictions.csv")
+
+
+# --------------------------------------------------------------------------- certificate
+
+
+@dataclasses.dataclass(frozen=True)
+class Certificate:
+    """A row's convergence at its reference: the seed-mean test R2 at the last budget and at
+    the one before (half of it), their difference, and the seed spread it is held against."""
+
+    final: int  # the last budget, in epochs
+    half: int  # the budget before it
+    mean_final: float
+    mean_half: float
+    spread: float  # sample std of the seeds' R2 at the final budget (nan with one seed)
+    seeds: int
+
+    @property
+    def moved(self) -> float:
+        return self.mean_final - self.mean_half
+
+    @property
+    def bound(self) -> float:
+        """What the last doubling must move the seed-mean R2 by less than."""
+        return self.spread if self.seeds > 1 else ONE_SEED_TOLERANCE
+
+    @property
+    def holds(self) -> bool:
+        return math.isfinite(self.moved) and abs(self.moved) < self.bound
+
+    def text(self) -> str:
+        word = "holds" if self.holds else "fails"
+        against = "seed spread" if self.seeds > 1 else "one-seed tolerance"
+        return (f"{word}: {self.half}->{self.final} epochs moved R2 {self.moved:+.4f}, "
+                f"{against} {self.bound:.4f}")  # fmt: skip
+
+
+def budget_r2(runs: list, epochs: int) -> list[float]:
+    """Each run's test R2 at budget `epochs` (nan where it logged none)."""
+    key = PREFIX.format(epochs=epochs) + "test_r2"
+    return [float(run.data.metrics.get(key, math.nan)) for run in runs]
+
+
+def certificate(runs: list, budgets: tuple[int, ...]) -> Certificate | None:
+    """The certificate of a row from its reference runs (one per seed), read at its last two
+    budgets; None without two budgets or without a run."""
+    if len(budgets) < 2 or not runs:
+        return None
+    final = budgets[-1]
+    half = final // 2 if final % 2 == 0 and final // 2 in budgets else budgets[-2]
+    at_final, at_half = budget_r2(runs, final), budget_r2(runs, half)
+    spread = statistics.stdev(at_final) if len(runs) > 1 else math.nan
+    return Certificate(final, half, statistics.fmean(at_final), statistics.fmean(at_half),
+                       spread, len(runs))  # fmt: skip
+
+
+def budget_curve(rows: dict[str, tuple[list, int]], budgets: tuple[int, ...]) -> list[dict]:
+    """Kendall's tau of each budget's ranking of `rows` against the final budget's, per seed
+    and on the seeds' means (`bench.tables.ranking.compare_rankings`), one record per budget
+    of `budgets` (a profile's `base_budgets`). `rows`: label -> (its reference runs, one per
+    seed and the same seeds for every row; its budgets' factor, `scale`)."""
+    from bench.tables.ranking import compare_rankings
+
+    final = {label: budget_r2(runs, budgets[-1] * scale) for label, (runs, scale) in rows.items()}
+    curve = []
+    for epochs in budgets:
+        at = {label: budget_r2(runs, epochs * scale) for label, (runs, scale) in rows.items()}
+        compared = compare_rankings(at, final)
+        curve.append({"epochs": epochs, "tau_means": compared["means"],
+                      "tau_per_seed": compared["per_seed"]})  # fmt: skip
+    return curve
+
+
+def scale(config) -> int:
+    """The factor of `config`'s budgets over `BUDGETS` (1 / train_fraction, rounded)."""
+    return max(1, round(1 / config.train_fraction))

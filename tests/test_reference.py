@@ -1,0 +1,122 @@
+"""The certified reference (bench.tables.reference): its budgets, its certificate and the
+budget curve on worked numbers, and a table read from reference runs without training."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+
+from bench.lifecycle import harness
+from bench.tables import reference
+from bench.tables.declarations import R2, Row, Table
+from bench.tables.runbook import RunBook, collect
+
+CHEAP = "resnet50"
+
+
+def _config(**sets):
+    return harness.resolve_config(CHEAP, profile="quick", sets=sets)
+
+
+def test_a_rows_reference_budgets_scale_with_its_share_of_the_data():
+    assert reference.row_budgets(_config()) == (6, 12, 24, 48, 96)
+    # A tenth of the targets: as many optimiser steps as a full row, and its own budget.
+    assert reference.row_budgets(_config(train_fraction=0.1)) == (12, 60, 120, 240, 480, 960)
+    longer = reference.reference_config(_config())
+    assert (longer.epochs, longer.budgets) == (96, (6, 12, 24, 48, 96))
+    assert longer.lr == _config().lr and longer.seed == 0  # nothing else changes
+
+
+@pytest.mark.parametrize(
+    ("sets", "why"),
+    [({"patience": 3}, "patience 3"), ({"schedule": "cosine"}, "schedule cosine"),
+     ({"budgets": "6"}, "the configuration is itself read at budgets")],
+)  # fmt: skip
+def test_a_run_that_is_no_prefix_of_a_longer_one_has_no_reference(sets, why):
+    config = _config(**sets)
+    assert reference.reference_config(config) is None
+    with pytest.raises(ValueError, match=f"no reference run: {why}"):
+        reference.as_reference(config)
+
+
+def _run(r2_by_budget: dict[int, float], **metrics):
+    data = {f"budget_{e}/test_r2": v for e, v in r2_by_budget.items()}
+    data.update({f"budget_{e}/best_epoch": e - 1.0 for e in r2_by_budget})
+    data.update(metrics)
+    info = SimpleNamespace(run_id="r1")
+    return SimpleNamespace(info=info, data=SimpleNamespace(metrics=data, params={"epochs": "96"},
+                                                           tags={}))  # fmt: skip
+
+
+def test_the_certificate_holds_when_the_last_doubling_moves_less_than_the_seed_spread():
+    budgets = (6, 12, 24, 48, 96)
+    # Seeds at 96 epochs: 0.90, 0.92, 0.94 (sample std 0.02); at 48: 0.89, 0.91, 0.93.
+    runs = [_run({48: a, 96: b}) for a, b in ((0.89, 0.90), (0.91, 0.92), (0.93, 0.94))]
+    cert = reference.certificate(runs, budgets)
+    assert (cert.half, cert.final, cert.seeds) == (48, 96, 3)
+    assert cert.moved == pytest.approx(0.01) and cert.spread == pytest.approx(0.02)
+    assert cert.holds and cert.text() == (
+        "holds: 48->96 epochs moved R2 +0.0100, seed spread 0.0200"
+    )
+    # Still climbing: +0.07 against a spread of 0.02.
+    climbing = [_run({48: a - 0.06, 96: b}) for a, b in ((0.89, 0.90), (0.91, 0.92), (0.93, 0.94))]
+    assert not reference.certificate(climbing, budgets).holds
+    # One seed: held against the one-seed tolerance (0.01).
+    assert reference.certificate([_run({48: 0.895, 96: 0.9})], budgets).holds
+    assert not reference.certificate([_run({48: 0.88, 96: 0.9})], budgets).holds
+    # Falling by more than the spread fails too.
+    falling = [_run({48: b + 0.05, 96: b}) for b in (0.90, 0.92, 0.94)]
+    assert not reference.certificate(falling, budgets).holds
+
+
+def test_the_budget_curve_ranks_every_budget_against_the_last():
+    # Three rows, one seed: at 6 epochs the order is reversed, at 12 one pair is swapped.
+    rows = {
+        "a": ([_run({6: 0.1, 12: 0.5, 96: 0.9})], 1),
+        "b": ([_run({6: 0.2, 12: 0.7, 96: 0.8})], 1),
+        "c": ([_run({6: 0.3, 12: 0.1, 96: 0.7})], 1),
+    }
+    curve = reference.budget_curve(rows, (6, 12, 96))
+    assert [c["epochs"] for c in curve] == [6, 12, 96]
+    assert curve[0]["tau_means"] == pytest.approx(-1.0)
+    assert curve[1]["tau_means"] == pytest.approx(1 / 3)  # 2 concordant pairs, 1 discordant
+    assert curve[2]["tau_means"] == pytest.approx(1.0) and curve[2]["tau_per_seed"] == [1.0]
+
+
+def test_a_run_read_at_a_budget_has_the_budgets_metrics():
+    run = _run({12: 0.7, 96: 0.9}, test_r2=0.9, train_minutes=30.0, params=1000.0)
+    run.data.metrics["budget_12/test_rmse"] = 0.2
+    read = reference.BudgetRun(run, 12)
+    assert read.data.metrics == {"test_r2": 0.7, "test_rmse": 0.2, "best_epoch": 11.0,
+                                 "params": 1000.0}  # fmt: skip
+    assert read.data.params["epochs"] == "12" and read.data.tags["bench.read_at_budget"] == "12"
+    assert reference.predictions_artifact(read) == "budgets/e12/predictions.csv"
+    with pytest.raises(ValueError, match="no test metrics at budget 24"):
+        reference.BudgetRun(run, 24)
+    assert math.isnan(reference.budget_r2([run], 24)[0])
+
+
+@pytest.mark.slow  # one 8-epoch reference run and the table read from it
+def test_a_table_is_read_from_its_reference_runs_without_training(store, monkeypatch):
+    table = Table("x", "a reference test", "Model", (Row("a", "ResNet", CHEAP),), (R2,),
+                  in_paper=False)  # fmt: skip
+    at_reference = RunBook(profile="smoke", data=None, split="random", experiment=None,
+                           progress=False, reference=True)  # fmt: skip
+    (row,) = collect(at_reference, table, seeds=1)
+    run = row.finished[0].run
+    assert run.data.params["epochs"] == "8" and row.finished[0].budget is None
+    cert = reference.certificate(
+        [run], reference.row_budgets(at_reference.config(table.rows[0], 0))
+    )
+    assert cert.final == 8 and cert.half == 4
+    # The smoke table (2 epochs) is then read from it at budget 2: the harness is not asked.
+    monkeypatch.setattr(harness, "run", lambda *a, **k: pytest.fail("trained"))
+    smoke = RunBook(profile="smoke", data=None, split="random", experiment=None, progress=False)
+    (read,) = collect(smoke, table, seeds=1)
+    attempt = read.finished[0]
+    assert attempt.budget == 2 and attempt.run_id == run.info.run_id
+    assert read.values["r2"] == run.data.metrics["budget_2/test_r2"]
+    # Its check recomputes the reference run's hash.
+    assert smoke.current_hash(table.rows[0], 0, budget=2)[0] == run.data.tags["bench.config_hash"]
