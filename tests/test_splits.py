@@ -1,4 +1,5 @@
-"""Identical splits: fold sizes, roles, grouped leakage, condition hold-out, manifests."""
+"""Identical splits: fold sizes, roles, grouped leakage, condition hold-out, manifests, and
+seeds crossed with splits (each seed its own split, shared by every model of that seed)."""
 
 from __future__ import annotations
 
@@ -300,3 +301,32 @@ def test_random_split_manifest_is_shared_by_window_16_and_32_runs(tmp_path):
     ]
     assert found[0][1:] == found[1][1:]  # same manifest path and sha256
     assert len(list(tmp_path.iterdir())) == 1
+
+
+def test_each_seed_trains_on_its_own_split_and_every_model_of_a_seed_on_the_same(store):
+    """Seeds crossed with splits (bench.recipe.prepare.prepare_data): at the smoke profile,
+    seed 0 and seed 1 of one model have different split manifests (their sha256 differ, and
+    so do their test folds), while two models of one seed share that seed's manifest byte for
+    byte, so the rows of a table stay paired seed by seed. A `train_fraction` subset is
+    drawn from its own seed's training fold, validation and test as that seed's."""
+    from bench.lifecycle.resolve import resolve_config
+    from bench.recipe.prepare import prepare_data
+
+    def prepared(model, seed, **sets):
+        config = resolve_config(model, profile="smoke", seed=seed, sets=sets)
+        return prepare_data(config, progress=False)
+
+    resnet = [prepared("resnet50", seed) for seed in (0, 1)]
+    tdl = [prepared("tdl_simplified", seed) for seed in (0, 1)]
+    assert resnet[0].split_hash != resnet[1].split_hash
+    assert not np.array_equal(resnet[0].split.test, resnet[1].split.test)
+    assert [d.split.seed for d in resnet] == [0, 1] and "_seed1_" in resnet[1].split_path.name
+    for ours, theirs in zip(resnet, tdl):
+        assert ours.split_hash == theirs.split_hash and ours.split_path == theirs.split_path
+        assert np.array_equal(ours.split.test, theirs.split.test)
+    small = prepared("resnet50", 1, train_fraction=0.1)
+    assert small.split_hash == resnet[1].split_hash  # the manifest is the seed's full split
+    assert np.isin(small.split.train, resnet[1].split.train).all()
+    assert len(small.split.train) == round(0.1 * len(resnet[1].split.train))
+    assert np.array_equal(small.split.test, resnet[1].split.test)
+    assert np.array_equal(small.split.val, resnet[1].split.val)

@@ -32,7 +32,14 @@ class PreparedData:
 
 
 def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
-    """Load and check the dataset, pick the targets and the split (cheap: no decoding)."""
+    """Load and check the dataset, pick the targets and the split (cheap: no decoding).
+
+    The split is drawn with the run's seed (docs/architecture.md, "Splits"): seed s trains on
+    split s, so the variance of the split enters the spread over seeds, while every model of
+    one seed shares that seed's folds (the rows of a table stay paired seed by seed). A
+    `train_fraction` below 1 keeps a subset of that split's training fold, drawn with the
+    same seed.
+    """
     from bench.data.layout import load_dataset
     from bench.data.reference import dataset_path, parse_reference
     from bench.data.splits import load_or_make_split
@@ -53,7 +60,7 @@ def prepare_data(config: RunConfig, *, progress: bool = True) -> PreparedData:
         index.frames,
         targets,
         config.split,
-        seed=0,  # one split for every seed: seeds vary training, not the folds
+        seed=config.seed,  # seeds crossed with splits: seed s trains on split s, every model
         content_hash=content_hash,
         window=MAX_WINDOW,
     )
