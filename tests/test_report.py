@@ -1,5 +1,6 @@
-"""`bench report` (bench.report): the paired two-level bootstrap on cases worked out by hand,
-the comparisons and sentences, and the page built from tiny in-memory tables and runs.
+"""`bench report` (bench.report): the comparison of two rows (a Student-t interval over units,
+the paired cluster bootstrap, P(A>B)) on cases worked out by hand, the comparisons and
+sentences, and the page built from tiny in-memory tables and runs.
 
 Nothing here trains or opens a tracking store: the runs come from an in-memory `Source`.
 The page in a real browser is tests/e2e/test_report.py.
@@ -7,7 +8,9 @@ The page in a real browser is tests/e2e/test_report.py.
 
 from __future__ import annotations
 
+import itertools
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -15,11 +18,20 @@ import pytest
 
 from bench.cli import main
 from bench.report import build_report
-from bench.report.bootstrap import align, compare_rows, paired_difference, r2_rows, two_level
+from bench.report.bootstrap import (
+    align,
+    compare_rows,
+    paired_difference,
+    probability_of_improvement,
+    r2_rows,
+    t_interval,
+    two_level,
+)
 from bench.report.compare import mean_interval, pairs, sentences
+from bench.report.page import pairs_table
 from bench.report.runs import StoredRun, read_tables, table_files
 
-# --------------------------------------------------------------------------- the bootstrap
+# --------------------------------------------------------------------------- the comparison
 
 
 def test_r2_rows_is_r2_and_nan_without_variance():
@@ -29,83 +41,178 @@ def test_r2_rows_is_r2_and_nan_without_variance():
     assert np.isnan(r2_rows(y, p)[1])
 
 
-def test_two_seeds_of_two_windows_give_the_interval_worked_out_by_hand():
-    """Two windows per seed, y = (0, 1). A resample of two windows is either both the same
-    window (no variance: R2 undefined, the replicate dropped) or both windows, whose R2 is
-    the full seed's. So each seed's difference is fixed: seed 0, upper perfect (R2 1) and
-    lower (0.5, 0.5): R2 = 1 - 0.5 / 0.5 = 0, difference 1; seed 1, lower (0.25, 0.75):
-    R2 = 1 - 0.125 / 0.5 = 0.75, difference 0.25. Resampling the two seeds gives the mean
-    1 (1/4), 0.625 (1/2) or 0.25 (1/4): the 2.5% and 97.5% points are 0.25 and 1."""
-    y = np.array([0.0, 1.0])
-    seeds = [(y, y.copy(), np.array([0.5, 0.5])), (y, y.copy(), np.array([0.25, 0.75]))]
-    found = paired_difference("u", "l", seeds)
-    assert found.difference == pytest.approx(0.625)
-    assert (found.low, found.high) == pytest.approx((0.25, 1.0))
-    assert found.separated
-    values = two_level(seeds)
-    assert set(np.round(values, 12)) == {0.25, 0.625, 1.0}
-    assert np.mean(values == 0.625) == pytest.approx(0.5, abs=0.05)
+def _unit(difference: float) -> tuple:
+    """A unit whose R2 difference is `difference` on every resample of its conditions: two
+    conditions of y = (0, 1), the upper row perfect, the lower off by e on every window, so
+    any draw has ss_tot = N/4 and the lower row's R2 = 1 - 4e^2 (e = sqrt(difference / 4))."""
+    y = np.array([0.0, 1.0, 0.0, 1.0])
+    error = (difference / 4) ** 0.5
+    return y, y.copy(), y + error * np.array([1, -1, 1, -1]), np.array([0, 0, 1, 1])
 
 
-def _noisy(seed: int, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
+def test_three_units_give_the_t_interval_worked_out_by_hand_and_the_bootstrap_alone_is_not_enough():
+    """Per-unit differences 0.1, 0.2, 0.3: mean 0.2, sample sd 0.1, so the t-interval is
+    0.2 ± t(0.975, 2) 0.1 / sqrt 3 = 0.2 ± 4.302653 x 0.057735 = [-0.0484, 0.4484]. Each unit's
+    difference is the same on every draw of its conditions (`_unit`), so the bootstrap
+    resamples the units alone: a replicate is the mean of three draws from {0.1, 0.2, 0.3},
+    whose extremes 0.1 and 0.3 each come with probability 1/27 (3.7% > 2.5%): the interval
+    [0.1, 0.3] excludes 0, the t-interval does not, so the pair is not separated."""
+    found = paired_difference("u", "l", [_unit(0.1), _unit(0.2), _unit(0.3)])
+    assert found.differences == pytest.approx((0.1, 0.2, 0.3))
+    assert found.difference == pytest.approx(0.2)
+    assert (found.t_low, found.t_high) == pytest.approx((-0.048414, 0.448414), abs=1e-6)
+    assert (found.low, found.high) == pytest.approx((0.1, 0.3))
+    assert found.bootstrap_separated and not found.t_separated and not found.separated
+    assert (found.units, found.splits, found.windows, found.conditions) == (3, 3, 4, 2)
+    assert t_interval(np.array([0.6, 0.7, 0.8]), np.array([0.5, 0.5, 0.5])) == pytest.approx(
+        (-0.048414, 0.448414), abs=1e-6
+    )
+
+
+def test_the_probability_of_improvement_counts_units_and_ties_half_with_its_exact_interval():
+    """(+, +, -): 2 of 3 units, P = 2/3; its Clopper-Pearson interval has the low end where
+    Beta(2, 2)'s CDF 3x^2 - 2x^3 is 0.025 and the high end 0.975^(1/3) = 0.99160. (+, 0, -):
+    1.5 of 3 = 0.5, from 1 - 0.975^(1/3) = 0.00840 (the tie a loss) to 0.99160 (a win).
+    3 of 3: 1, from 0.025^(1/3) = 0.29240 to 1: three units cannot say more."""
+    p, low, high = probability_of_improvement(np.array([0.1, 0.2, -0.1]))
+    assert p == pytest.approx(2 / 3) and 3 * low**2 - 2 * low**3 == pytest.approx(0.025)
+    assert high == pytest.approx(0.975 ** (1 / 3))
+    assert probability_of_improvement(np.array([0.1, 0.0, -0.1])) == pytest.approx(
+        (0.5, 1 - 0.975 ** (1 / 3), 0.975 ** (1 / 3))
+    )
+    assert probability_of_improvement(np.array([0.1, 0.2, 0.3])) == pytest.approx(
+        (1.0, 0.025 ** (1 / 3), 1.0)
+    )
+
+
+def test_the_bootstrap_draws_whole_conditions_only():
+    """One unit, three conditions whose windows are each one value: A two windows of y = 0
+    (upper 0.1, lower 0.3), B three of y = 1 (0.9, 0.6), C one of y = 2 (2.2, 1.5). A draw of
+    three conditions is one of 10 multisets; the three of one condition alone (AAA, BBB,
+    CCC) have no variance and are dropped, so every replicate is one of 7 values. By hand:
+    ABC is the whole fold, y mean 5/6, ss_tot 102/36, RSS 0.09 and 0.91: (0.91 - 0.09) x
+    36/102 = 0.289412 (drawn with probability 6/24 of the kept draws); AAB has four windows of
+    0 and three of 1, ss_tot 12/7, RSS 0.07 and 0.84: 0.77 x 7/12 = 0.449167. A bootstrap of
+    windows one by one would give many more values (e.g. one window of A with all of B)."""
+    y = np.array([0.0, 0, 1, 1, 1, 2])
+    upper = np.array([0.1, 0.1, 0.9, 0.9, 0.9, 2.2])
+    lower = np.array([0.3, 0.3, 0.6, 0.6, 0.6, 1.5])
+    condition = np.array([0, 0, 1, 1, 1, 2])
+    values = two_level([(y, upper, lower, condition)])
+    allowed = set()
+    for draw in itertools.combinations_with_replacement(range(3), 3):
+        if len(set(draw)) > 1:
+            rows = np.concatenate([np.flatnonzero(condition == c) for c in draw])
+            allowed.add(round(float(r2_rows(y[rows], upper[rows])[0]
+                                    - r2_rows(y[rows], lower[rows])[0]), 9))  # fmt: skip
+    assert len(allowed) == 7 and {0.289412, 0.449167} <= {round(v, 6) for v in allowed}
+    assert set(np.round(values, 9)) == allowed
+    assert values.size == pytest.approx(2000 * 24 / 27, rel=0.05)  # 3 of 27 draws dropped
+    assert np.mean(np.isclose(values, 0.82 * 36 / 102)) == pytest.approx(6 / 24, abs=0.03)
+
+
+def test_separated_only_where_both_intervals_exclude_0():
+    """The other way round from the first case: the units agree closely (differences 0.16,
+    0.1722, 0.1848, so the t-interval is about [0.14, 0.20]), but within each unit condition
+    A favours the upper row and condition B the lower. Unit 1 by hand: A (y 0, 1) has upper
+    residuals 0.1 and lower 0.5, B upper 0.5 and lower 0.3; every draw of two conditions has
+    ss_tot 1, so AB gives (0.5 + 0.18) - (0.02 + 0.5) = 0.16, AA 2 (0.5 - 0.02) = 0.96 and BB
+    2 (0.18 - 0.5) = -0.64. A quarter of each unit's draws are BB: the bootstrap interval
+    covers 0, and the pair is not separated."""
+    units = []
+    for lower_b in (0.3, 0.31, 0.32):
+        y = np.array([0.0, 1.0, 0.0, 1.0])
+        sign = np.array([1, -1, 1, -1])
+        units.append((y, y + sign * np.array([0.1, 0.1, 0.5, 0.5]),
+                      y + sign * np.array([0.5, 0.5, lower_b, lower_b]), np.array([0, 0, 1, 1])))  # fmt: skip
+    found = paired_difference("u", "l", units)
+    assert found.differences == pytest.approx((0.16, 0.1722, 0.1848))
+    assert 0.14 < found.t_low < found.t_high < 0.21 and found.t_separated
+    assert found.low < 0 < found.high and not found.separated
+    assert found.p_better == 1.0
+
+
+def test_one_unit_has_no_t_interval_and_is_never_separated():
+    found = paired_difference("u", "l", [_unit(0.3)])
+    assert (found.low, found.high) == pytest.approx((0.3, 0.3))  # excludes 0 ...
+    assert np.isnan(found.t_low) and not found.separated  # ... but there is no t-interval
+    assert "t none (1 unit)" in found.text()
+    y, upper, lower, _ = _unit(0.3)  # all four windows in one condition: one possible draw
+    values = two_level([(y, upper, lower, np.zeros(4, dtype=np.int64))], replicates=50)
+    assert values == pytest.approx(np.full(50, 0.3))
+
+
+def _noisy(seed: int, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Truth, a prediction and each window's condition (eight, in turn)."""
     rng = np.random.default_rng(seed)
     y = rng.uniform(0, 1, n)
-    return y, y + rng.normal(0, 0.2, n)
+    return y, y + rng.normal(0, 0.2, n), np.arange(n) % 8
 
 
 def test_identical_rows_differ_by_exactly_zero_when_paired():
     """Two rows with the same predictions: every paired replicate scores both on the same
-    windows, so the interval is [0, 0] exactly. A bootstrap that drew the windows of each
-    row on its own (pairing broken) would give a wide interval around 0 here."""
-    seeds = []
-    for s in range(3):
-        y, p = _noisy(s)
-        seeds.append((y, p, p.copy()))
-    found = paired_difference("u", "l", seeds)
+    windows, so both intervals are [0, 0] exactly and every unit is a tie (P = 1/2). A
+    bootstrap that drew the windows of each row on its own (pairing broken) would give a
+    wide interval around 0 here."""
+    units = [(y, p, p.copy(), c) for y, p, c in map(_noisy, range(3))]
+    found = paired_difference("u", "l", units)
     assert (found.difference, found.low, found.high) == (0.0, 0.0, 0.0)
+    assert (found.t_low, found.t_high, found.p_better) == (0.0, 0.0, 0.5)
     assert not found.separated and found.replicates == 2000
 
 
 def test_a_small_steady_advantage_is_separated_only_because_of_the_pairing():
     """The lower row's errors are the upper row's, 10% larger, on every window: on any
     common resample its residual sum of squares is 1.21 times the upper's, so the difference
-    is small but positive in every replicate. Drawn apart, the windows' own difficulty
-    (varying far more than 10%) would swamp it."""
-    seeds = []
-    for s in range(3):
-        y, p = _noisy(s)
-        seeds.append((y, p, p + 0.1 * (p - y)))
-    found = paired_difference("u", "l", seeds)
+    is small but positive in every replicate and every unit. Drawn apart, the windows' own
+    difficulty (varying far more than 10%) would swamp it."""
+    units = [(y, p, p + 0.1 * (p - y), c) for y, p, c in map(_noisy, range(3))]
+    found = paired_difference("u", "l", units)
     assert 0 < found.low < found.difference < found.high < 0.2
-    assert found.separated
+    assert 0 < found.t_low < found.difference < found.t_high < 0.2
+    assert found.separated and found.p_better == 1.0
 
 
 def test_the_result_is_the_same_every_time():
-    seeds = [(*_noisy(s), _noisy(s + 10)[1]) for s in range(2)]
-    assert paired_difference("u", "l", seeds) == paired_difference("u", "l", seeds)
+    units = [(y, p, _noisy(s + 10)[1], c) for s, (y, p, c) in enumerate(map(_noisy, range(2)))]
+    assert paired_difference("u", "l", units) == paired_difference("u", "l", units)
 
 
-def _predictions(y: np.ndarray, p: np.ndarray, order=None) -> pd.DataFrame:
-    frame = pd.DataFrame({"condition": ["c"] * len(y), "frame": np.arange(len(y)),
-                          "y_true": y, "y_pred": p})  # fmt: skip
+def _predictions(y: np.ndarray, p: np.ndarray, order=None, first: int = 0) -> pd.DataFrame:
+    """predictions.csv of windows in eight conditions, their frames from `first` on (another
+    `first` is another split's test fold)."""
+    frame = pd.DataFrame({"condition": [f"c{i % 8}" for i in range(len(y))],
+                          "frame": first + np.arange(len(y)), "y_true": y, "y_pred": p})  # fmt: skip
     return frame if order is None else frame.iloc[order].reset_index(drop=True)
 
 
 def test_align_matches_windows_by_condition_and_frame_not_by_position():
-    y, p = _noisy(1, 10)
+    y, p, _ = _noisy(1, 10)
     shuffled = _predictions(y, p, order=np.random.default_rng(0).permutation(10))
-    truth, upper, lower = align(_predictions(y, p), shuffled)
-    assert np.array_equal(upper, lower) and np.array_equal(truth, y)
+    truth, upper, lower, condition = align(_predictions(y, p), shuffled)
+    # In (condition, frame) order: c0's frames 0 and 8, c1's 1 and 9, then c2 .. c7.
+    order = [0, 8, 1, 9, 2, 3, 4, 5, 6, 7]
+    assert np.array_equal(upper, lower) and np.array_equal(truth, y[order])
+    assert condition.tolist() == [0, 0, 1, 1, 2, 3, 4, 5, 6, 7]
     other = _predictions(y + 1, p)
     with pytest.raises(ValueError, match="disagree"):
         align(_predictions(y, p), other)
+    with pytest.raises(ValueError, match="predictions.csv has no column condition"):
+        align(_predictions(y, p).drop(columns="condition"), shuffled)
 
 
-def test_compare_rows_uses_the_seeds_both_rows_have():
-    y, p = _noisy(2)
-    found = compare_rows("u", "l", {0: _predictions(y, p), 1: _predictions(y, p)},
-                         {1: _predictions(y, p), 2: _predictions(y, p)})  # fmt: skip
-    assert found.seeds == 1 and found.windows == len(y)
+def test_compare_rows_uses_the_seeds_both_rows_have_and_counts_their_splits():
+    """Seeds 1 and 2 are the units both rows have; their test folds differ (other frames),
+    so they are two splits. The same windows for both seeds (runs made when every seed
+    shared one split) are one."""
+    y, p, _ = _noisy(2)
+    found = compare_rows("u", "l", {0: _predictions(y, p), 1: _predictions(y, p),
+                                    2: _predictions(y, p, first=500)},
+                         {1: _predictions(y, p), 2: _predictions(y, p, first=500)})  # fmt: skip
+    assert (found.units, found.splits, found.windows, found.conditions) == (2, 2, len(y), 8)
+    shared = compare_rows("u", "l", {0: _predictions(y, p), 1: _predictions(y, p)},
+                          {0: _predictions(y, p), 1: _predictions(y, p)})  # fmt: skip
+    assert (shared.units, shared.splits) == (2, 1)
 
 
 def test_mean_interval_is_the_student_t_interval():
@@ -148,13 +255,14 @@ def _table_files(tmp_path, with_holdout: bool = True):
     for key, noise in quality.items():
         ids = []
         for seed in range(3):
-            y, _ = _noisy(seed, 80)
+            y, _, _ = _noisy(seed, 80)
             p = y + np.random.default_rng(1000 + seed * 7 + len(key) + ord(key)).normal(
                 0, noise, len(y)
             )
             run_id = f"{key}{seed}" + "0" * 30
             ids.append(run_id)
-            runs[run_id] = ({"test_r2": float(r2_rows(y, p)[0])}, _predictions(y, p))
+            runs[run_id] = ({"test_r2": float(r2_rows(y, p)[0])},
+                            _predictions(y, p, first=1000 * seed))  # each seed its split  # fmt: skip
         r2 = [runs[i][0]["test_r2"] for i in ids]
         lines.append({"key": key, "label": f"({key}) model {key}", "run_ids": ";".join(ids),
                       "r2": np.mean(r2), "r2_std": np.std(r2, ddof=1), "r2_paper": 0.5,
@@ -193,9 +301,36 @@ def test_pairs_and_sentences_name_what_is_separated(tmp_path):
     assert list(found) == ["e vs b", "b vs a", "e vs a"]  # neighbours, then the top row
     assert [p.neighbours for p in found.values()] == [True, True, False]
     assert found["b vs a"].comparison.separated and found["b vs a"].holds == 3
+    assert (found["b vs a"].comparison.units, found["b vs a"].comparison.splits) == (3, 3)
     text = " ".join(sentences(table, list(found.values())))
     assert text.startswith("(e) model e leads with a mean test R2 of")
-    assert "Separated from the next row down" in text and "(b) over (a)" in text
+    assert ("Separated from the next row down (both the Student-t interval over 3 units "
+            "(seeds, each with its own split) and the paired bootstrap over units and "
+            "recording conditions exclude 0): (b) over (a), +") in text  # fmt: skip
+    apart = found["b vs a"].comparison
+    assert (f"(b) over (a), {apart.difference:+.3f}, t [{apart.t_low:+.3f}, "
+            f"{apart.t_high:+.3f}], bootstrap [{apart.low:+.3f}, {apart.high:+.3f}], "
+            "P(A>B) 1.00 [0.29, 1.00], 3 of 3 seeds") in text  # fmt: skip
+    html = pairs_table(list(found.values()))
+    assert "<th>95% t-interval (units)</th>" in html and "<th>P(A&gt;B) [95% exact]</th>" in html
+    assert "3 unit(s) (seeds; 3 distinct split(s)), ≥ 80 test windows in ≥ 8 conditions" in html
+    assert html.count(">separated<") == sum(p.comparison.separated for p in found.values())
+
+
+def test_the_sentences_say_when_one_unit_cannot_separate_or_the_seeds_shared_a_split():
+    """One seed: no t-interval, so no pair is separated however far apart. Three seeds
+    tested on the same windows (runs made before each seed drew its split): the sentence
+    says the split's variance is in no interval."""
+    from bench.report.compare import Pair, design
+
+    y, p, c = _noisy(0)
+    rows = [SimpleNamespace(key=k) for k in "ul"]
+    one = Pair(*rows, True, 1, 1, paired_difference("u", "l", [(y, y.copy(), p, c)]))
+    assert not one.comparison.separated and one.comparison.low > 0
+    assert design([one]) == "1 unit (seeds, each with its own split)"
+    units = [(y, y.copy(), p, c)] * 3
+    shared = Pair(*rows, True, 3, 3, paired_difference("u", "l", units, splits=1))
+    assert design([shared]) == "3 units (seeds on one shared split: its variance is in no interval)"
 
 
 def test_the_page_has_every_section_its_assets_and_no_network(tmp_path):

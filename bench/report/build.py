@@ -76,8 +76,9 @@ def table_section(report: ReportTable, out: Path, links) -> Section:
     summary = " ".join(esc(s) for s in sentences(report, found))
     section.body.append(f'<div class="summary"><p>{summary}</p></div>')
     if found:
-        section.body += ["<h3>Comparisons: test R2 difference, paired two-level bootstrap "
-                         "(seeds, then test windows)</h3>", pairs_table(found)]  # fmt: skip
+        section.body += ["<h3>Comparisons: test R2 difference over units (a seed with its "
+                         "own split): Student-t interval, paired bootstrap (units, then "
+                         "recording conditions), P(A&gt;B)</h3>", pairs_table(found)]  # fmt: skip
     return section
 
 

@@ -1,7 +1,9 @@
 """The comparisons a section states: neighbouring rows (and each row against the top one)
-with the paired bootstrap's interval beside the seed-by-seed order, and the sentences that
-say which are separated. Intervals over seeds use scipy.stats (Student's t), the agreement
-of our order with the paper's its Kendall's tau."""
+with the intervals of `bench.report.bootstrap` (a Student-t interval over units, a paired
+cluster bootstrap, the probability of improvement) beside the seed-by-seed order, and the
+sentences that say which are separated: only a pair both intervals separate. A unit is one
+seed with its own split (the split varies with the seed). Intervals over seeds use
+scipy.stats (Student's t), the agreement of our order with the paper's its Kendall's tau."""
 
 from __future__ import annotations
 
@@ -114,6 +116,43 @@ def _names(found: list[Pair]) -> str:
     return "; ".join(texts) + (f"; and {more} more (in the comparisons below)" if more > 0 else "")
 
 
+def design(found: list[Pair]) -> str:
+    """What the intervals rest on: `3 units (seeds, each with its own split)`, or, for runs
+    made when every seed shared one split, that the split's variance is not in them."""
+    drawn = [p.comparison for p in found if p.comparison]
+    if not drawn:
+        return "no unit"
+    units = sorted({c.units for c in drawn})
+    count = str(units[0]) if len(units) == 1 else f"{units[0]}-{units[-1]}"
+    count += " unit" if units == [1] else " units"
+    if all(c.splits == c.units for c in drawn):
+        return f"{count} (seeds, each with its own split)"
+    if all(c.splits == 1 for c in drawn):
+        return f"{count} (seeds on one shared split: its variance is in no interval)"
+    return f"{count} (seeds; some share a split)"
+
+
+def _paired_sentences(near: list[Pair]) -> list[str]:
+    """The separated neighbours and the ones that are not, with what the intervals rest on."""
+    said = []
+    apart = [p for p in near if p.comparison and p.comparison.separated]
+    close = [p for p in near if not (p.comparison and p.comparison.separated)]
+    if apart:
+        said.append("Separated from the next row down (both the Student-t interval over "
+                    f"{design(near)} and the paired bootstrap over units and recording "
+                    f"conditions exclude 0): {_names(apart)}.")  # fmt: skip
+    if close:
+        drawn = [p.comparison for p in close if p.comparison]
+        if drawn and all(c.units < 2 for c in drawn):
+            why = "one unit gives no t-interval, so no pair is called separated"
+        else:
+            why = "at least one of the two intervals covers 0" + (
+                "" if len(drawn) == len(close) else ", or none is drawn"
+            )
+        said.append(f"Not separated ({why}; {design(near)}): {_names(close)}.")
+    return said
+
+
 def sentences(report: ReportTable, found: list[Pair]) -> list[str]:
     """Two or three sentences from the numbers: the lead, the separated neighbours and
     the ones that are not, and the order against the paper's."""
@@ -125,13 +164,7 @@ def sentences(report: ReportTable, found: list[Pair]) -> list[str]:
             f"over {len(top.r2s)} seed(s)."]  # fmt: skip
     near = [p for p in found if p.neighbours]
     if report.paired:
-        apart = [p for p in near if p.comparison and p.comparison.separated]
-        close = [p for p in near if not (p.comparison and p.comparison.separated)]
-        if apart:
-            said.append("Separated from the next row down (the 95% interval of the paired "
-                        f"bootstrap excludes 0): {_names(apart)}.")  # fmt: skip
-        if close:
-            said.append(f"Not separated (the interval covers 0): {_names(close)}.")
+        said += _paired_sentences(near)
     else:
         low = rows[-1]
         said.append(f"{named(low)} is last at {low.value('r2'):.3f}. The rows test on different "

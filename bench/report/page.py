@@ -97,20 +97,40 @@ def narrow_table(report: ReportTable, links) -> str:
     return html_table(header, lines, "narrow")
 
 
+def _verdict(c) -> str:
+    """Separated only where both intervals exclude 0; else which one covers it."""
+    if c.separated:
+        return "separated"
+    if c.units < 2:
+        return "not separated (one unit: no t-interval)"
+    covering = [name for name, apart in (("t", c.t_separated), ("bootstrap",
+                c.bootstrap_separated)) if not apart]  # fmt: skip
+    if len(covering) == 2:
+        return "not separated (t and bootstrap intervals cover 0)"
+    return f"not separated ({covering[0]} interval covers 0)"
+
+
 def pairs_table(found: list[Pair]) -> str:
+    """One line per pair: the mean R2 difference over units, the Student-t interval over
+    units, the cluster bootstrap's interval, P(A>B) with its exact interval, the verdict
+    (both intervals must exclude 0), the seed-by-seed order and what it all rests on."""
     lines = []
     for p in found:
         c = p.comparison
-        lines.append([
-            f"({esc(p.upper.key)}) − ({esc(p.lower.key)})",
-            "neighbours" if p.neighbours else "against the top row",
-            esc(c.text()) if c else esc(p.why_none),
-            ("separated" if c.separated else "not separated") if c else "—",
-            f"{p.holds} of {p.common} seeds",
-            f"{c.seeds} seeds x {c.windows} windows, {c.replicates} replicates" if c else "—",
-        ])  # fmt: skip
-    header = ["pair", "kind", "R2 difference [95% interval]", "verdict",
-              "order held", "bootstrap"]  # fmt: skip
+        cells = ([f"{c.difference:+.3f}",
+                  f"[{c.t_low:+.3f}, {c.t_high:+.3f}]" if c.units > 1 else "— (1 unit)",
+                  f"[{c.low:+.3f}, {c.high:+.3f}]",
+                  f"{c.p_better:.2f} [{c.p_low:.2f}, {c.p_high:.2f}]", esc(_verdict(c))]
+                 if c else [esc(p.why_none), "—", "—", "—", "—"])  # fmt: skip
+        rests = (f"{c.units} unit(s) (seeds; {c.splits} distinct split(s)), ≥ {c.windows} "
+                 f"test windows in ≥ {c.conditions} conditions per unit, {c.replicates} "
+                 "replicates") if c else "—"  # fmt: skip
+        lines.append([f"({esc(p.upper.key)}) − ({esc(p.lower.key)})",
+                      "neighbours" if p.neighbours else "against the top row", *cells,
+                      f"{p.holds} of {p.common} seeds", esc(rests)])  # fmt: skip
+    header = ["pair", "kind", "R2 difference (mean over units)", "95% t-interval (units)",
+              "95% bootstrap (units, then conditions)", "P(A>B) [95% exact]", "verdict",
+              "order held", "rests on"]  # fmt: skip
     return html_table(header, lines, "pairs")
 
 
