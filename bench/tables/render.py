@@ -113,6 +113,9 @@ def _identity(result: RowResult) -> dict[str, Any]:
     }
     counts = ["" if a.threads is None else str(a.threads) for a in result.attempts]
     record["threads"] = counts[0] if len(set(counts)) == 1 else ";".join(counts)
+    # Per seed, the budget its reference run was read at (empty: a run of its own).
+    record["budgets_read"] = ";".join("" if a.budget is None else str(a.budget)
+                                      for a in result.attempts)  # fmt: skip
     return record
 
 
