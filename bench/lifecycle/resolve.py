@@ -1,9 +1,13 @@
-"""A run's configuration from a command line: the profile's values, then the command's.
+"""A run's configuration from a command line: the profile's values, the model's tuned values
+for that profile, then the command's.
 
 `resolve_config` turns a model name, a profile and `--set key=value` pairs into a validated
-`bench.recipe.config.RunConfig`; `changed_settings` compares one with what its profile gives, the
-comparison behind a run's name and its resume command (docs/architecture.md, "The run
-cache": a model argument equal to its default is dropped, so it does not change the hash);
+`bench.recipe.config.RunConfig`, starting from `base_values`: the profile's values with the
+model's tuned values on top (`bench.recipe.tuning`: the tuned file `bench study tuning`
+writes), so that `--set` still wins. `changed_settings` compares a config with that same
+base, the comparison behind a run's name and its resume command, so a tuned run's name and
+resume command carry no `--set` of a tuned value (docs/architecture.md, "The run cache": a
+model argument equal to its default is dropped, so it does not change the hash);
 `resume_command` is the inverse of resolution, the command line that gives a config again.
 """
 
@@ -13,6 +17,7 @@ from pathlib import Path
 
 from bench.data.reference import parse_reference, synthetic_reference
 from bench.recipe.config import PROFILES, SETTABLE, RunConfig, profile_values, validate
+from bench.recipe.tuning import tuned_values
 
 
 def _split_sets(model: str, sets: dict, values: dict) -> dict:
@@ -36,6 +41,14 @@ def _split_sets(model: str, sets: dict, values: dict) -> dict:
     return model_args
 
 
+def base_values(profile: str, model: str) -> dict:
+    """The `RunConfig` values of a run of `model` at `profile` before its command line: the
+    profile's (`profile_values`), then the model's tuned values for the profile, if any. A
+    malformed tuned file raises `bench.recipe.tuning.TunedFileError` (a ValueError naming
+    the file and the key)."""
+    return {**profile_values(profile), **tuned_values(profile, model)}
+
+
 def resolve_config(
     model: str,
     *,
@@ -55,7 +68,9 @@ def resolve_config(
     `sets` holds `--set key=value` pairs: keys of `RunConfig` (lr, train_fraction, augment,
     amp, ...) change the configuration; every other key is a model argument (alpha, beta,
     gamma, pathways, ...). The model is built once on the meta device so that an unknown key
-    or an impossible setting fails here, with the model's own message.
+    or an impossible setting fails here, with the model's own message. Precedence, lowest
+    first: the profile, the model's tuned values for it (`base_values`), `window`, `epochs`
+    and `batch_size`, then `sets`.
     """
     from bench.registry import create_model, get_entry
 
@@ -65,7 +80,7 @@ def resolve_config(
         get_entry(model)
     except KeyError as err:
         raise ValueError(err.args[0]) from None
-    values = profile_values(profile)
+    values = base_values(profile, model)
     for key, value in (("window", window), ("epochs", epochs), ("batch_size", batch_size)):
         if value is not None:
             values[key] = value
@@ -103,10 +118,11 @@ def same_value(value, default) -> bool:
 
 def changed_settings(config: RunConfig, keys) -> dict:
     """The settings among `keys` (in their order) whose value in `config` differs from what
-    its profile gives: the profile's value, else RunConfig's default, with `threads` and
-    `world_size` taken from this process where the profile sets none."""
+    its profile and its model's tuned values give (`base_values`): else RunConfig's default,
+    with `threads` and `world_size` taken from this process where the profile sets none."""
     base = RunConfig(model=config.model, profile=config.profile, data=config.data,
-                     split=config.split, seed=config.seed, **profile_values(config.profile))  # fmt: skip
+                     split=config.split, seed=config.seed,
+                     **base_values(config.profile, config.model))  # fmt: skip
     return {
         key: getattr(config, key)
         for key in keys
