@@ -5,6 +5,7 @@
     bench study fidelity    [--profile quick] [--seeds 2] [--models a,b]
     bench study budget      [--profile quick] [--factor 4] [--models a,b]
     bench study fidelity --check                 # each committed run: current, or stale and why
+    bench study tuning      [--profile quick] [--models a,b]   # bench.tables.tuning_study
 
 precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_attention_lstm over
   the seeds. Each precision's training step is measured alone on this CPU first (bf16 is only
@@ -66,7 +67,7 @@ TAU_GOAL = 0.67
 
 def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | None) -> list[dict]:
     """The FINISHED run of each (model, seed, sets) of `wanted`, as {"run_id", metrics...}
-    (an imported run: its original id).
+    (an imported run: its original id; "store_id": its id in this store).
 
     Configurations without one are trained first: `jobs` (default: one per usable core for
     a one-thread profile) local submitit jobs at a time, longest first, or in this process
@@ -90,7 +91,8 @@ def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | Non
         run = client.get_run(outcome.run_id)
         # Metrics first: a metric may share a name with a key here ("params": the count).
         results.append({**run.data.metrics, **outcome.metrics, "run_id": original_id(run),
-                        "tags": run.data.tags, "params": run.data.params, "sets": dict(sets),
+                        "store_id": run.info.run_id, "tags": run.data.tags,
+                        "params": run.data.params, "sets": dict(sets),
                         "epoch_minutes": _epoch_minutes(client, run.info.run_id)})  # fmt: skip
     return results
 
@@ -422,14 +424,23 @@ def run_study(name: str, *, profile: str = "quick", seeds: int | None = None, fa
     else:
         lines, rows = budget(profile, factor, jobs, models)
     command = command or f"bench study {name} --profile {profile}"
+    return write_report(Path(out) / profile / f"{name}.md", lines, rows, RUN_COLUMNS, command,
+                        started)  # fmt: skip
+
+
+def write_report(path: Path, lines: list[str], rows: list[dict], columns, command: str,
+                 started: float) -> Path:  # fmt: skip
+    """Write a study's report `path` (Markdown: `lines`, with the line saying which command
+    made it and in how long, `started` its `time.monotonic()`) and its runs beside it
+    (`path` as .csv: `rows` under `columns`); returns `path`."""
+    lines = list(lines)
     lines.insert(2, f"Made by `{command}` in {(time.monotonic() - started) / 60:.1f} min wall "
                  "time (training the runs it found missing, then timing them alone).")  # fmt: skip
     lines.insert(3, "")
-    path = Path(out) / profile / f"{name}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     with path.with_suffix(".csv").open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=RUN_COLUMNS)
+        writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
     return path
