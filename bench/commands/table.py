@@ -13,7 +13,7 @@ from bench.commands.arguments import add_profile, at_least
 from bench.recipe.config import PROFILES
 from bench.store.runs_io import export_threads, imported_store
 from bench.tables.custom import load_rows_table
-from bench.tables.declarations import TABLES
+from bench.tables.declarations import TABLE_SETTINGS, TABLES
 from bench.tables.parallel import (
     DEFAULT_TIME_LIMIT_MIN,
     EXECUTORS,
@@ -93,13 +93,13 @@ def _command(args: argparse.Namespace) -> int:
         target = regenerate(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
                             split=args.split, experiment=args.experiment, out_dir=Path(args.out),
                             on_table=show, threads=args.threads, parallel=parallel,
-                            train=args.from_dir is None)  # fmt: skip
+                            train=args.from_dir is None, setting=args.setting)  # fmt: skip
     except (SubmissionError, ValueError) as err:
         print(f"bench table: error: {err}", file=sys.stderr)
         return 2
     finally:
         store.close()
-    if args.which in ("1", "all"):
+    if args.which in ("1", "all") and args.setting == "tuned":
         folder = target if args.which == "all" else target.parent
         default = PROFILES[args.profile].seeds
         suffix = output_suffix(args.split, args.seeds or default, default)
@@ -118,7 +118,8 @@ def _check_command(args: argparse.Namespace) -> int:
     if args.from_dir is not None:
         raise ValueError("--check: checks the committed tables against this code; not with --from")
     current = check(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
-                    split=args.split, out_dir=Path(args.out), threads=args.threads)  # fmt: skip
+                    split=args.split, out_dir=Path(args.out), threads=args.threads,
+                    setting=args.setting)  # fmt: skip
     print("every row is current" if current else "stale or unreadable tables: render them again")
     return 0 if current else 1
 
@@ -158,6 +159,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--experiment", default=None, help="MLflow experiment (default visforce-<profile>)"
     )
     parser.add_argument("--out", default="results", help="output folder (default results)")
+    parser.add_argument(
+        "--setting",
+        choices=TABLE_SETTINGS,
+        default="tuned",
+        help="tuned (default): each row at its model's tuned values for the profile "
+        "(bench/recipe/tuned.toml, written by `bench study tuning`), else the profile's; "
+        "paper: every row at the paper's setting (lr 1e-3), written as "
+        "<out>/<profile>/tableN_paper_setting.csv and .md (no figures)",
+    )
     _register_modes(parser)
     _register_parallel(parser)
     parser.set_defaults(func=_command)

@@ -11,6 +11,12 @@ same configuration hash, hence the same run: nothing special-cases them.
 
 The paper's values live in `results/paper/tableN.csv`, transcribed once as printed, with a
 `key` column matching the row keys below.
+
+A table is rendered at one of two settings (`TABLE_SETTINGS`, `at_setting`): `tuned`, the
+rows as declared, each run at its model's tuned values for the profile
+(`bench.recipe.tuning`), or `paper`, the same rows with the paper's values of the tuned
+settings added to their `sets` (lr 1e-3 for every model), written beside it as
+`tableN_paper_setting.*`. Either is a `Table` like any other: rendering knows no variant.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.recipe.config import Profile
+from bench.recipe.tuning import PROCEDURE, describe, tuned_path, tuned_values
 
 #: The paper's transcribed values (`results/paper/tableN.csv`).
 PAPER_DIR = Path(__file__).resolve().parents[2] / "results" / "paper"
@@ -397,3 +404,52 @@ TABLES["holdout"] = Table(
 
 #: The run whose loss curves and prediction trace are Figures 3 and 4: Table 1 (h).
 FIGURE_ROW = ("1", "h")
+
+
+#: The settings a table is rendered at (`bench table N --setting S`): each row at its model's
+#: tuned values for the profile (the default), or every row at the paper's values.
+TABLE_SETTINGS = ("tuned", "paper")
+_REPOSITORY = Path(__file__).resolve().parents[2]
+
+
+def _tuned_file_name() -> str:
+    path = tuned_path().resolve()
+    return str(path.relative_to(_REPOSITORY)) if path.is_relative_to(_REPOSITORY) else str(path)
+
+
+def at_setting(table: Table, setting: str, profile: str) -> Table:
+    """`table` at `setting` (`TABLE_SETTINGS`) for `profile`.
+
+    "tuned": the table as declared (resolution applies each model's tuned values), with a
+    note naming the tuned values in force where the profile has any for its models.
+    "paper": every row with the paper's values of the tuned settings in its `sets` (a row's
+    own setting of one wins), the caption and a note saying so, written as
+    `<stem>_paper_setting`. A row whose model has no tuned value is the same configuration,
+    hence the same run, at both settings. ValueError for another setting."""
+    stem = table.file_stem or f"table{table.number}"
+    paper = dict(PROCEDURE.paper)
+    words = describe(tuple(paper.items()))
+    if setting == "tuned":
+        models = dict.fromkeys(row.model for row in table.rows)
+        tuned = {m: tuned_values(profile, m) for m in models}
+        tuned = {m: v for m, v in tuned.items() if v}
+        if not tuned:
+            return table
+        named = "; ".join(f"{m} {describe(tuple(v.items()))}" for m, v in tuned.items())
+        return dataclasses.replace(table, notes=(*table.notes, (
+            f"Setting: each model's tuned values for the {profile} profile where `bench study "
+            f"tuning` chose some ({_tuned_file_name()}): {named}; the other models at the "
+            f"profile's. `{stem}_paper_setting.md` (`--setting paper`) has every row at the "
+            f"paper's {words}.")))  # fmt: skip
+    if setting != "paper":
+        raise ValueError(f"--setting: expected one of {', '.join(TABLE_SETTINGS)}, got "
+                         f"{setting!r}")  # fmt: skip
+    rows = tuple(dataclasses.replace(row, sets=tuple(sorted({**paper, **dict(row.sets)}.items())))
+                 for row in table.rows)  # fmt: skip
+    return dataclasses.replace(
+        table, rows=rows, file_stem=f"{stem}_paper_setting",
+        caption=f"{table.caption} Every row at the paper's setting ({words}).",
+        notes=(*table.notes, f"Setting: the paper's, {words} for every row (`--setting "
+               f"paper`), not each model's tuned value; `{stem}.md` is the table at the "
+               "tuned values (`bench study tuning`)."),
+    )  # fmt: skip

@@ -13,7 +13,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.recipe.config import PROFILES
-from bench.tables.declarations import PAPER_TABLES, TABLES, Table
+from bench.tables.declarations import PAPER_TABLES, TABLE_SETTINGS, TABLES, Table, at_setting
 from bench.tables.figures import write_budget_figure, write_figures
 from bench.tables.parallel import (
     ParallelOptions,
@@ -33,19 +33,32 @@ def _command_text() -> str:
 
 
 def _regenerate_table(
-    book: RunBook, number: str, seeds: int, folder: Path, suffix: str, started: float
+    book: RunBook, table: Table, seeds: int, folder: Path, suffix: str, started: float
 ) -> tuple[Path, list[RowResult]]:
-    table = TABLES[number]
     results = collect(book, table, seeds)
     frame = table_frame(table, results, book.profile)
     folder.mkdir(parents=True, exist_ok=True)
-    stem = table.file_stem or f"table{number}"
+    stem = table.file_stem or f"table{table.number}"
     csv_path = folder / f"{stem}{suffix}.csv"
     md_path = folder / f"{stem}{suffix}.md"
     frame.to_csv(csv_path, index=False)
     made = made_line(results, book, _command_text(), time.monotonic() - started)
     md_path.write_text(render_markdown(table, results, frame, book, seeds, made), encoding="utf-8")
     return md_path, results
+
+
+def _tables_at(table: str, profile: str, setting: str) -> tuple[list[str], list[Table]]:
+    """The numbers `table` ("1".."5", "holdout" or "all") stands for and those tables at
+    `setting` for `profile` (`at_setting`); ValueError naming a bad argument."""
+    numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
+    if any(n not in TABLES for n in numbers):
+        raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
+    if profile not in PROFILES:
+        raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+    if setting not in TABLE_SETTINGS:
+        raise ValueError(f"--setting: expected one of {', '.join(TABLE_SETTINGS)}, got "
+                         f"{setting!r}")  # fmt: skip
+    return numbers, [at_setting(TABLES[n], setting, profile) for n in numbers]
 
 
 def regenerate(
@@ -62,6 +75,7 @@ def regenerate(
     threads: int | None = None,
     parallel: ParallelOptions | None = None,
     train: bool = True,
+    setting: str = "tuned",
 ) -> Path:
     """Train the missing rows of Table `table` ("1".."5" or "all") and write its files.
 
@@ -78,14 +92,12 @@ def regenerate(
     which then reuses their runs; without `threads`, K local jobs use `cores // K` each, and
     so does the rendering (`table_threads`). `train=False`: train nothing, only look runs up
     (`bench.lifecycle.identity.find_run`); a row without a FINISHED run renders as missing.
+    `setting` (`TABLE_SETTINGS`): "tuned", each row at its model's tuned values; "paper",
+    every row at the paper's (`at_setting`), written as `tableN_paper_setting{suffix}.*`
+    and without the figures, which are the tuned Table 1 (h) run's.
     """
     started = time.monotonic()
-    numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
-    unknown = [n for n in numbers if n not in TABLES]
-    if unknown:
-        raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
-    if profile not in PROFILES:
-        raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+    numbers, tables = _tables_at(table, profile, setting)
     seeds = PROFILES[profile].seeds if seeds is None else seeds
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
@@ -94,17 +106,17 @@ def regenerate(
     threads = table_threads(parallel, threads, profile)
     book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
                    progress=progress, threads=threads, train=train)  # fmt: skip
-    check_rows(book, [TABLES[n] for n in numbers], seeds)  # before any job or training
+    check_rows(book, tables, seeds)  # before any job or training
     if parallel is not None:
-        train_missing(book, [TABLES[n] for n in numbers], seeds, parallel, threads)
+        train_missing(book, tables, seeds, parallel, threads)
     folder = Path(out_dir) / profile
     suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
     last = folder
-    for number in numbers:
-        last, results = _regenerate_table(book, number, seeds, folder, suffix, started)
+    for table_at in tables:
+        last, results = _regenerate_table(book, table_at, seeds, folder, suffix, started)
         if on_table is not None:
             on_table(last, results)
-    if "1" in numbers:
+    if "1" in numbers and setting == "tuned":
         write_figures(book, folder, suffix)
         write_budget_figure(book, folder, suffix)
     return folder if table == "all" else last
@@ -120,18 +132,16 @@ def check(
     out_dir: Path = Path("results"),
     threads: int | None = None,
     say: Callable[[str], None] = print,
+    setting: str = "tuned",
 ) -> bool:
     """Whether the committed `out_dir/<profile>/tableN{suffix}.csv` of Table `table` (or of
     every paper table, "all") is current: every seed's configuration hash recomputed under
     the current code and data (`run_hash`, nothing trained) and compared with the file's.
     `say` gets one line per file and per row (`current`, or `stale` and why). A row's
     `threads` column gives the count it is resolved with (else `threads`, else the default).
+    `setting`: the table at that setting (`at_setting`), its own file and rows.
     """
-    numbers = list(PAPER_TABLES) if table == "all" else [str(table)]
-    if any(n not in TABLES for n in numbers):
-        raise ValueError(f"table: expected one of {[*TABLES, 'all']}, got {table!r}")
-    if profile not in PROFILES:
-        raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
+    numbers, tables = _tables_at(table, profile, setting)
     seeds = PROFILES[profile].seeds if seeds is None else seeds
     suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
     books: dict[int | None, RunBook] = {}
@@ -143,8 +153,8 @@ def check(
         return books[count]
 
     current = True
-    for number in numbers:
-        stem = TABLES[number].file_stem or f"table{number}"
+    for number, table_at in zip(numbers, tables):
+        stem = table_at.file_stem or f"table{number}"
         path = Path(out_dir) / profile / f"{stem}{suffix}.csv"
         try:
             frame = _committed_table(path)
@@ -153,9 +163,9 @@ def check(
             current = False
             continue
         say(f"{path}:")
-        declared = {row.key for row in TABLES[number].rows}
+        declared = {row.key for row in table_at.rows}
         for record in frame.to_dict("records"):
-            ok, text = _check_row(TABLES[number], record, book, threads)
+            ok, text = _check_row(table_at, record, book, threads)
             say(f"  {record['key']}: {text}")
             current = current and ok
         for key in sorted(declared - set(frame["key"])):
