@@ -64,8 +64,8 @@ def readable(config) -> str | None:
 
 def reference_config(config):
     """`config`'s reference run configuration (the same with the budget of `row_budgets`),
-    or None where `readable` refuses."""
-    if readable(config) is not None:
+    or None where `readable` refuses or `config` is no `RunConfig` (a test's stand-in)."""
+    if not hasattr(config, "budgets") or readable(config) is not None:
         return None
     budgets = row_budgets(config)
     return dataclasses.replace(config, epochs=budgets[-1], budgets=budgets)
@@ -197,3 +197,70 @@ def budget_curve(rows: dict[str, tuple[list, int]], budgets: tuple[int, ...]) ->
 def scale(config) -> int:
     """The factor of `config`'s budgets over `BUDGETS` (1 / train_fraction, rounded)."""
     return max(1, round(1 / config.train_fraction))
+
+
+# --------------------------------------------------------------------------- a table at its reference
+
+
+def row_certificate(book, result) -> Certificate | None:
+    """The certificate of a row of a table rendered at its reference (`RunBook(reference=
+    True)`): its FINISHED reference runs read at the budgets its configuration declares."""
+    runs = [a.run for a in result.finished]
+    if not runs:
+        return None
+    return certificate(runs, tuple(book.config(result.row, result.finished[0].seed).budgets))
+
+
+def certificate_columns(book, results: list) -> list[dict]:
+    """Per row, the CSV columns of its certificate: `certificate` (holds / fails / empty
+    without runs), the budgets compared, `last_doubling` (the seed-mean R2's move) and
+    `certificate_bound` (the seed spread, or the one-seed tolerance)."""
+    records = []
+    for result in results:
+        cert = row_certificate(book, result)
+        records.append({} if cert is None else {
+            "certificate": "holds" if cert.holds else "fails",
+            "certificate_budgets": f"{cert.half}->{cert.final}",
+            "last_doubling": cert.moved, "certificate_bound": cert.bound,
+        })  # fmt: skip
+    return records
+
+
+def table_curve(book, results: list) -> list[dict]:
+    """The budget curve of a table at its reference: its rows with a run at every seed (and
+    no collapsed seed, whose R2 is no measurement), ranked at each of the profile's
+    reference budgets against the last."""
+    seeds = {len(r.attempts) for r in results}
+    rows = {}
+    for result in results:
+        finished = result.finished
+        if not finished or len(finished) != len(result.attempts) or len(seeds) != 1:
+            continue
+        if any(a.run.data.tags.get("bench.collapsed") == "true" for a in finished):
+            continue
+        rows[result.row.key] = ([a.run for a in finished], scale(book.config(result.row, 0)))
+    if len(rows) < 2:
+        return []
+    return budget_curve(rows, base_budgets(book.profile.name))
+
+
+def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
+    """The Markdown a table at its reference adds: each row's certificate, and the budget
+    curve of its ranking."""
+    lines = ["", "## Convergence certificate", "",
+             "Certified when the last doubling of the budget moved the seed-mean test R2 by "
+             f"less than the row's seed spread at the final budget (one seed: by less than "
+             f"{ONE_SEED_TOLERANCE}).", ""]  # fmt: skip
+    for result in results:
+        cert = row_certificate(book, result)
+        lines.append(f"- {result.row.key} {result.row.label}: "
+                     + ("no run" if cert is None else cert.text()))  # fmt: skip
+    if curve:
+        lines += ["", "## Budget curve of the ranking", "",
+                  "Kendall's tau of each budget's ranking of the rows against the final "
+                  "budget's (rows with every seed and none collapsed).", "",
+                  "| epochs | tau on the means | tau per seed |", "|---|---|---|"]  # fmt: skip
+        for point in curve:
+            per_seed = ", ".join(f"{t:+.3f}" for t in point["tau_per_seed"])
+            lines.append(f"| {point['epochs']} | {point['tau_means']:+.3f} | {per_seed} |")
+    return lines
