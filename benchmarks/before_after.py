@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.tables.runbook import format_stops, stops_from_columns
+from bench.tables.stops import format_stops, stops_from_columns
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("table1", "table1_grouped", "tableholdout_seeds1", "table2", "table3", "table4",

@@ -52,7 +52,7 @@ def test_a_committed_table_is_read_from_git_and_an_absent_one_is_none():
 
 
 def test_the_csv_columns_of_stops_read_back_as_the_rendered_cell():
-    from bench.tables.runbook import format_stops, stops_from_columns, stops_to_columns
+    from bench.tables.stops import format_stops, stops_from_columns, stops_to_columns
 
     stops = stops_from_columns("12;;9", "budget;budget;rule")  # seed 1 logged no epoch count
     assert stops == [(12, "budget"), (None, "budget"), (9, "rule")]

@@ -120,3 +120,45 @@ def test_a_table_is_read_from_its_reference_runs_without_training(store, monkeyp
     assert read.values["r2"] == run.data.metrics["budget_2/test_r2"]
     # Its check recomputes the reference run's hash.
     assert smoke.current_hash(table.rows[0], 0, budget=2)[0] == run.data.tags["bench.config_hash"]
+
+
+TOYS = """
+caption = "Two sizes of a toy"
+rows = [
+  { key = "small", label = "Toy, hidden 32", model = "ref_toy", settings = { hidden = 32 } },
+  { key = "large", label = "Toy, hidden 64", model = "ref_toy", settings = { hidden = 64 } },
+]
+"""
+
+
+@pytest.mark.slow  # two 8-epoch reference runs of a toy model, the table read from them
+def test_bench_table_reference_certifies_rows_and_the_profiles_table_reads_them(
+    store, toy_model, capsys
+):
+    import pandas as pd
+
+    from bench.cli import main
+
+    toy_model.write("ref_toy", module="toy_for_reference", folder=store, register=False)
+    (store / "toys.toml").write_text(TOYS)
+    base = ["--model-file", str(store / "toy_for_reference.py"), "table", "--rows",
+            str(store / "toys.toml"), "--profile", "smoke", "--out", "out", "--jobs", "1"]  # fmt: skip
+    assert main([*base, "--reference"]) == 0
+    folder = store / "out" / "smoke"
+    frame = pd.read_csv(folder / "toys_reference.csv").set_index("key")
+    assert set(frame["certificate"]) <= {"holds", "fails"}
+    assert (frame["certificate_budgets"] == "4->8").all()
+    assert (frame["budgets_read"].isna()).all()  # runs of their own
+    curve = pd.read_csv(folder / "toys_reference_budget_curve.csv")
+    assert list(curve["epochs"]) == [1, 2, 4, 8] and curve["tau_means"].iloc[-1] == 1.0
+    text = (folder / "toys_reference.md").read_text()
+    assert "## Convergence certificate" in text and "## Budget curve of the ranking" in text
+    assert main([*base, "--reference", "--check"]) == 0
+    # The smoke table (2 epochs) is read from the reference runs at budget 2: nothing trains.
+    capsys.readouterr()
+    assert main(base) == 0
+    smoke = pd.read_csv(folder / "toys.csv").set_index("key")
+    assert (smoke["budgets_read"] == 2).all()
+    assert list(smoke["run_ids"]) == list(frame["run_ids"])
+    assert main([*base, "--check"]) == 0
+    assert "every row is current" in capsys.readouterr().out

@@ -93,13 +93,14 @@ def _command(args: argparse.Namespace) -> int:
         target = regenerate(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
                             split=args.split, experiment=args.experiment, out_dir=Path(args.out),
                             on_table=show, threads=args.threads, parallel=parallel,
-                            train=args.from_dir is None, setting=args.setting)  # fmt: skip
+                            train=args.from_dir is None, setting=args.setting,
+                            reference=args.reference)  # fmt: skip
     except (SubmissionError, ValueError) as err:
         print(f"bench table: error: {err}", file=sys.stderr)
         return 2
     finally:
         store.close()
-    if args.which in ("1", "all") and args.setting == "tuned":
+    if args.which in ("1", "all") and args.setting == "tuned" and not args.reference:
         folder = target if args.which == "all" else target.parent
         default = PROFILES[args.profile].seeds
         suffix = output_suffix(args.split, args.seeds or default, default)
@@ -119,7 +120,7 @@ def _check_command(args: argparse.Namespace) -> int:
         raise ValueError("--check: checks the committed tables against this code; not with --from")
     current = check(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
                     split=args.split, out_dir=Path(args.out), threads=args.threads,
-                    setting=args.setting)  # fmt: skip
+                    setting=args.setting, reference=args.reference)  # fmt: skip
     print("every row is current" if current else "stale or unreadable tables: render them again")
     return 0 if current else 1
 
@@ -167,6 +168,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(bench/recipe/tuned.toml, written by `bench study tuning`), else the profile's; "
         "paper: every row at the paper's setting (lr 1e-3), written as "
         "<out>/<profile>/tableN_paper_setting.csv and .md (no figures)",
+    )
+    parser.add_argument(
+        "--reference",
+        action="store_true",
+        help="every row as its certified reference run: trained to the profile's last "
+        "reference budget (quick: 96 epochs; Table 1 (f) as many steps) and tested at each "
+        "budget on the way, written as <out>/<profile>/tableN_reference.csv and .md with "
+        "each row's convergence certificate and the ranking's budget curve "
+        "(tableN_reference_budget_curve.csv). Without it, a row whose reference run is in "
+        "the store is read from it at the profile's budget instead of being trained",
     )
     _register_modes(parser)
     _register_parallel(parser)

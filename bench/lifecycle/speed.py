@@ -151,3 +151,16 @@ def time_runs(configs: Iterable, *, experiment: str | None = None, say=print) ->
             for name, value in tags.items():
                 client.set_tag(run_id, name, value)
     return taken
+
+
+def time_alone(configs: list, experiment: str | None) -> None:
+    """Inference times of the table's FINISHED runs that have none, each architecture
+    measured once, alone, now that no job of the table runs (`bench.lifecycle.speed`)."""
+    try:
+        taken = time_runs(configs, experiment=experiment,
+                          say=lambda line: print(line, flush=True))  # fmt: skip
+    except Exception as err:  # a table without timings still renders; say why
+        print(f"warning: inference timing failed ({type(err).__name__}: {err})", flush=True)
+        return
+    if taken:
+        print(f"timed {taken} architecture(s) alone", flush=True)

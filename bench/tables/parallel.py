@@ -6,13 +6,13 @@ after another in this process.
 
 The serial regeneration asks the harness for every row in turn, in this process. With
 `--jobs K` the configurations of the table's rows x seeds that have no FINISHED run yet
-(`bench.lifecycle.identity.find_run`, which never trains) are first submitted through
-submitit -- a `LocalExecutor` on this machine or an `AutoExecutor(cluster="slurm")` -- one
-job per configuration, each the equivalent of one `bench run` (`train_job`: `resolve_config` and
-`run` of the harness). Every job logs to the same tracking store, so once all of them have
-ended, the ordinary serial regeneration finds their FINISHED runs and trains nothing
-(docs/architecture.md, "Runs, cache, tables" and "Scaling out"). A job that failed is
-recorded in the run book, so its rows render as failed, as a failed serial training does.
+(`bench.lifecycle.identity.find_run`, which never trains) and no reference run to be read
+at their budget (`bench.tables.reference`) are first submitted through submitit -- a
+`LocalExecutor` here or an `AutoExecutor(cluster="slurm")` -- one job per configuration, each
+one `bench run` (`train_job`). Every job logs to the same tracking store, so the serial
+regeneration then finds their FINISHED runs and trains nothing (docs/architecture.md, "Runs,
+cache, tables", "Scaling out"). A failed job is recorded in the run book: its rows render as
+failed, as a failed serial training does.
 
 Threads: `threads` is part of every run's configuration hash (`bench.recipe.config.RunConfig`). A
 profile that fixes it (one thread: smoke, quick) keeps it whatever the job count, so its
@@ -22,9 +22,9 @@ so each gets `max(1, cores // K)` threads (unless `--threads` says otherwise), a
 that same thread count (`table_threads`).
 
 Jobs are submitted longest first (by the FLOPs of one epoch's training, a cheap estimate of
-`bench perf train`'s measured cost) and a new one starts as soon as one ends, so the
-machine's cores stay busy to the end. Inference time is not measured inside a job: once
-every job has ended, `bench.lifecycle.speed.time_runs` times each architecture alone.
+`bench perf train`'s cost), a new one as soon as one ends, so the cores stay busy to the end.
+Inference time is not measured in a job: `bench.lifecycle.speed.time_runs` times each
+architecture alone once every job has ended.
 """
 
 from __future__ import annotations
@@ -37,9 +37,11 @@ from pathlib import Path
 from typing import Any
 
 from bench.lifecycle.host import available_cores
+from bench.lifecycle.speed import time_alone
 from bench.recipe import kernels
 from bench.store.tracking import experiment_name
 from bench.tables.declarations import Row, Table
+from bench.tables.reference import read_at_budget
 from bench.tables.runbook import Attempt, RunBook
 
 EXECUTORS = ("local", "slurm")
@@ -190,22 +192,21 @@ def train_job(job: Job) -> dict[str, Any]:
 
 def job_environment(threads: int, cpu_isa: str = kernels.FLOOR) -> dict[str, str]:
     """What every job must see: this process's tracking store and cache (absolute: a job's
-    working directory may differ), model files, threads and its runs' CPU kernels."""
+    working directory may differ), model files, tuned file, threads and CPU kernels."""
     import mlflow
 
     from bench.recipe.paths import cache_root
+    from bench.recipe.tuning import TUNED_ENV
     from bench.registry import MODEL_FILES_ENV
 
     env = {"MLFLOW_TRACKING_URI": _absolute_uri(mlflow.get_tracking_uri()),
            "VISFORCE_CACHE": str(cache_root().resolve()), "OMP_NUM_THREADS": str(threads)}  # fmt: skip
     env.update({k: v for k, v in kernels.environment(cpu_isa).items() if v is not None})
-    if os.environ.get(MODEL_FILES_ENV):
-        env[MODEL_FILES_ENV] = os.environ[MODEL_FILES_ENV]
+    env.update({k: os.environ[k] for k in (MODEL_FILES_ENV, TUNED_ENV) if os.environ.get(k)})
     return env
 
 
-def _absolute_uri(uri: str) -> str:
-    """A tracking URI that names the same store from any working directory."""
+def _absolute_uri(uri: str) -> str:  # the same store from any working directory
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         return "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
     if ":" not in uri:  # a bare path (MLflow's file store)
@@ -245,15 +246,17 @@ def missing_jobs(
                 if book.key(row, seed) in seen:
                     continue
                 seen.add(book.key(row, seed))
-                arguments = book.arguments(row, seed)
-                if arguments["data"] is not None:
-                    arguments["data"] = str(Path(arguments["data"]).expanduser().resolve())
                 try:
+                    arguments = book.arguments(row, seed)
+                    if arguments["data"] is not None:
+                        arguments["data"] = str(Path(arguments["data"]).expanduser().resolve())
                     config = harness.resolve_config(**arguments)
                     if every is not None:
                         every.append(config)
                     if identity.find_run(config, experiment=book.experiment) is not None:
                         continue
+                    if not book.reference and read_at_budget(config, book.experiment):
+                        continue  # read from its reference run (`bench.tables.reference`)
                 except Exception as err:  # refused or unreadable: the rendering says why
                     print(f"not submitted: Table {table.number} row {row.key} seed {seed}: "
                           f"{type(err).__name__}: {err}", flush=True)  # fmt: skip
@@ -483,18 +486,3 @@ def train_missing(
           flush=True)  # fmt: skip
     time_alone(every, book.experiment)
     return failures
-
-
-def time_alone(configs: list, experiment: str | None) -> None:
-    """Inference times of the table's FINISHED runs that have none, each architecture
-    measured once, alone, now that no job of the table runs (`bench.lifecycle.speed`)."""
-    from bench.lifecycle.speed import time_runs
-
-    try:
-        taken = time_runs(configs, experiment=experiment,
-                          say=lambda line: print(line, flush=True))  # fmt: skip
-    except Exception as err:  # a table without timings still renders; say why
-        print(f"warning: inference timing failed ({type(err).__name__}: {err})", flush=True)
-        return
-    if taken:
-        print(f"timed {taken} architecture(s) alone", flush=True)

@@ -20,6 +20,7 @@ from bench.tables.parallel import (
     table_threads,
     train_missing,
 )
+from bench.tables.reference import certificate_columns, reference_lines, table_curve
 from bench.tables.render import made_line, output_suffix, render_markdown, table_frame
 from bench.tables.runbook import RowResult, RunBook, check_rows, collect
 
@@ -41,9 +42,21 @@ def _regenerate_table(
     stem = table.file_stem or f"table{table.number}"
     csv_path = folder / f"{stem}{suffix}.csv"
     md_path = folder / f"{stem}{suffix}.md"
+    extra: list[str] = []
+    if book.reference:  # each row's certificate, and the budget curve of the ranking
+        certificates = pd.DataFrame.from_records(certificate_columns(book, results))
+        frame = pd.concat([frame, certificates], axis=1)
+        curve = table_curve(book, results)
+        extra = reference_lines(book, results, curve)
+        if curve:
+            pd.DataFrame.from_records([
+                {"epochs": c["epochs"], "tau_means": c["tau_means"],
+                 "tau_per_seed": ";".join(f"{t:.6g}" for t in c["tau_per_seed"])} for c in curve
+            ]).to_csv(folder / f"{stem}{suffix}_budget_curve.csv", index=False)  # fmt: skip
     frame.to_csv(csv_path, index=False)
     made = made_line(results, book, _command_text(), time.monotonic() - started)
-    md_path.write_text(render_markdown(table, results, frame, book, seeds, made), encoding="utf-8")
+    text = render_markdown(table, results, frame, book, seeds, made)
+    md_path.write_text(text + "\n".join(extra) + ("\n" if extra else ""), encoding="utf-8")
     return md_path, results
 
 
@@ -61,6 +74,14 @@ def _tables_at(table: str, profile: str, setting: str) -> tuple[list[str], list[
     return numbers, [at_setting(TABLES[n], setting, profile) for n in numbers]
 
 
+def _seeds(profile: str, seeds: int | None) -> int:
+    """`--seeds` (default: the profile's), an integer >= 1; ValueError naming it."""
+    seeds = PROFILES[profile].seeds if seeds is None else seeds
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
+    return seeds
+
+
 def regenerate(
     table: str,
     *,
@@ -76,6 +97,7 @@ def regenerate(
     parallel: ParallelOptions | None = None,
     train: bool = True,
     setting: str = "tuned",
+    reference: bool = False,
 ) -> Path:
     """Train the missing rows of Table `table` ("1".."5" or "all") and write its files.
 
@@ -94,29 +116,29 @@ def regenerate(
     (`bench.lifecycle.identity.find_run`); a row without a FINISHED run renders as missing.
     `setting` (`TABLE_SETTINGS`): "tuned", each row at its model's tuned values; "paper",
     every row at the paper's (`at_setting`), written as `tableN_paper_setting{suffix}.*`
-    and without the figures, which are the tuned Table 1 (h) run's.
+    and without the figures, which are the tuned Table 1 (h) run's. `reference`: every row
+    is its reference run (`bench.tables.reference`), trained to the profile's last reference
+    budget, as `tableN_reference{suffix}.*` with its certificates and the budget curve.
     """
     started = time.monotonic()
     numbers, tables = _tables_at(table, profile, setting)
-    seeds = PROFILES[profile].seeds if seeds is None else seeds
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ValueError(f"--seeds: expected an integer >= 1, got {seeds!r}")
+    seeds = _seeds(profile, seeds)
     if parallel is not None and not train:
         raise ValueError("--jobs: nothing is trained when rendering from stored runs only")
     threads = table_threads(parallel, threads, profile)
     book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
-                   progress=progress, threads=threads, train=train)  # fmt: skip
+                   progress=progress, threads=threads, train=train, reference=reference)  # fmt: skip
     check_rows(book, tables, seeds)  # before any job or training
     if parallel is not None:
         train_missing(book, tables, seeds, parallel, threads)
     folder = Path(out_dir) / profile
-    suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
+    suffix = output_suffix(split, seeds, PROFILES[profile].seeds) + ("_reference" * reference)
     last = folder
     for table_at in tables:
         last, results = _regenerate_table(book, table_at, seeds, folder, suffix, started)
         if on_table is not None:
             on_table(last, results)
-    if "1" in numbers and setting == "tuned":
+    if "1" in numbers and setting == "tuned" and not reference:
         write_figures(book, folder, suffix)
         write_budget_figure(book, folder, suffix)
     return folder if table == "all" else last
@@ -133,23 +155,25 @@ def check(
     threads: int | None = None,
     say: Callable[[str], None] = print,
     setting: str = "tuned",
+    reference: bool = False,
 ) -> bool:
     """Whether the committed `out_dir/<profile>/tableN{suffix}.csv` of Table `table` (or of
     every paper table, "all") is current: every seed's configuration hash recomputed under
     the current code and data (`run_hash`, nothing trained) and compared with the file's.
     `say` gets one line per file and per row (`current`, or `stale` and why). A row's
     `threads` column gives the count it is resolved with (else `threads`, else the default).
-    `setting`: the table at that setting (`at_setting`), its own file and rows.
+    `setting`: the table at that setting (`at_setting`), its own file and rows; `reference`:
+    the table at its reference (`tableN_reference{suffix}.csv`).
     """
     numbers, tables = _tables_at(table, profile, setting)
-    seeds = PROFILES[profile].seeds if seeds is None else seeds
-    suffix = output_suffix(split, seeds, PROFILES[profile].seeds)
+    seeds = _seeds(profile, seeds)
+    suffix = output_suffix(split, seeds, PROFILES[profile].seeds) + ("_reference" * reference)
     books: dict[int | None, RunBook] = {}
 
     def book(count: int | None) -> RunBook:
         if count not in books:
             books[count] = RunBook(profile=profile, data=data, split=split, experiment=None,
-                                   progress=False, threads=count)  # fmt: skip
+                                   progress=False, threads=count, reference=reference)  # fmt: skip
         return books[count]
 
     current = True
@@ -215,6 +239,7 @@ def _check_row(
     datas = _per_seed(record.get("data_hashes", ""), seeds)
     counts = _per_seed(record.get("threads", ""), seeds)
     kernels = _per_seed(record.get("cpu_kernels", ""), seeds)
+    read = _per_seed(record.get("budgets_read", ""), seeds)  # from a reference run, at a budget
     problems = []
     for seed, chash in enumerate(committed):
         if not chash:
@@ -222,7 +247,8 @@ def _check_row(
             continue
         count = int(counts[seed]) if counts[seed].isdigit() else threads
         try:
-            now, data_hash, code = book(count).current_hash(row, seed)
+            budget = int(read[seed]) if read[seed].isdigit() else None
+            now, data_hash, code = book(count).current_hash(row, seed, budget)
         except Exception as err:  # a row that no longer resolves is stale, not a crash
             problems.append(f"seed {seed}: its configuration does not resolve now "
                             f"({type(err).__name__}: {err})")  # fmt: skip
