@@ -254,7 +254,7 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
         scores = {"quick": QUICK, "converged": CONVERGED, "wide": WIDER}
         out = []
         for model, seed, sets in wanted:
-            side = "converged" if "patience" in sets else "wide" if "width" in sets else "quick"
+            side = "converged" if "budgets" in sets else "wide" if "width" in sets else "quick"
             stopped = "rule" if side == "converged" and model != "c" else "budget"
             out.append({"test_r2": scores[side][model][seed], "epochs_trained": 7.0,
                         "epoch_minutes": 2.5,
@@ -269,18 +269,18 @@ def test_convergence_asks_for_every_side_seed_and_model_and_reports_them(monkeyp
     assert len(asked) == 3 * 2 * 3  # sides x seeds x models
     assert {tuple(sorted(s.items())) for _, _, s in asked} == {
         (),
-        (("epochs", 60), ("patience", 5)),
+        (("budgets", "6,12,24,48,96"), ("epochs", 96)),  # the certified reference
         (("width", 0.25),),
     }
     text = "\n".join(lines)
-    assert "stopped by the rule: 4 of 6 runs" in text
+    assert "converged: the certified reference {'epochs': 96, 'budgets': '6,12,24,48,96'}" in text
     assert "means **+1.000**" in text and "a > b (0.71)" in text
     assert "converged-a-1" in text  # every run listed with its id
     # ... and in the rows of fidelity.csv, whose run_ids `bench runs export` reads.
     assert [r["run_ids"] for r in rows] == [f"{side}-{m}-{s}" for side in ("quick", "converged",
                                             "wide") for m in "abc" for s in (0, 1)]  # fmt: skip
     assert rows[6] == {"run": "a epochs=x width=y", "model": "a", "seed": "0",
-                       "sets": '{"epochs": 60, "patience": 5}', "test_r2": 0.9,
+                       "sets": '{"budgets": "6,12,24,48,96", "epochs": 96}', "test_r2": 0.9,
                        "epochs_trained": "7", "stopped_by": "rule", "epoch_minutes": "2.5",
                        "config_hash": "?", "code_versions": "", "data_hashes": "",
                        "cpu_kernels": "", "run_ids": "converged-a-0"}  # fmt: skip

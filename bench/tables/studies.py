@@ -14,9 +14,9 @@ precision: bf16 autocast against fp32 for tdl_simplified, resnet50 and c3d_atten
   every model and, for all of them, bf16's mean test R2 is within one fp32 seed-std of fp32's
   mean. Writes `results/<profile>/precision.md`.
 fidelity: resnet50, c3d_densenet3d, t3d_resnet50, tdl_full and tdl_simplified (or --models)
-  on seeds 0..--seeds-1 (default 2) at the profile's settings, against two references: trained
-  to convergence (the stopping rule with patience 5, a budget of 60 epochs) and at twice the
-  width (0.25) with the profile's budget. Per reference: Kendall's tau (scipy) of the
+  on seeds 0..--seeds-1 (default 2) at the profile's settings, against two references: the
+  certified reference (`bench.tables.reference`: the profile's last reference budget, no
+  stopping rule) and twice the width (0.25) with the profile's budget. Per reference: Kendall's tau (scipy) of the
   rankings by test R2 per seed and on the seeds' means, each model's R2 gap to it, and the
   pairs whose order flips with their distance in seed spreads. Writes
   `results/<profile>/fidelity.md`.
@@ -56,11 +56,21 @@ from bench.tables.ranking import compare_rankings, kendall_tau
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
 CONVERGENCE_MODELS = ("resnet50", "c3d_densenet3d", "t3d_resnet50", "tdl_full", "tdl_simplified")
+
+
 #: What the profile's ranking is judged against: `--set` overrides of each reference.
-REFERENCES = {
-    "converged": {"epochs": 60, "patience": 5},  # the stopping rule ends a run, not the budget
-    "width 0.25": {"width": 0.25},  # twice the quick width, the quick budget
-}
+def references(profile: str) -> dict[str, dict]:
+    """What the profile's ranking is judged against (`--set` overrides): `converged`, the
+    certified reference (`bench.tables.reference`: the profile's last reference budget, read
+    at each, the same runs as `bench table 1 --reference`), and twice the quick width at the
+    profile's budget."""
+    from bench.tables.reference import base_budgets
+
+    budgets = sorted({*base_budgets(profile), PROFILES[profile].epochs})
+    return {"converged": {"epochs": budgets[-1], "budgets": ",".join(map(str, budgets))},
+            "width 0.25": {"width": 0.25}}  # fmt: skip
+
+
 #: The agreement asked of the profile's ranking with each reference.
 TAU_GOAL = 0.67
 
@@ -227,7 +237,8 @@ def convergence_lines(profile: str, quick: dict[str, list[float]],
 def convergence(profile: str, seeds: int, jobs: int | None = None,
                 models: tuple[str, ...] = CONVERGENCE_MODELS) -> list[str]:  # fmt: skip
     """Train (or find) every run of the profile and its references, and report them."""
-    sides = {profile: {}, **REFERENCES}
+    refs = references(profile)
+    sides = {profile: {}, **refs}
     wanted = [(m, s, sets) for sets in sides.values() for s in range(seeds) for m in models]
     found = iter(train_all(profile, wanted, jobs))
     runs = {side: {m: [] for m in models} for side in sides}
@@ -236,17 +247,16 @@ def convergence(profile: str, seeds: int, jobs: int | None = None,
             for m in models:
                 runs[side][m].append(next(found))
     r2 = {side: {m: [r["test_r2"] for r in runs[side][m]] for m in models} for side in sides}
-    converged = [r for m in models for r in runs["converged"][m]]
-    by_rule = sum(r["tags"].get("bench.stopped_by") == "rule" for r in converged)
     lines = [
-        f"# Fidelity of the {profile} profile: its ranking against {' and '.join(REFERENCES)}",
+        f"# Fidelity of the {profile} profile: its ranking against {' and '.join(refs)}",
         "",
-        f"Seeds 0..{seeds - 1}. `{profile}`: the profile's own settings; converged: "
-        f"{REFERENCES['converged']} (stopped by the rule: {by_rule} of {len(converged)} "
-        f"runs, the others by the budget); width 0.25: {REFERENCES['width 0.25']}.",
+        f"Seeds 0..{seeds - 1}. `{profile}`: the profile's own settings; converged: the "
+        f"certified reference {refs['converged']} (no stopping rule; its convergence "
+        f"certificate per model is in `bench table 1 --reference`); width 0.25: "
+        f"{refs['width 0.25']}.",
         "",
     ]
-    lines += convergence_lines(profile, r2[profile], {k: r2[k] for k in REFERENCES})
+    lines += convergence_lines(profile, r2[profile], {k: r2[k] for k in refs})
     every = [r for side in sides for m in models for r in runs[side][m]]
     rows = run_rows(every, lambda r: f"{r['tags'].get('bench.model')} epochs="
                     f"{r['params']['epochs']} width={r['params']['width']}")  # fmt: skip
