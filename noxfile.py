@@ -1,5 +1,5 @@
-"""Developer and user entry points: `nox -s tests`, `nox -s fast`, `nox -s lint`,
-`nox -s table1` ... `tables`."""
+"""Developer and user entry points: `nox -s tests`, `nox -s fast`, `nox -s faults`,
+`nox -s lint`, `nox -s table1` ... `tables`."""
 
 import os
 import sys
@@ -13,14 +13,22 @@ nox.options.sessions = ["tests", "lint"]
 #: The tiers (docs/testing.md): the fast tier is every test not marked `slow`, spread over
 #: both cores test by test. Each prints its 30 slowest tests, so a test that has grown slow
 #: shows in every run.
-FAST_TIER = ("-m", "not slow", "-n", "2", "--timeout", "120", "--durations", "30")
+FAST_TIER = ("-m", "not slow and not faults", "-n", "2", "--timeout", "120", "--durations", "30")
 #: The slow tier, each test file on one worker (its module fixtures and the shared stores of
 #: tests/stores.py are built once), the files in the order tests/conftest.py collects them
 #: (longest first), with each test's time bounded. Three workers on two cores: about half of
 #: a slow test's time is spent waiting (for a server or a subprocess to start, for pip's
 #: writes), and a third worker uses it (docs/testing.md, "Measured": 950 s against 1296 s).
-SLOW_TIER = ("-m", "slow", "-n", "3", "--dist", "loadfile", "--no-loadscope-reorder",
-             "--timeout", "1800", "--durations", "30")  # fmt: skip
+SLOW_TIER = ("-m", "slow and not faults", "-n", "3", "--dist", "loadfile",
+             "--no-loadscope-reorder", "--timeout", "1800", "--durations", "30")  # fmt: skip
+#: The faults tier (`nox -s faults`, docs/testing.md): every test marked `faults`, one at a
+#: time (each fault times its own processes, and its report's figures are its own), each
+#: bounded at 1800 s. `nox -s tests` leaves it out.
+FAULTS_TIER = ("-m", "faults", "--timeout", "1800", "--durations", "30")
+#: The report the whole faults tier writes; a selection (`nox -s faults -- -k sigterm`)
+#: writes SCRATCH_RELIABILITY instead, leaving the committed one as it is.
+RELIABILITY = Path("results") / "reliability.md"
+SCRATCH_RELIABILITY = Path(".nox") / "reliability.md"
 #: The virtualenv of the `tests` session, which `fast` runs in too.
 TESTS_VENV = Path(".nox") / "tests"
 
@@ -42,6 +50,26 @@ def fast(session: nox.Session) -> None:
     if not python.exists():  # made once, by the session that owns it
         session.run(sys.executable, "-m", "nox", "-s", "tests", "--install-only", external=True)
     session.run(str(python), "-m", "pytest", *FAST_TIER, *session.posargs, external=True)
+
+
+@nox.session(venv_backend="none")
+def faults(session: nox.Session) -> None:
+    """Run the faults tier (tests/test_faults_*.py) in the `tests` virtualenv, then write its
+    report (tests/faultreport.py): results/reliability.md for the whole tier, .nox/reliability.md
+    for a selection. Fails when a fault was not handled."""
+    import tempfile
+
+    python = TESTS_VENV / "bin" / "python"
+    if not python.exists():  # made once, by the session that owns it
+        session.run(sys.executable, "-m", "nox", "-s", "tests", "--install-only", external=True)
+    out = SCRATCH_RELIABILITY if session.posargs else RELIABILITY
+    with tempfile.TemporaryDirectory(prefix="visforce-faults-") as folder:
+        record = str(Path(folder) / "faults.jsonl")
+        # A failed fault is still recorded and reported: pytest's 1 is the report's to give.
+        session.run(str(python), "-m", "pytest", *FAULTS_TIER, *session.posargs,
+                    env={"VISFORCE_FAULTS_RECORD": record}, success_codes=[0, 1],
+                    external=True)  # fmt: skip
+        session.run(str(python), "tests/faultreport.py", record, str(out), external=True)
 
 
 @nox.session(reuse_venv=True)

@@ -7,11 +7,12 @@ made (`smoke_data`). A test that needs trained smoke runs asks for `smoke_runs` 
 trained store, to read only) or `trained_store` / `module_trained_store` (a copy of it, to
 write); see tests/stores.py and docs/testing.md. Tests that register models ask for
 `toy_model` (a small model file) or `registry_guard` (the registry, the plug-in state and the
-modules they import, put back afterwards).
+modules they import, put back afterwards). The faults tier's tests ask for `fault_baseline`
+(a store holding one FINISHED run, tests/faultkit.py) and `fault_record` (its report's record).
 
 Tiers (docs/testing.md): a test is `slow` when it took over 5 s in the measured durations, or
 when it asks for a trained store (whose first build trains every smoke table); `nox -s fast`
-runs the rest.
+runs the rest. The faults tier (`faults`, also `slow`) runs under `nox -s faults` alone.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from bench.recipe.kernels import FLOOR, put_in_force
 # `bench` command's would (bench.recipe.kernels).
 put_in_force(FLOOR)
 
+import faultkit  # noqa: E402  tests/faultkit.py
+import faultreport  # noqa: E402  tests/faultreport.py
 import stores  # noqa: E402  tests/stores.py (rootdir-relative: tests/ is on sys.path)
 
 #: Fixtures whose first use trains the smoke tables: a test asking for one is slow.
@@ -167,6 +170,29 @@ def module_store(tmp_path_factory, smoke_data) -> Path:
     mp = pytest.MonkeyPatch()
     yield _own_store(mp, tmp_path_factory.mktemp("store"), smoke_data)
     mp.undo()
+
+
+# --------------------------------------------------------------------------- the faults tier
+
+
+@pytest.fixture(scope="session")
+def fault_record():
+    """Where the faults tier records each fault's outcome and counts (tests/faultreport.py
+    `Recorder`): the file VISFORCE_FAULTS_RECORD names, stamped with the code's commit when
+    the first fault starts (`nox -s faults` sets it and renders results/reliability.md from
+    it); without it, nothing is written. One process writes it: the tier runs serially."""
+    recorder = faultreport.Recorder(os.environ.get(faultreport.RECORD_ENV))
+    yield recorder
+    recorder.close()
+
+
+@pytest.fixture(scope="session")
+def fault_baseline(tmp_path_factory, fault_record, smoke_data) -> Path:
+    """The faults' baseline store (tests/faultkit.py): the data store holding one FINISHED
+    run, `bench run` of `faultkit.BASELINE`, built once per test run. Copied for each fault,
+    never written."""
+    folder = stores.shared_root(tmp_path_factory) / "fault-baseline"
+    return stores.build_once(folder, lambda root: faultkit.build_baseline(root, smoke_data))
 
 
 # --------------------------------------------------------------------------- the registry

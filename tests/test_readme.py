@@ -6,9 +6,10 @@ cache (so a run trained by one command is reused by the next), and each must exi
 folder starts as a copy of the trained smoke store (`trained_store`, tests/stores.py), so a
 table whose runs it holds is rendered, not trained again; what it does not hold is trained
 by the command. Each command runs in this process through `bench.cli.main` (what the
-installed `bench` script calls; the entry point's own exit statuses are tested in
-tests/test_reliability.py), except the serving commands, which run in a process of their own
-so that they can be stopped with a signal. What a command needs is made first:
+installed `bench` script calls; the entry point's own exit statuses are tested in the
+faults tier, tests/test_faults_runs.py and tests/test_faults_data.py), except the serving
+commands, which run in a process of their own so that they can be stopped with a signal.
+What a command needs is made first:
 
 - the README's other code blocks whose first line names a file (`# my_model.py`);
 - a video (`--video`) or a force log (`--forces`, with the `--time-column` and
