@@ -79,6 +79,13 @@ def as_reference(config):
     return found
 
 
+def reference_sets(config) -> dict[str, object]:
+    """The `--set` pairs that turn `config` into its reference run's configuration (what a
+    job or a command line resolves it from): `{"epochs": 96, "budgets": "6,12,24,48,96"}`."""
+    found = as_reference(config)
+    return {"epochs": found.epochs, "budgets": ",".join(str(b) for b in found.budgets)}
+
+
 def read_at_budget(config, experiment: str | None = None) -> BudgetRun | None:
     """`config`'s reference run read at `config.epochs` (`BudgetRun`), when the store holds
     a FINISHED one that logged that budget; None otherwise (nothing is trained)."""
