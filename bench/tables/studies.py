@@ -58,12 +58,9 @@ FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
 CONVERGENCE_MODELS = ("resnet50", "c3d_densenet3d", "t3d_resnet50", "tdl_full", "tdl_simplified")
 
 
-#: What the profile's ranking is judged against: `--set` overrides of each reference.
 def references(profile: str) -> dict[str, dict]:
-    """What the profile's ranking is judged against (`--set` overrides): `converged`, the
-    certified reference (`bench.tables.reference`: the profile's last reference budget, read
-    at each, the same runs as `bench table 1 --reference`), and twice the quick width at the
-    profile's budget."""
+    """What the profile's ranking is judged against (`--set` overrides): the certified
+    reference (the runs of `bench table 1 --reference`) and twice the quick width."""
     from bench.tables.reference import base_budgets
 
     budgets = sorted({*base_budgets(profile), PROFILES[profile].epochs})
