@@ -369,7 +369,7 @@ def test_table1_csv_equals_the_logged_metrics(fake, store):
     text = md_path.read_text()
     assert "NOT the paper's scale" in text
     assert "synthetic-smoke (hash data4567)" in text
-    assert "split hash split0123" in text
+    assert "seed s trains every row on split s: seed 0 split012" in text
     assert "c0ffee" in text and "cpu:x86_64" in text
     assert "- CPU kernels: aten AVX2; onednn AVX2; libraries: python 3.x; torch 2.x" in text
     for run_id in frame["run_ids"]:

@@ -21,14 +21,8 @@ from bench.recipe.config import Profile
 from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import (
-    RowResult,
-    RunBook,
-    format_stops,
-    order_agreement,
-    seed_stops,
-    stops_to_columns,
-)
+from bench.tables.runbook import RowResult, RunBook, order_agreement
+from bench.tables.stops import format_stops, seed_stops, stops_to_columns
 
 _NAN = float("nan")
 
@@ -52,8 +46,7 @@ def load_paper_table(number: str) -> pd.DataFrame:
 
 def output_suffix(split: str, seeds: int, default_seeds: int = 1) -> str:
     """File-name suffix: `""` for the paper's protocol and the profile's number of seeds,
-    `_grouped`, `_seeds1` (another number of seeds), `condition:object=sponge` ->
-    `_condition-object-sponge`."""
+    `_grouped`, `_seeds1` (another count), `condition:object=sponge` -> `_condition-object-sponge`."""
     parts = []
     if split != "random":
         parts.append(re.sub(r"[^A-Za-z0-9]+", "-", split).strip("-"))
@@ -213,6 +206,14 @@ def _scale_warning(profile: Profile) -> list[str]:
     ]
 
 
+def _split_hashes(results: list[RowResult]) -> str:
+    """Each seed's split hash (`seed 0 4329d487, seed 1 0b1c2d3e`; mixed where rows differ)."""
+    found = [(a.seed, a.run.data.tags.get("bench.split_hash", "")[:8]) for r in results
+             for a in r.finished]  # fmt: skip
+    return ", ".join(f"seed {s} {_one_or_mixed([h for t, h in found if t == s])}"
+                     for s in sorted({t for t, _ in found})) or "no run"  # fmt: skip
+
+
 def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -> list[str]:
     """What the numbers are: profile, data, split, seeds, device, commits, notes."""
     profile = book.profile
@@ -234,8 +235,8 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
             else f"its budget of {profile.epochs} epochs is spent (no stopping rule)"
         ),
         f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
-        f"- Split: {_split_line(book.split, results)} (protocol tag {tag('bench.split')}, "
-        f"split hash {tag('bench.split_hash')})",
+        f"- Split: {_split_line(book.split, results)} (protocol tag {tag('bench.split')}; "
+        f"seed s trains every row on split s: {_split_hashes(results)})",
         f"- Seeds: {seeds} ({', '.join(str(s) for s in range(seeds))})"
         + ("; values are mean ± sample standard deviation over seeds" if seeds > 1 else ""),
         f"- Device: {tag('bench.device')}; torch {tag('bench.torch_version')}; CPU threads "

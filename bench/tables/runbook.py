@@ -19,7 +19,7 @@ import pandas as pd
 from bench.recipe.config import PROFILES
 from bench.store.runs_io import original_id
 from bench.tables.declarations import Row, Table
-from bench.tables.reference import as_reference, read_at_budget
+from bench.tables.reference import read_at_budget, reference_sets
 
 # `bench.lifecycle.harness` and `bench.lifecycle.identity` are imported in the functions
 # that call them: they load torch and the recipe, which importing the tables (for every
@@ -166,20 +166,28 @@ class RunBook:
         arguments = self._arguments(row, sets, seed, split)
         key = repr(sorted(arguments.items()))  # repr: a setting may be a list
         if key not in self._configs:
-            config = harness.resolve_config(**arguments)
-            self._configs[key] = as_reference(config) if self.reference else config
+            self._configs[key] = harness.resolve_config(**arguments)
         return self._configs[key]
 
     def config(self, row: Row, seed: int):
         """The configuration `attempt` trains `row` at `seed` with (ValueError if refused)."""
         return self._config(row, row.run_sets(self.profile), seed, row.split or self.split)
 
-    def _arguments(self, row: Row, sets: dict[str, Any], seed: int, split: str) -> dict:
+    def _arguments(
+        self, row: Row, sets: dict[str, Any], seed: int, split: str, reference: bool = False
+    ) -> dict:
         """The keyword arguments of `resolve_config` for `row` at `seed`, the book's
-        `threads` (when given) among its `sets`."""
+        `threads` (when given) among its `sets`; for a book at the reference (or with
+        `reference`), those of the row's reference run (ValueError where it has none)."""
+        from bench.lifecycle import harness
+
         sets = dict(sets) if self.threads is None else {**sets, "threads": self.threads}
-        return dict(model=row.model, profile=self.profile.name, data=self.data,
-                    window=row.window, split=split, seed=seed, sets=sets)  # fmt: skip
+        arguments = dict(model=row.model, profile=self.profile.name, data=self.data,
+                         window=row.window, split=split, seed=seed, sets=sets)  # fmt: skip
+        if self.reference or reference:
+            longer = reference_sets(harness.resolve_config(**arguments))
+            arguments["sets"] = {**sets, **longer}
+        return arguments
 
     def key(self, row: Row, seed: int) -> tuple:
         """What `attempt` files `row` at `seed` under: rows with one key share one run."""
@@ -259,9 +267,9 @@ class RunBook:
 
         key = (*self.key(row, seed), self.threads, budget)
         if key not in self._hashes:
-            config = harness.resolve_config(**self.arguments(row, seed))
-            if self.reference or budget is not None:
-                config = as_reference(config)
+            arguments = self._arguments(row, row.run_sets(self.profile), seed,
+                                        row.split or self.split, reference=budget is not None)  # fmt: skip
+            config = harness.resolve_config(**arguments)
             self._hashes[key] = run_hash(config, self._prepared_data(config))
         return self._hashes[key]
 
@@ -448,40 +456,3 @@ def order_agreement(
         holds = sum(upper.per_seed[s][column] > lower.per_seed[s][column] for s in seeds)
         pairs.append((upper.row.key, lower.row.key, holds, len(seeds)))
     return pairs
-
-
-def seed_stops(result: RowResult) -> list[tuple[int | None, str]]:
-    """Per FINISHED seed, in seed order: epochs trained and what ended training (`rule`:
-    the stopping rule, `budget`: the epoch budget), from the run's metric and tag."""
-    stops = []
-    for attempt in result.finished:
-        epochs = attempt.run.data.metrics.get("epochs_trained")
-        how = attempt.run.data.tags.get("bench.stopped_by", "budget")
-        stops.append((None if epochs is None else int(epochs), how))
-    return stops
-
-
-def format_stops(stops: list[tuple[int | None, str]]) -> str:
-    """The "Epochs per seed (how it stopped)" cell: `12 budget, 9 rule` (`?` for a run that
-    logged no epoch count)."""
-    return ", ".join(f"{'?' if e is None else e} {how}" for e, how in stops)
-
-
-def stops_to_columns(stops: list[tuple[int | None, str]]) -> dict[str, str]:
-    """The CSV's `epochs_per_seed` and `stopped_by_per_seed` columns (";"-joined, an empty
-    epoch count for a run that logged none); `stops_from_columns` reads them back."""
-    return {
-        "epochs_per_seed": ";".join("" if e is None else str(e) for e, _ in stops),
-        "stopped_by_per_seed": ";".join(how for _, how in stops),
-    }
-
-
-def stops_from_columns(
-    epochs_per_seed: str, stopped_by_per_seed: str
-) -> list[tuple[int | None, str]]:
-    """The inverse of `stops_to_columns`: [(epochs, how), ...] in seed order."""
-    epochs, how = epochs_per_seed.split(";"), stopped_by_per_seed.split(";")
-    if len(epochs) != len(how):
-        raise ValueError(f"epochs_per_seed {epochs_per_seed!r} and stopped_by_per_seed "
-                         f"{stopped_by_per_seed!r} name different numbers of seeds")  # fmt: skip
-    return [(int(e) if e else None, h) for e, h in zip(epochs, how, strict=True)]
