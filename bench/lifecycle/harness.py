@@ -386,7 +386,7 @@ def _train_and_log(
         }
     )
     mlflow.log_metrics(metrics)
-    mlflow.set_tag("bench.stopped_by", state.stopped_by or "budget")
+    mlflow.set_tags({"bench.stopped_by": state.stopped_by or "budget", **_verdict(metrics)})
     _log_artifacts(config, data, trained, chash, code)
     return metrics
 
@@ -408,6 +408,16 @@ def log_budget(epochs: int, result, state) -> None:
         path = Path(tmp) / "predictions.csv"
         result.predictions.to_csv(path, index=False)
         mlflow.log_artifact(str(path), artifact_path=f"budgets/e{epochs}")
+
+
+def _verdict(metrics: dict[str, float]) -> dict[str, str]:
+    """`bench.collapsed`: "true" when the test predictions are constant within the declared
+    tolerance (`bench.recipe.diagnostics.COLLAPSE_SPREAD`), else "false". A run logged before
+    the verdict existed has no such tag, and is neither."""
+    from bench.recipe.diagnostics import is_collapsed
+
+    collapsed = is_collapsed(metrics.get("test_pred_spread", float("nan")))
+    return {"bench.collapsed": "true" if collapsed else "false"}
 
 
 def _log_artifacts(config: RunConfig, data: PreparedData, trained, chash: str, code: str) -> None:

@@ -41,6 +41,13 @@ from bench.data.loader import prefetched
 from bench.data.normalize import ImageStats, standardize
 from bench.recipe.checkpoint import TrainState, load_checkpoint, save_checkpoint
 from bench.recipe.config import MAX_WINDOW, RunConfig
+from bench.recipe.diagnostics import (
+    DeadUnits,
+    GradientNorms,
+    epoch_evidence,
+    note_gradients,
+    prediction_spread,
+)
 from bench.recipe.distributed import Distributed, loss_weight, steps_per_epoch
 from bench.recipe.evaluate import final_metrics, regression_metrics, trace_lag
 from bench.recipe.prepare import Normalisation, PreparedData, fit_normalisation
@@ -232,12 +239,15 @@ def train_one_epoch(
     """One pass over `loader`; returns (mean MSE, samples, seconds), over all ranks.
 
     A loss that is not finite raises `TrainingDiverged`, naming `epoch` (0-based here,
-    1-based in the message) and the batch."""
+    1-based in the message) and the batch. On the rank that logs, each step's gradient
+    norms by layer group are kept for the epoch's record (`bench.recipe.diagnostics`):
+    the gradients are the all-reduced ones there, read after `backward()`."""
     model.train()
     loss_fn = nn.MSELoss()
     total, count = 0.0, 0
     start = time.perf_counter()
     world = dist.world if dist is not None else 1
+    norms = GradientNorms(model) if dist is None or dist.is_main else None
     bar = tqdm(loader, desc=desc, leave=False, disable=not progress)
 
     def prepare(batch: dict) -> tuple:
@@ -259,6 +269,8 @@ def train_one_epoch(
             (loss * loss_weight(len(targets), batch["shard"][1], world)).backward()
         else:
             loss.backward()
+        if norms is not None:
+            norms.add()
         optimizer.step()
         if schedule is not None and schedule.per_batch:
             schedule.scheduler.step()
@@ -266,6 +278,8 @@ def train_one_epoch(
         count += len(targets)
     if dist is not None and dist.active:
         total, count = dist.sum(total, count)
+    if norms is not None:
+        note_gradients(model, norms)
     return total / max(count, 1), int(count), time.perf_counter() - start
 
 
@@ -298,12 +312,16 @@ def predict(
 
 def _validate(model, loader, runtime, stats, batches: Batches, progress: bool) -> dict:
     """Validation metrics, computed on rank 0 and handed to every rank (so that all of them
-    keep the same best epoch and stop at the same epoch)."""
+    keep the same best epoch and stop at the same epoch), with the epoch's evidence of
+    collapse under "evidence" (`bench.recipe.diagnostics.epoch_evidence`: the prediction
+    spread, the dead ReLU units of this pass, the training pass's gradient norms)."""
     val = None
     if batches.dist.is_main:
-        _, y_true, y_pred = predict(model, loader, runtime, stats, progress=progress,
-                                    desc="validate")  # fmt: skip
+        with DeadUnits(model) as units:
+            _, y_true, y_pred = predict(model, loader, runtime, stats, progress=progress,
+                                        desc="validate")  # fmt: skip
         val = regression_metrics(y_true, y_pred)
+        val["evidence"] = epoch_evidence(model, y_true, y_pred, units)
     return batches.dist.broadcast(val)
 
 
@@ -353,6 +371,7 @@ def fit(
         record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val["mse"],
                   "val_rmse": val["rmse"], "val_r2": val["r2"], "epoch_seconds": seconds,
                   "lr": lr}  # fmt: skip
+        record.update(val.get("evidence", {}))
         state.train_samples += samples
         state.end_epoch(record, model, config.min_delta)
         if dist.is_main:
@@ -447,6 +466,8 @@ def test_best(
     trace = prediction_frame(data, rows_t, trace_true, trace_pred)
     trace.insert(len(FRAME_COLUMNS), "role", roles)
     metrics = final_metrics(predictions)
+    # How much the predictions vary against the truth: ~0 for a collapsed (constant) model.
+    metrics["test_pred_spread"] = prediction_spread(y_true, y_pred)
     # How late the prediction follows the truth over the 100-frame trace (Table 5 (6)).
     metrics["trace_lag_frames"] = trace_lag(trace["y_true"], trace["y_pred"])
     return TestResult(predictions, trace, metrics)
