@@ -13,10 +13,12 @@ import math
 import os
 import re
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import bench.report.charts as charts
-from bench.report.compare import pairs, sentences
+from bench.recipe.diagnostics import COLLAPSE_SPREAD
+from bench.report.compare import named, pairs, sentences
 from bench.report.page import (
     PLOTLY_JS,
     Section,
@@ -71,15 +73,39 @@ def table_section(report: ReportTable, out: Path, links) -> Section:
         fig = charts.table_figure(report)
         charts.table_png(report, out / png)
     section.chart, section.png = _chart_html(fig, f"chart-{report.stem}"), png.as_posix()
-    found = pairs(report)
-    section.body.append(narrow_table(report, links))
-    summary = " ".join(esc(s) for s in sentences(report, found))
+    measured = report.measured()  # a collapsed row is ranked and compared with no other
+    found = pairs(measured)
+    section.body.append(narrow_table(marked(report), links))
+    section.body += collapsed_note(report)
+    summary = " ".join(esc(s) for s in sentences(measured, found))
     section.body.append(f'<div class="summary"><p>{summary}</p></div>')
     if found:
         section.body += ["<h3>Comparisons: test R2 difference over units (a seed with its "
                          "own split): Student-t interval, paired bootstrap (units, then "
                          "recording conditions), P(A&gt;B)</h3>", pairs_table(found)]  # fmt: skip
     return section
+
+
+def marked(report: ReportTable) -> ReportTable:
+    """`report` as its narrow table shows it: a collapsed row's label says so
+    (`ReportRow.collapse_text`) and its mean R2 is left blank, being a constant's."""
+    rows = [replace(r, label=f"{r.label} [{r.collapse_text}]",
+                    record={**r.record, "r2": "", "r2_std": ""}) if r.collapsed else r
+            for r in report.rows]  # fmt: skip
+    return replace(report, rows=rows)
+
+
+def collapsed_note(report: ReportTable) -> list[str]:
+    """A paragraph naming the collapsed rows and what that means (none without any)."""
+    rows = [r for r in report.rows if r.collapsed]
+    if not rows:
+        return []
+    names = "; ".join(f"{named(r)}, {r.collapse_text}" for r in rows)
+    its, row = ("Its", "the row is") if len(rows) == 1 else ("Their", "the rows are")
+    return [f'<p class="stale">Collapsed (test predictions constant: their spread, '
+            f"std(predictions) / std(targets), below {COLLAPSE_SPREAD:g}): {esc(names)}. {its} "
+            f"R2 is a constant's, not a measurement: no mean is shown, and {row} left out of "
+            "the comparisons and the sentences.</p>"]  # fmt: skip
 
 
 def budget_section(report: ReportTable, source: Source, out: Path) -> Section | None:

@@ -2,7 +2,9 @@
 of the same numbers through matplotlib (the fallback, and what a printout shows).
 
 A table's chart has one column per row, in the table's order: the per-seed test R2 as
-points, the mean with its 95% Student-t interval, and the paper's value marked beside it.
+points, the mean with its 95% Student-t interval, and the paper's value marked beside it. A
+collapsed row (`ReportRow.collapsed`: constant test predictions) gets no mean and no
+interval: its seeds are drawn in grey and its tick says `collapsed`.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import pandas as pd
 from bench.report.compare import mean_interval
 from bench.report.runs import ReportTable
 
-OURS, PAPER, SEEDS = "#1f5fa8", "#c0392b", "#7f9fc8"
+OURS, PAPER, SEEDS, COLLAPSED = "#1f5fa8", "#c0392b", "#7f9fc8", "#9e9e9e"
 
 
 def _name(row) -> str:
@@ -35,22 +37,33 @@ def _layout(fig, title: str, y_title: str, height: int = 420) -> None:
                       legend=dict(orientation="h", y=-0.2))  # fmt: skip
 
 
-def _seed_points(report: ReportTable) -> dict[str, list]:
+def _seed_points(report: ReportTable, collapsed: bool = False) -> dict[str, list]:
+    """The per-seed points of the rows that measured something, or (`collapsed`) of the
+    collapsed rows."""
     x, y, text = [], [], []
     for i, row in enumerate(report.rows):
+        if row.collapsed != collapsed:
+            continue
         count = max(len(row.seeds), 1)
         for j, seed in enumerate(row.seeds):
             if math.isfinite(seed.r2):
                 x.append(i - 0.18 + 0.12 * j / count)
                 y.append(seed.r2)
+                mark = "<br>collapsed: constant predictions" if seed.collapsed else ""
                 text.append(f"{_name(row)}<br>seed {seed.seed}: test R2 "
-                            f"{seed.r2:.4f}<br>run {seed.shown_id[:8]}")  # fmt: skip
+                            f"{seed.r2:.4f}{mark}<br>run {seed.shown_id[:8]}")  # fmt: skip
     return {"x": x, "y": y, "text": text}
+
+
+def _ticks(report: ReportTable, newline: str) -> list[str]:
+    return [f"({r.key})" + (f"{newline}collapsed" if r.collapsed else "") for r in report.rows]
 
 
 def _means(report: ReportTable) -> dict[str, list]:
     x, y, up, down, text = [], [], [], [], []
     for i, row in enumerate(report.rows):
+        if row.collapsed:  # a constant's R2: no mean to show as a result
+            continue
         mean, low, high = mean_interval(row.r2s)
         if not math.isfinite(mean):
             mean, low, high = row.value("r2"), math.nan, math.nan
@@ -90,8 +103,14 @@ def table_figure(report: ReportTable):
         fig.add_trace(go.Scatter(x=paper["x"], y=paper["y"], text=paper["text"],
                                  mode="markers", name="paper", hovertemplate=hover,
                                  marker=dict(color=PAPER, size=12, symbol="x")))  # fmt: skip
+    collapsed = _seed_points(report, collapsed=True)
+    if collapsed["x"]:
+        fig.add_trace(go.Scatter(x=collapsed["x"], y=collapsed["y"], text=collapsed["text"],
+                                 mode="markers", name="collapsed (constant predictions)",
+                                 hovertemplate=hover,
+                                 marker=dict(color=COLLAPSED, size=8)))  # fmt: skip
     ticks = list(range(len(report.rows)))
-    fig.update_xaxes(tickvals=ticks, ticktext=[f"({r.key})" for r in report.rows])
+    fig.update_xaxes(tickvals=ticks, ticktext=_ticks(report, "<br>"))
     _layout(fig, f"{report.title}: test R2 per row", "test R2")
     return fig
 
@@ -105,7 +124,11 @@ def table_png(report: ReportTable, path: Path) -> Path:
                 color=OURS, label="mean, 95% interval", capsize=3)  # fmt: skip
     if paper["x"]:
         ax.scatter(paper["x"], paper["y"], color=PAPER, marker="x", s=40, label="paper")
-    ax.set_xticks(range(len(report.rows)), [f"({r.key})" for r in report.rows],
+    collapsed = _seed_points(report, collapsed=True)
+    if collapsed["x"]:
+        ax.scatter(collapsed["x"], collapsed["y"], color=COLLAPSED, s=18,
+                   label="collapsed (constant predictions)")  # fmt: skip
+    ax.set_xticks(range(len(report.rows)), _ticks(report, "\n"),
                   rotation=90 if len(report.rows) > 10 else 0)  # fmt: skip
     ax.set_ylabel("test R2")
     ax.set_title(f"{report.title}: test R2 per row")
@@ -113,22 +136,33 @@ def table_png(report: ReportTable, path: Path) -> Path:
     return _save(fig, path)
 
 
-def heatmap_frame(report: ReportTable) -> pd.DataFrame:
-    """The hold-out table as model x held-out condition (mean test R2)."""
+def heatmap_frame(report: ReportTable, collapsed: bool = False) -> pd.DataFrame:
+    """The hold-out table as model x held-out condition (mean test R2; a collapsed row's
+    cell is empty). `collapsed`: 1.0 where the row collapsed, else 0.0, instead."""
     cells = []
     for row in report.rows:
         model = row.row.model if row.row else row.key.split("-")[0]
         split = (row.row.split if row.row else "") or row.key
         held = split.removeprefix("condition:").replace("=", " ")
-        cells.append((model, held, row.value("r2")))
+        r2 = float("nan") if row.collapsed else row.value("r2")
+        cells.append((model, held, float(row.collapsed) if collapsed else r2))
     frame = pd.DataFrame(cells, columns=["model", "held out", "r2"])
-    return frame.pivot_table(index="model", columns="held out", values="r2", sort=False)
+    return frame.pivot_table(index="model", columns="held out", values="r2", sort=False,
+                             dropna=False)  # fmt: skip
+
+
+def _heatmap_text(report: ReportTable, digits: int) -> list[list[str]]:
+    """Each cell's text: its R2, `collapsed`, or nothing."""
+    grid, marks = heatmap_frame(report), heatmap_frame(report, collapsed=True)
+    return [["collapsed" if m == 1 else ("" if math.isnan(v) else f"{v:.{digits}f}")
+             for v, m in zip(line, flags)]
+            for line, flags in zip(grid.to_numpy(), marks.reindex_like(grid).to_numpy())]  # fmt: skip
 
 
 def heatmap_figure(report: ReportTable):
     go, fig = _figure()
     grid = heatmap_frame(report)
-    text = [[("" if math.isnan(v) else f"{v:.3f}") for v in line] for line in grid.to_numpy()]
+    text = _heatmap_text(report, 3)
     fig.add_trace(go.Heatmap(z=grid.to_numpy(), x=list(grid.columns), y=list(grid.index),
                              text=text, texttemplate="%{text}", colorscale="RdBu", zmid=0,
                              colorbar=dict(title="R2"),
@@ -145,8 +179,9 @@ def heatmap_png(report: ReportTable, path: Path) -> Path:
     image = ax.imshow(grid.to_numpy(), cmap="RdBu", vmin=-1, vmax=1, aspect="auto")
     ax.set_xticks(range(len(grid.columns)), list(grid.columns), rotation=30, ha="right")
     ax.set_yticks(range(len(grid.index)), list(grid.index))
-    for (i, j), value in pd.DataFrame(grid.to_numpy()).stack().items():
-        ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=8)
+    for i, line in enumerate(_heatmap_text(report, 2)):
+        for j, text in enumerate(line):
+            ax.text(j, i, text, ha="center", va="center", fontsize=8)
     fig.colorbar(image, ax=ax, label="test R2")
     ax.set_title(f"{report.title}: test R2")
     return _save(fig, path)

@@ -56,6 +56,14 @@ class SeedRun:
     r2: float
     stored: StoredRun | None = None
     predictions: pd.DataFrame | None = None
+    recorded_collapse: str = ""  # the table CSV's `collapsed` of this seed (true/false/"")
+
+    @property
+    def collapsed(self) -> bool | None:
+        """Whether the seed's run collapsed (constant test predictions, `bench.collapsed`):
+        its stored tag, else what the table recorded; None when neither says."""
+        tag = self.stored.tags.get("bench.collapsed", "") if self.stored is not None else ""
+        return {"true": True, "false": False}.get(tag or self.recorded_collapse)
 
 
 @dataclass
@@ -74,6 +82,24 @@ class ReportRow:
     def r2s(self) -> list[float]:
         return [s.r2 for s in self.seeds if math.isfinite(s.r2)]
 
+    @property
+    def collapsed_seeds(self) -> list[int]:
+        """The seeds whose run collapsed (`SeedRun.collapsed`)."""
+        return [s.seed for s in self.seeds if s.collapsed]
+
+    @property
+    def collapsed(self) -> bool:
+        """Whether any seed collapsed: the row's R2 is then a constant's, not a measurement,
+        and it is compared with no other row (docs/architecture.md, "What a run knows of its
+        collapse")."""
+        return bool(self.collapsed_seeds)
+
+    @property
+    def collapse_text(self) -> str:
+        """`collapsed (3/3 seeds)`, or "" for a row that did not collapse."""
+        count = len(self.collapsed_seeds)
+        return f"collapsed ({count}/{len(self.seeds)} seeds)" if count else ""
+
 
 @dataclass
 class ReportTable:
@@ -88,6 +114,12 @@ class ReportTable:
     def title(self) -> str:
         name = "Hold-out table" if self.number == "holdout" else f"Table {self.number}"
         return name + ("" if self.split == "random" else f" ({self.split} split)")
+
+    def measured(self) -> ReportTable:
+        """This table without its collapsed rows (`ReportRow.collapsed`): what is ranked
+        and compared."""
+        rows = [r for r in self.rows if not r.collapsed]
+        return ReportTable(self.stem, self.number, self.split, self.seeds, self.table, rows)
 
     @property
     def paired(self) -> bool:
@@ -145,12 +177,15 @@ def read_table(path: Path, number: str, split: str, source: Source) -> ReportTab
             row = None
         metric = _r2_metric(table, row)
         runs = []
-        for seed, shown in enumerate((record.get("run_ids") or "").split(";")):
+        ids = (record.get("run_ids") or "").split(";")
+        verdicts = (record.get("collapsed") or "").split(";")  # absent before the verdict
+        for seed, shown in enumerate(ids):
             if not shown:
                 continue
             stored = source.find(shown)
             r2 = float("nan") if stored is None else stored.metrics.get(metric, float("nan"))
-            runs.append(SeedRun(seed, shown, r2, stored))
+            recorded = verdicts[seed] if len(verdicts) == len(ids) else ""
+            runs.append(SeedRun(seed, shown, r2, stored, recorded_collapse=recorded))
         report.rows.append(ReportRow(record["key"], record.get("label", record["key"]),
                                      record, runs, row))  # fmt: skip
     return report

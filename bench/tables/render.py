@@ -20,6 +20,7 @@ from bench.lifecycle.speed import is_loaded
 from bench.recipe.config import Profile
 from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
+from bench.tables.collapse import collapse_columns, collapse_lines, collapsed_cell
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
 from bench.tables.runbook import RowResult, RunBook, order_agreement
 from bench.tables.stops import format_stops, seed_stops, stops_to_columns
@@ -71,6 +72,7 @@ def _record(table: Table, result: RowResult, paper: pd.DataFrame | None, profile
         "training": result.training(),
         **_identity(result),
         **_seed_columns(result),
+        **collapse_columns(result),
     }
     for column in table.columns:
         ours = result.values.get(column.name, _NAN)
@@ -257,7 +259,7 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         else "- A table of ours: the paper has no such table. Only FINISHED MLflow runs enter it."
     )
     lines += [f"- {note}" for note in table.notes]
-    return lines
+    return lines + collapse_lines(results, book)
 
 
 #: Marks an inference time measured with a load average above one per core.
@@ -348,19 +350,17 @@ def _values_table(table: Table, results: list[RowResult], frame: pd.DataFrame) -
         mark = LOADED_MARK if _loaded(result) else ""
         for column in table.columns:
             name, number_format = column.name, column.number_format
-            cell = _cell(record[name], number_format, record.get(f"{name}_std"))
+            collapsed = collapsed_cell(result) if name == "r2" else None  # not a result
+            cell = collapsed or _cell(record[name], number_format, record.get(f"{name}_std"))
             timing = column.metric.startswith("infer_") and cell not in ("—", "")
             cells.append(cell + mark if timing else cell)
-            if column.in_paper:
-                cells += [
-                    _cell(record[f"{name}_paper"], number_format),
-                    _cell(record[f"{name}_diff"], number_format, sign=True),
-                ]
+            if column.in_paper:  # a collapsed row's R2 differs from the paper's by no result
+                diff = _NAN if collapsed else record[f"{name}_diff"]
+                cells += [_cell(record[f"{name}_paper"], number_format),
+                          _cell(diff, number_format, sign=True)]  # fmt: skip
         if leakage:
-            cells += [
-                _cell(record["r2_random"], ".4f"),
-                _cell(record["inflation"], ".4f", sign=True),
-            ]
+            cells += [_cell(record["r2_random"], ".4f"),
+                      _cell(record["inflation"], ".4f", sign=True)]  # fmt: skip
         lines.append(_markdown_row(cells))
     return lines
 
@@ -377,25 +377,21 @@ def _summary_table(table: Table, results: list[RowResult], frame: pd.DataFrame) 
     show_rmse = newton or "rmse" in names
     paper_r2 = r2 is not None and r2.in_paper
     timing = "infer_s" in names
-    head = ["Row", table.label_header]
-    head += [f"{r2.header}"] if r2 is not None else []
-    head += [rmse_head] if show_rmse else []
-    head += ["R2 paper"] if paper_r2 else []
+    head = ["Row", table.label_header, *([r2.header] if r2 is not None else [])]
+    head += ([rmse_head] if show_rmse else []) + (["R2 paper"] if paper_r2 else [])
     head += ["Epochs per seed (how it stopped)"]
     head += ["Inference (ms/sample, batch 32)"] if timing else []
     lines = [_markdown_row(head), "|" + "---|" * len(head)]
     for result, (_, record) in zip(results, frame.iterrows()):
         cells = [result.row.key, result.row.label]
         if r2 is not None:
-            cells.append(_cell(record["r2"], ".3f", record.get("r2_std")))
+            cells.append(collapsed_cell(result) or _cell(record["r2"], ".3f", record.get("r2_std")))
         if show_rmse:
             cells.append(_cell(record[rmse_name], ".3f", record.get(f"{rmse_name}_std")))
         if paper_r2:
             cells.append(_cell(record["r2_paper"], ".3f"))
-        stops = seed_stops(result)
-        shown = format_stops(stops)
-        cells.append(shown if stops else (result.status + (f": {result.reason}"
-                                                            if result.reason else "")))  # fmt: skip
+        stops, why = seed_stops(result), (f": {result.reason}" if result.reason else "")
+        cells.append(format_stops(stops) if stops else result.status + why)
         if timing:
             cell = _cell(record["infer_s"] * 1000, ".2f")
             cells.append(cell + (LOADED_MARK if _loaded(result) and cell != "—" else ""))

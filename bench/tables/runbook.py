@@ -50,6 +50,12 @@ class Attempt:
         return self.run is not None and self.run.info.start_time >= started_ms
 
     @property
+    def collapsed(self) -> bool | None:
+        """The run's verdict (`bench.collapsed`): True (constant test predictions), False, or
+        None when unknown (no run, or a run logged before the verdict existed)."""
+        return {"true": True, "false": False}.get(self.tag("bench.collapsed"))
+
+    @property
     def shown_id(self) -> str | None:
         """The run id a table names (`bench.store.runs_io.original_id`); without a run, the id
         the harness gave (or None)."""
@@ -84,6 +90,11 @@ class RowResult:
     @property
     def finished(self) -> list[Attempt]:
         return [a for a in self.attempts if a.run is not None]
+
+    @property
+    def collapsed_seeds(self) -> list[int]:
+        """The FINISHED seeds whose run collapsed: a row with any is shown as collapsed."""
+        return [a.seed for a in self.finished if a.collapsed]
 
     @property
     def status(self) -> str:
@@ -447,8 +458,10 @@ def order_agreement(
     results: list[RowResult], column: str = "r2"
 ) -> list[tuple[str, str, int, int]]:
     """Neighbouring rows in descending mean `column` order, and in how many of their common
-    seeds the upper row's value is above the lower one's: (upper, lower, holds, seeds)."""
-    ranked = [r for r in results if column in r.values and r.values[column] == r.values[column]]
+    seeds the upper row's value is above the lower one's: (upper, lower, holds, seeds). A
+    collapsed row (`RowResult.collapsed_seeds`) scores a constant: it takes no place."""
+    ranked = [r for r in results if column in r.values and r.values[column] == r.values[column]
+              and not r.collapsed_seeds]  # fmt: skip
     ranked.sort(key=lambda r: r.values[column], reverse=True)
     pairs = []
     for upper, lower in zip(ranked, ranked[1:]):
