@@ -413,11 +413,12 @@ def try_fault(name: str, fault: Callable[[Store], Trial], store: Store) -> Resul
         except Exception as err:
             error = err
             trial = Trial(name, "", f"error: {type(err).__name__}: {err}", False)
+        try:  # counted before the cleanups stop the server a store may be behind
+            after = snapshot(store.uri)
         finally:
             for cleanup in reversed(store.cleanups):
                 with contextlib.suppress(Exception):
                     cleanup()
-        after = snapshot(store.uri)
     return Result(name, trial, store.before, after, losses(store.before, after),
                   time.perf_counter() - start, error)  # fmt: skip
 
