@@ -93,6 +93,9 @@ def test_a_run_read_at_a_budget_has_the_budgets_metrics():
                                  "params": 1000.0}  # fmt: skip
     assert read.data.params["epochs"] == "12" and read.data.tags["bench.read_at_budget"] == "12"
     assert reference.predictions_artifact(read) == "budgets/e12/predictions.csv"
+    assert read.data.tags["bench.collapsed"] == ""  # the budget logged no spread: not known
+    run.data.metrics["budget_12/test_pred_spread"] = 0.0
+    assert reference.BudgetRun(run, 12).data.tags["bench.collapsed"] == "true"
     with pytest.raises(ValueError, match="no test metrics at budget 24"):
         reference.BudgetRun(run, 24)
     assert math.isnan(reference.budget_r2([run], 24)[0])

@@ -29,7 +29,7 @@ from bench.report.bootstrap import (
 )
 from bench.report.compare import mean_interval, pairs, sentences
 from bench.report.page import pairs_table
-from bench.report.runs import StoredRun, read_tables, table_files
+from bench.report.runs import ReportTable, StoredRun, read_tables, table_files
 
 # --------------------------------------------------------------------------- the comparison
 
@@ -286,12 +286,33 @@ def _table_files(tmp_path, with_holdout: bool = True):
 def test_table_files_are_found_in_section_order_with_their_split_and_seeds(tmp_path):
     folder = tmp_path / "p"
     folder.mkdir()
-    for name in ("tableholdout_seeds1", "table2", "table1_grouped", "table1", "tablex", "notes"):
+    for name in ("tableholdout_seeds1", "table2", "table1_grouped", "table1", "tablex", "notes",
+                 "table1_reference", "table1_reference_budget_curve", "table1_paper_setting",
+                 "table1_grouped_reference"):  # fmt: skip
         (folder / f"{name}.csv").write_text("key\n")
     found = [(p.stem, n, split, seeds) for p, n, split, seeds in table_files(folder)]
-    assert found == [("table1", "1", "random", None), ("table1_grouped", "1", "grouped", None),
+    assert found == [("table1", "1", "random", None), ("table1_paper_setting", "1", "random", None),
+                     ("table1_reference", "1", "random", None),
+                     ("table1_grouped", "1", "grouped", None),
+                     ("table1_grouped_reference", "1", "grouped", None),
                      ("table2", "2", "random", None), ("tableholdout_seeds1", "holdout",
                                                        "random", 1)]  # fmt: skip
+    titles = [
+        ReportTable(p.stem, n, split, 3, None).title for p, n, split, _ in table_files(folder)
+    ]
+    assert titles[1:5] == ["Table 1, the paper's setting", "Table 1, at the certified reference",
+                           "Table 1 (grouped split)",
+                           "Table 1, at the certified reference (grouped split)"]  # fmt: skip
+
+
+def test_a_seed_read_from_its_reference_run_has_the_budgets_numbers_and_predictions():
+    stored = StoredRun("r1", "1", {"test_r2": 0.9, "budget_12/test_r2": 0.7,
+                                   "budget_12/test_pred_spread": 0.001}, {"bench.collapsed": "false"})  # fmt: skip
+    read = stored.at_budget(12)
+    assert read.metrics == {"test_r2": 0.7, "test_pred_spread": 0.001}
+    assert read.tags["bench.collapsed"] == "true"  # constant at 12 epochs, not at the end
+    assert read.predictions_artifact == "budgets/e12/predictions.csv"
+    assert stored.predictions_artifact == "predictions.csv"
 
 
 def test_pairs_and_sentences_name_what_is_separated(tmp_path):

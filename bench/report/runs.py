@@ -37,6 +37,18 @@ class StoredRun:
     metrics: dict[str, float]
     tags: dict[str, str]
     start_time: int | None = None  # ms since the epoch
+    predictions_artifact: str = "predictions.csv"
+
+    def at_budget(self, epochs: int) -> StoredRun:
+        """This reference run read at budget `epochs`, as a table read it (its `budgets_read`
+        column): the budget's metrics, verdict and predictions (`bench.tables.reference`)."""
+        from bench.tables.reference import budget_verdict
+
+        prefix = f"budget_{epochs}/"
+        metrics = {k[len(prefix) :]: v for k, v in self.metrics.items() if k.startswith(prefix)}
+        tags = {**self.tags, **budget_verdict(metrics)}
+        return StoredRun(self.run_id, self.experiment_id, metrics, tags, self.start_time,
+                         f"budgets/e{epochs}/predictions.csv")  # fmt: skip
 
 
 class Source(Protocol):
@@ -113,6 +125,7 @@ class ReportTable:
     @property
     def title(self) -> str:
         name = "Hold-out table" if self.number == "holdout" else f"Table {self.number}"
+        name += "".join(f", {v}" for v in variants(self.stem))
         return name + ("" if self.split == "random" else f" ({self.split} split)")
 
     def measured(self) -> ReportTable:
@@ -137,15 +150,30 @@ def _number(text: Any) -> float:
     return value
 
 
+#: The parts of a table file's name that name a variant of it, not a split: `--setting paper`
+#: (`_paper_setting`) and `--reference` (`_reference`); and the budget curve beside the latter.
+VARIANTS = {"paper_setting": "the paper's setting", "reference": "at the certified reference"}
+NOT_TABLES = ("_budget_curve",)
+
+
+def variants(stem: str) -> list[str]:
+    """The variants `stem` names, in words (`VARIANTS`)."""
+    return [words for part, words in VARIANTS.items() if f"_{part}" in stem]
+
+
 def table_files(folder: Path) -> list[tuple[Path, str, str, int | None]]:
-    """The table CSVs of `folder` in section order: (path, number, split, seeds or None)."""
+    """The table CSVs of `folder` in section order: (path, number, split, seeds or None);
+    a variant of a table (`VARIANTS`) is its own entry, with the split its name gives."""
     found = []
     for path in sorted(Path(folder).glob("table*.csv")):
         match = _STEM.fullmatch(path.stem)
-        if match is None or match["number"] not in TABLES:
+        if match is None or match["number"] not in TABLES or path.stem.endswith(NOT_TABLES):
             continue
         split, seeds = "random", None
-        for part in filter(None, match["suffix"].split("_")):
+        suffix = match["suffix"]
+        for part in VARIANTS:
+            suffix = suffix.replace(f"_{part}", "")
+        for part in filter(None, suffix.split("_")):
             if re.fullmatch(r"seeds[0-9]+", part):
                 seeds = int(part[5:])
             elif part.startswith("condition-") and part.count("-") >= 2:
@@ -179,10 +207,14 @@ def read_table(path: Path, number: str, split: str, source: Source) -> ReportTab
         runs = []
         ids = (record.get("run_ids") or "").split(";")
         verdicts = (record.get("collapsed") or "").split(";")  # absent before the verdict
+        budgets = (record.get("budgets_read") or "").split(";")  # read from reference runs
         for seed, shown in enumerate(ids):
             if not shown:
                 continue
             stored = source.find(shown)
+            budget = budgets[seed] if len(budgets) == len(ids) else ""
+            if stored is not None and budget.isdigit():
+                stored = stored.at_budget(int(budget))
             r2 = float("nan") if stored is None else stored.metrics.get(metric, float("nan"))
             recorded = verdicts[seed] if len(verdicts) == len(ids) else ""
             runs.append(SeedRun(seed, shown, r2, stored, recorded_collapse=recorded))
@@ -201,9 +233,10 @@ def load_predictions(tables: list[ReportTable], source: Source) -> None:
             for seed in row.seeds:
                 if seed.stored is None:
                     continue
-                if seed.stored.run_id not in seen:
-                    seen[seed.stored.run_id] = source.predictions(seed.stored)
-                seed.predictions = seen[seed.stored.run_id]
+                key = f"{seed.stored.run_id}:{seed.stored.predictions_artifact}"
+                if key not in seen:
+                    seen[key] = source.predictions(seed.stored)
+                seed.predictions = seen[key]
 
 
 def read_tables(folder: Path, source: Source) -> list[ReportTable]:
@@ -251,7 +284,7 @@ class MlflowSource:
         try:
             with tempfile.TemporaryDirectory() as tmp:
                 path = mlflow.artifacts.download_artifacts(
-                    run_id=run.run_id, artifact_path="predictions.csv", dst_path=tmp
+                    run_id=run.run_id, artifact_path=run.predictions_artifact, dst_path=tmp
                 )
                 return pd.read_csv(path)
         except Exception:  # a run without the artifact compares on no windows

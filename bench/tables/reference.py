@@ -120,9 +120,21 @@ class BudgetRun:
                         if k.startswith(prefix)})  # fmt: skip
         params = {**run.data.params, "epochs": str(epochs), "budgets": "()"}
         tags = {**run.data.tags, "bench.stopped_by": "budget", "bench.read_at_budget": str(epochs)}
+        tags.update(budget_verdict(metrics))
         self.source, self.budget, self.info = run, epochs, run.info
         self.data = SimpleNamespace(metrics=metrics, params=params, tags=tags)
         self.predictions_artifact = f"budgets/e{epochs}/predictions.csv"
+
+
+def budget_verdict(metrics: dict[str, float]) -> dict[str, str]:
+    """`bench.collapsed` of a run read at a budget, from that budget's `test_pred_spread`
+    (`bench.recipe.diagnostics.is_collapsed`); "" (not known) where it logged none."""
+    from bench.recipe.diagnostics import is_collapsed
+
+    spread = metrics.get("test_pred_spread")
+    if spread is None:
+        return {"bench.collapsed": ""}
+    return {"bench.collapsed": "true" if is_collapsed(spread) else "false"}
 
 
 def predictions_artifact(run) -> str:
