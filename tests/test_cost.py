@@ -35,6 +35,21 @@ def test_a_runs_time_is_epochs_of_training_and_validation_plus_test_and_overhead
     warped = cost.StepCost("m", "m", 0.1, 0.125, 0.05, 32, augment_seconds=0.025)
     assert warped.serial_share == pytest.approx(0.1 / 0.125)
     assert (step.step_samples_per_s, step.recipe_samples_per_s) == pytest.approx((320, 256))
+    # A reference run tests again at each budget on the way: 3 more tests of 3 batches.
+    longer = cost.RunCost("m", _step(), 10, 2, 3, epochs=8, budget_tests=3)
+    assert longer.seconds == pytest.approx(8 * 1.35 + 4 * 0.15 + cost.RUN_OVERHEAD_S)
+
+
+def test_a_reference_plan_predicts_each_rows_reference_run(monkeypatch):
+    monkeypatch.setattr(cost, "measure_step", lambda config, label, repeats: _step())
+    monkeypatch.setattr(cost, "_split_sizes", lambda config: (320, 64, 96))
+    plan = cost.plan_tables(["1"], profile="quick", seeds=3, jobs=2, models=["resnet50", "tdl_full"],
+                            reference=True, say=lambda m: None)  # fmt: skip
+    full, tenth = plan.runs["resnet50"], plan.runs["tdl_full train 0.1"]
+    # 96 epochs, tested at 6, 12, 24 and 48 on the way; (f) 960 epochs and 5 budgets before.
+    assert (full.epochs, full.budget_tests) == (96, 4)
+    assert (tenth.epochs, tenth.budget_tests) == (960, 5)
+    assert (full.train_batches, full.eval_batches, full.test_batches) == (10, 2, 3 + 4)
 
 
 def test_the_timing_loop_alternates_its_calls(monkeypatch):

@@ -58,13 +58,15 @@ def run_command(args: argparse.Namespace) -> int:
         before = load_average()
         plan = plan_tables(tables, profile=args.profile, seeds=seeds, jobs=jobs, sets=sets,
                            data=args.data, models=models, expected_epochs=args.expected_epochs,
-                           repeats=args.repeats, say=lambda m: print(m, file=sys.stderr, flush=True))  # fmt: skip
+                           repeats=args.repeats, say=lambda m: print(m, file=sys.stderr, flush=True),
+                           reference=args.reference)  # fmt: skip
         after = load_average()
     except ValueError as err:
         print(f"bench perf train: error: {err}", file=sys.stderr)
         return 2
     settings = _settings(args.profile, sets, data=args.data)
     settings["expected_epochs"] = args.expected_epochs
+    settings["reference"] = args.reference
     text = render(plan, settings=settings, load=(before, after),
                   observed=observed_rates(plan, plan.configs))  # fmt: skip
     print(text)
@@ -117,6 +119,11 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         help="epochs per run (default: the budget, an upper bound)",
     )  # fmt: skip
     parser.add_argument("--repeats", type=at_least(1), default=3, help="timed repeats (median)")
+    parser.add_argument(
+        "--reference", action="store_true",
+        help="predict each row's certified reference run instead (bench table N --reference: "
+        "the profile's last reference budget, each budget tested on the way)",
+    )  # fmt: skip
     parser.add_argument("--write", action="store_true", help="write <out>/<profile>/cost.md")
     parser.add_argument("--write-name", default=None, help="file name instead of cost.md")
     parser.add_argument("--out", default="results")

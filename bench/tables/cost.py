@@ -86,6 +86,7 @@ class RunCost:
     eval_batches: int  # validation batches per epoch
     test_batches: int  # test fold and the Figure 4 trace
     epochs: int
+    budget_tests: int = 0  # budgets tested on the way (a reference run's `budgets`)
 
     @property
     def epoch_seconds(self) -> float:
@@ -94,8 +95,9 @@ class RunCost:
 
     @property
     def seconds(self) -> float:
+        tests = 1 + self.budget_tests  # the end's, and each budget's on the way
         return (self.epochs * self.epoch_seconds
-                + self.test_batches * self.step.eval_batch_seconds + RUN_OVERHEAD_S)  # fmt: skip
+                + tests * self.test_batches * self.step.eval_batch_seconds + RUN_OVERHEAD_S)  # fmt: skip
 
 
 def makespan(durations: Sequence[float], jobs: int, factor: float = SIDE_BY_SIDE_FACTOR) -> float:
@@ -226,14 +228,17 @@ def plan_tables(
     expected_epochs: int | None = None,
     repeats: int = 3,
     say=print,
+    reference: bool = False,
 ) -> TablePlan:
     """Measure every distinct configuration of `tables` (one seed; seeds cost the same) and
-    predict each run's wall time."""
+    predict each run's wall time; with `reference`, of each row's reference run (its longer
+    budget, and the test at each budget on the way: `bench.tables.reference`)."""
     from bench.lifecycle.harness import resolve_config
     from bench.tables.declarations import TABLES
     from bench.tables.runbook import RunBook
 
-    book = RunBook(profile=profile, data=data, split="random", experiment=None, progress=False)
+    book = RunBook(profile=profile, data=data, split="random", experiment=None, progress=False,
+                   reference=reference)  # fmt: skip
     plan = TablePlan(profile, list(tables), seeds, jobs)
     steps: dict[tuple, StepCost] = {}
     sizes: dict[tuple, tuple[int, int, int]] = {}
@@ -262,7 +267,7 @@ def plan_tables(
                 plan.runs[label] = RunCost(label, steps[shape], math.ceil(n_train / batch),
                                            math.ceil(n_val / batch),
                                            math.ceil(n_test / batch) + math.ceil(100 / batch),
-                                           epochs)  # fmt: skip
+                                           epochs, sum(b < epochs for b in config.budgets))  # fmt: skip
             if label not in plan.members[number]:
                 plan.members[number].append(label)
     return plan
@@ -296,9 +301,12 @@ def _render_header(plan: TablePlan, settings: dict, load: tuple[float, float]) -
     import torch
 
     loaded = max(load) > (os.cpu_count() or 1)
-    epochs = ("the budget (an upper bound: the stopping rule usually ends runs earlier)."
+    epochs = ("the budget (an upper bound: a stopping rule set by hand ends runs earlier)."
               if settings.get("expected_epochs") is None
               else f"{settings['expected_epochs']} expected per run.")  # fmt: skip
+    if settings.get("reference"):
+        epochs += (" **Each row's certified reference run** (`--reference`): the profile's last "
+                   "reference budget, the test fold and trace again at each budget on the way.")  # fmt: skip
     return [
         f"# Training cost, {plan.profile} profile",
         "",
