@@ -164,6 +164,7 @@ def test_a_bad_last_row_of_a_declared_table_stops_it_before_training(
     assert trainings == [] and not (bad_store / "out").exists()
 
 
+@pytest.mark.slow  # 11.5 s in the fast tier (.ci/run at 8f58495): over 5 s
 def test_the_check_resolves_each_row_and_seed_once_and_the_rows_reuse_it(bad_store, monkeypatch):
     """Table 5 on smoke: 6 rows of 6 configurations x 2 seeds = 12 resolutions by the
     check, and none again when the rows are trained (12 attempts)."""

@@ -23,6 +23,7 @@ def test_cpu_kernels_names_atens_capability_and_onednns_limit(monkeypatch):
     assert kernels.in_force() == f"aten {aten}; onednn AVX2"
 
 
+@pytest.mark.slow  # 7.4 s (.ci/run at 8f58495): processes started with other kernels
 @pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
                     reason="needs an x86-64 CPU with AVX2")  # fmt: skip
 def test_cpu_kernels_follows_the_capability_aten_was_held_to():
