@@ -85,9 +85,20 @@ def test_the_procedure_is_data_and_another_setting_is_added_by_data():
         tuning.check_procedure(tuning.Procedure({"lr": (1e-3,)}, (), {"lr": 1e-3}))
 
 
-def test_the_default_models_are_table_1s():
-    assert tuning_study.default_models() == ("vgg19", "resnet50", "vgg19_lstm", "resnet50_lstm",
-                                             "c3d_attention_lstm", "tdl_full", "tdl_simplified")  # fmt: skip
+def test_the_default_models_are_those_of_tables_1_and_2():
+    """Table 2's three 3-D models are tuned too: each appears once, after Table 1's models."""
+    assert tuning_study.default_models() == (
+        "vgg19",
+        "resnet50",
+        "vgg19_lstm",
+        "resnet50_lstm",
+        "c3d_attention_lstm",
+        "tdl_full",
+        "tdl_simplified",
+        "c3d_densenet3d",
+        "t3d_efficientnet_b0",
+        "t3d_resnet50",
+    )
 
 
 class _Metric:

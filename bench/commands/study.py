@@ -35,7 +35,7 @@ def register(subparsers) -> None:
                    "report: precision tdl_simplified,resnet50,c3d_attention_lstm; fidelity "
                    "resnet50,c3d_densenet3d,t3d_resnet50,tdl_full,tdl_simplified; budget "
                    "resnet50,c3d_densenet3d,tdl_full,tdl_simplified; tuning every model of "
-                   "Table 1's rows)")  # fmt: skip
+                   "Tables 1 and 2's rows)")  # fmt: skip
     p.add_argument("--max-run-min", type=float, default=60.0,
                    help="precision: a model's bf16 runs are trained only if one is predicted "
                    "under this many minutes (default: %(default)s)")  # fmt: skip

@@ -62,13 +62,14 @@ class Procedure:
     `settings`: each tuned setting and its candidate values (the candidates are their grid);
     `seeds`: the seeds each candidate is trained with; `paper`: the paper's value of each
     tuned setting (the tie-break's anchor and `bench table --setting paper`'s rows);
-    `table`: the table whose rows' models are tuned by default; `score`: the metric logged
-    per epoch that scores a run, read at its best epoch."""
+    `tables`: the tables whose rows' models are tuned by default (Tables 1 and 2: every
+    model the paper compares, so that no row of either runs at a value it was not tuned to);
+    `score`: the metric logged per epoch that scores a run, read at its best epoch."""
 
     settings: Mapping[str, tuple[Any, ...]]
     seeds: tuple[int, ...]
     paper: Mapping[str, Any]
-    table: str = "1"
+    tables: tuple[str, ...] = ("1", "2")
     score: str = "val_r2"
 
     def candidates(self) -> list[Candidate]:

@@ -4,12 +4,12 @@ model as a fourth study, by the studies' own runner (`bench.tables.studies`):
     bench study tuning [--profile quick] [--models a,b] [--jobs N]
     bench study tuning --check          # each committed run current, and the tuned file as chosen
 
-Every model of Table 1's rows (or `--models`) is trained at every candidate of the tuned
-settings (lr 1e-4, 3e-4 and 1e-3) and every declared seed, at the profile's own budget, or
-found in the store (`train_all`: the same run cache and local jobs as the other studies). A
-run's score is its validation R2 at its best epoch (`val_r2` at step `best_epoch`, the
-weights the run keeps); `bench.recipe.tuning.choose` picks each model's candidate from those
-scores alone. The test R2 is shown beside them, for information, and is never read by the
+Every model of the rows of Tables 1 and 2 (or `--models`) is trained at every candidate of
+the tuned settings (lr 1e-4, 3e-4 and 1e-3) and every declared seed, at the profile's own
+budget, or found in the store (`train_all`: the same run cache and local jobs as the other
+studies). A run's score is its validation R2 at its best epoch (`val_r2` at step
+`best_epoch`, the weights the run keeps); `bench.recipe.tuning.choose` picks each model's
+candidate from those scores alone. The test R2 is shown beside them, for information, and is never read by the
 choice.
 
 Writes `results/<profile>/tuning.md` (the procedure in words, every candidate, each model's
@@ -52,8 +52,9 @@ SCORE_COLUMNS = ("seed", "val_r2", "best_epoch", "mean_val_r2", "chosen", "test_
 
 
 def default_models(procedure: Procedure = PROCEDURE) -> tuple[str, ...]:
-    """The models the procedure tunes by default: those of its table's rows, in order."""
-    return tuple(dict.fromkeys(row.model for row in TABLES[procedure.table].rows))
+    """The models the procedure tunes by default: those of its tables' rows, in order."""
+    rows = [row for table in procedure.tables for row in TABLES[table].rows]
+    return tuple(dict.fromkeys(row.model for row in rows))
 
 
 def columns(procedure: Procedure = PROCEDURE) -> tuple[str, ...]:
@@ -138,7 +139,8 @@ def procedure_lines(result: Sweep) -> list[str]:
         "## The procedure (bench/recipe/tuning.py, PROCEDURE)", "",
         f"- Tuned: {grid}: {len(p.candidates())} candidate(s), every combination.",
         f"- Models: {', '.join(result.models)}"
-        + (f" (every model of Table {p.table}'s rows)." if default else " (`--models`)."),
+        + (f" (every model of the rows of Tables {' and '.join(p.tables)})." if default
+           else " (`--models`)."),
         f"- Seeds: {', '.join(map(str, result.seeds))}; every candidate trained at each.",
         f"- Budget: the profile's own, the same for every candidate: {prof.epochs} epochs, "
         f"patience {prof.patience} (min_delta {prof.min_delta}); the candidates differ in the "
