@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 import sys
@@ -196,13 +197,48 @@ def test_reworded_text_keeps_the_fingerprint(fresh_root, relative, old, new):
         ("bench/recipe/config.py", "MAX_WINDOW = 32", "MAX_WINDOW = 33"),
         ("bench/recipe/train.py", "def build_optimizer(config: RunConfig, model: nn.Module)",
          "def build_optimizer(config: RunConfig, net: nn.Module)"),
-        ("bench/recipe/config.py", 'profiles=_every(1e-3)', 'profiles=_every(3e-4)'),
+        ("bench/recipe/evaluate.py", "max_lag: int = 20", "max_lag: int = 21"),
         ("bench/recipe/train.py", "weight_decay=config.weight_decay)",
          "weight_decay=2 * config.weight_decay)"),
     ],
-    ids=["constant", "renamed argument", "default", "operator"],
+    ids=["constant", "renamed argument", "argument default", "operator"],
 )  # fmt: skip
 def test_a_changed_number_name_or_operator_moves_the_fingerprint(fresh_root, relative, old, new):
     base = code_version("tdl_simplified", root=fresh_root)
     _replace(fresh_root / relative, old, new)
     assert code_version("tdl_simplified", root=fresh_root) != base
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ('profiles=_every(1e-3)', 'profiles=_every(3e-4)'),
+        ('profiles={"smoke": 2, "quick": 12, "paper": 200}',
+         'profiles={"smoke": 2, "quick": 24, "paper": 200}'),
+        ('help="Adam\'s weight decay",\n            default=0.0)',
+         'help="Adam\'s weight decay",\n            default=1e-4)'),
+    ],
+    ids=["every profile's lr", "quick's budget", "a setting's default"],
+)  # fmt: skip
+def test_a_settings_value_keeps_the_fingerprint(fresh_root, old, new):
+    """A profile's value of a setting, or its default, reaches a run's hash as the run's own
+    value (every run setting is a field of the configuration hash), not as code: choosing
+    quick's budget from its budget curve stales the quick runs alone, not the reference runs
+    that chose it."""
+    base = code_version("tdl_simplified", root=fresh_root)
+    _replace(fresh_root / "bench/recipe/config.py", old, new)
+    assert code_version("tdl_simplified", root=fresh_root) == base
+
+
+def test_every_setting_that_decides_a_run_is_hashed_as_a_value():
+    """The rule above holds because each setting with a value is a configuration field the
+    hash covers, or one of the settings that choose runs rather than decide one: the
+    synthetic dataset (hashed through the data's name and content), the seeds a table
+    reports, and the budgets a reference run trains to and is read at (its epochs and
+    budgets)."""
+    from bench.recipe.config import NOT_HASHED, REQUIRED, SETTINGS, RunConfig
+
+    hashed = {f.name for f in dataclasses.fields(RunConfig)} - NOT_HASHED
+    valued = {name for name, s in SETTINGS.items() if s.profiles is not None
+              or s.default is not REQUIRED}  # fmt: skip
+    assert valued - hashed - NOT_HASHED == {"synth", "seeds", "reference_budgets"}

@@ -85,6 +85,19 @@ def test_the_procedure_is_data_and_another_setting_is_added_by_data():
         tuning.check_procedure(tuning.Procedure({"lr": (1e-3,)}, (), {"lr": 1e-3}))
 
 
+def test_the_budget_is_the_procedures_where_it_declares_one():
+    # quick's is declared (12 epochs), so choosing quick's own budget again later leaves the
+    # sweep's runs as they are; smoke is not named and trains at its own 2 epochs.
+    assert tuning.PROCEDURE.budget("quick") == 12
+    assert tuning.PROCEDURE.budget("smoke") == 2
+    moved = tuning.Procedure({"lr": (1e-3,)}, (0,), {"lr": 1e-3}, epochs={"smoke": 5})
+    assert (moved.budget("smoke"), moved.budget("quick")) == (5, 12)
+    for bad in ({"quick": 0}, {"quick": 2.5}, {"nightly": 4}):
+        with pytest.raises(ValueError, match="epochs must map profiles"):
+            tuning.check_procedure(tuning.Procedure({"lr": (1e-3,)}, (0,), {"lr": 1e-3},
+                                                    epochs=bad))  # fmt: skip
+
+
 def test_the_default_models_are_those_of_tables_1_and_2():
     """Table 2's three 3-D models are tuned too: each appears once, after Table 1's models."""
     assert tuning_study.default_models() == (
@@ -137,6 +150,7 @@ def test_the_sweep_chooses_on_validation_where_test_disagrees(monkeypatch):
 
     def train_all(profile, wanted, jobs):
         assert profile == "smoke" and jobs == 1
+        assert {s["epochs"] for _, _, s in wanted} == {2}  # the budget is set on every run
         return [{"run_id": f"{m}{s['lr']}", "store_id": f"{m}{s['lr']}", "best_epoch": 1.0,
                  "test_r2": test[m, s["lr"]], "sets": s, "params": {}, "epochs_trained": 2.0,
                  "tags": {"bench.model": m, "bench.seed": str(seed)}} for m, seed, s in wanted]  # fmt: skip
@@ -380,7 +394,7 @@ def test_the_sweep_chooses_each_models_best_validation_score(smoke_sweep):
         assert (f"| {model} | lr={lr:g} | {float(best['val_r2']):.4f} | "
                 f"{float(own[2]['val_r2']):.4f} |") in smoke_sweep["md"]  # fmt: skip
     assert "Test R2 (information only, not used for the choice)" in smoke_sweep["md"]
-    budget = "- Budget: the profile's own, the same for every candidate: 2 epochs"
+    budget = "- Budget: the same for every candidate, 2 epochs (the profile's own), patience 0"
     assert budget in smoke_sweep["md"]
 
 

@@ -18,12 +18,15 @@ the words it says (docs/architecture.md, "The code fingerprint"):
   logging call, the `help=` / `description=` / `epilog=` / `message=` / `msg=` of any call,
   what is assigned to a variable `message` or `msg`, and a `"__doc__"` entry of a dict (the
   docstring of a class made by a call);
+- without the settings' values: the `profiles=` and `default=` of a `Setting(...)`
+  declaration read as `<value>`; a run's value of each setting is hashed as part of its
+  configuration instead, so choosing a profile's budget stales only that profile's runs;
 - neither the files' paths nor their order: the hash is over the sorted normalised trees, and
   a file with no code left (a package's docstring-only `__init__`) adds nothing.
 
-So moving a module (and updating the imports that name it), splitting the text of a message
-or rewording a help text keeps the fingerprint; a changed number, name, operator, default or
-statement moves it.
+So moving a module (and updating the imports that name it), splitting the text of a message,
+rewording a help text or changing a profile's value of a setting keeps the fingerprint; a
+changed number, name, operator, argument default or statement moves it.
 
 Left out, so that editing them never invalidates a run: orchestration and presentation (the
 harness, tracking, tables, figures, the CLI) and the synthetic-data generator, whose output
@@ -95,6 +98,13 @@ _TEXT_NAMES = frozenset({"message", "msg"})
 #: Calls whose positional arguments are text for a reader: `print`, warnings and logging.
 _TEXT_CALLS = frozenset({"print", "warn", "debug", "info", "warning", "error", "exception",
                          "critical"})  # fmt: skip
+#: What a setting's value becomes.
+_VALUE = "<value>"
+#: The keywords of a `Setting(...)` declaration (`bench.recipe.config.SETTINGS`) that hold
+#: values, not code: a profile's value and the default. Every run setting is a field of the
+#: configuration hash, so a run's value of it is hashed as the run's own; a value changed in
+#: one profile then makes stale the runs whose value changed, not every run of every profile.
+_VALUE_KEYWORDS = frozenset({"profiles", "default"})
 
 
 def _is_project_path(name: str | None) -> bool:
@@ -198,6 +208,9 @@ class _CodeOnly(ast.NodeTransformer):
             node.args = [_as_message(arg) for arg in node.args]
         node.keywords = [ast.keyword(k.arg, _as_message(k.value)) if k.arg in _TEXT_KEYWORDS
                          else k for k in node.keywords]  # fmt: skip
+        if name == "Setting":
+            node.keywords = [ast.keyword(k.arg, ast.Constant(_VALUE)) if k.arg in _VALUE_KEYWORDS
+                             else k for k in node.keywords]  # fmt: skip
         return node
 
 

@@ -4,8 +4,10 @@ The procedure (`PROCEDURE`, docs/architecture.md "Tuning") says which settings a
 their candidates, which seeds each candidate is trained with, the score and the rule that
 chooses, and the paper's values of the tuned settings:
 
-- every candidate of a model is trained at the profile's own budget (its epochs, patience
-  and min_delta): the candidates differ in the tuned settings alone;
+- every candidate of a model is trained at the procedure's budget for the profile (quick:
+  12 epochs, declared here, so that a later choice of the profile's own budget from its
+  budget curve leaves the sweep as it is; a profile it does not name: its own epochs), with
+  the profile's patience and min_delta: the candidates differ in the tuned settings alone;
 - the score of a run is its validation R2 at its best epoch, the epoch whose weights the run
   keeps (the lowest validation MSE): the `val_r2` the harness logs at step `best_epoch`;
 - the choice is the candidate with the highest mean score over the declared seeds; a tie
@@ -34,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.recipe.config import PROFILE_NAMES, SETTINGS
+from bench.recipe.config import PROFILE_NAMES, PROFILES, SETTINGS
 
 #: The environment variable naming another tuned file than the committed one.
 TUNED_ENV = "VISFORCE_TUNED"
@@ -64,13 +66,20 @@ class Procedure:
     tuned setting (the tie-break's anchor and `bench table --setting paper`'s rows);
     `tables`: the tables whose rows' models are tuned by default (Tables 1 and 2: every
     model the paper compares, so that no row of either runs at a value it was not tuned to);
-    `score`: the metric logged per epoch that scores a run, read at its best epoch."""
+    `score`: the metric logged per epoch that scores a run, read at its best epoch;
+    `epochs`: the epochs every candidate trains for, per profile (a profile not named: its
+    own budget)."""
 
     settings: Mapping[str, tuple[Any, ...]]
     seeds: tuple[int, ...]
     paper: Mapping[str, Any]
     tables: tuple[str, ...] = ("1", "2")
     score: str = "val_r2"
+    epochs: Mapping[str, int] = field(default_factory=dict)
+
+    def budget(self, profile: str) -> int:
+        """The epochs every candidate of `profile` trains for."""
+        return self.epochs.get(profile, PROFILES[profile].epochs)
 
     def candidates(self) -> list[Candidate]:
         """Every combination of the settings' candidates, the first setting varying slowest."""
@@ -83,6 +92,9 @@ PROCEDURE = Procedure(
     settings={"lr": (1e-4, 3e-4, 1e-3)},
     seeds=(0,),
     paper={"lr": 1e-3},  # Sec. 4.1: Adam at 1e-3 for every model
+    # quick's budget when the sweep was first run; the profile's budget may be chosen
+    # again from the certified reference's budget curve without moving this one.
+    epochs={"quick": 12},
 )
 
 
@@ -93,6 +105,12 @@ def check_procedure(procedure: Procedure) -> None:
     if not procedure.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0
                                   for s in procedure.seeds):  # fmt: skip
         raise ValueError(f"tuning procedure: seeds must be integers >= 0, got {procedure.seeds}")
+    for name, epochs in procedure.epochs.items():
+        whole = isinstance(epochs, int) and not isinstance(epochs, bool)
+        if name not in PROFILE_NAMES or not whole or epochs < 1:
+            raise ValueError(f"tuning procedure: epochs must map profiles "
+                             f"({', '.join(PROFILE_NAMES)}) to integers >= 1, got "
+                             f"{name}: {epochs!r}")  # fmt: skip
     for name, values in procedure.settings.items():
         if name not in TUNABLE:
             raise ValueError(f"tuning procedure: {name} is not tunable; tunable: "

@@ -90,12 +90,14 @@ class Sweep:
 
 def sweep(profile: str, models: tuple[str, ...], seeds: tuple[int, ...], jobs: int | None,
           procedure: Procedure = PROCEDURE) -> Sweep:  # fmt: skip
-    """Train (or find) every model x candidate x seed at the profile's budget, score each
-    run on the validation fold and apply the rule per model."""
+    """Train (or find) every model x candidate x seed at the procedure's budget for the
+    profile (its `epochs`, set on every run so that its hash does not follow the profile's
+    own budget), score each run on the validation fold and apply the rule per model."""
     import mlflow
 
     candidates = procedure.candidates()
-    wanted = [(m, s, dict(c)) for m in models for c in candidates for s in seeds]
+    budget = {"epochs": procedure.budget(profile)}
+    wanted = [(m, s, {**dict(c), **budget}) for m in models for c in candidates for s in seeds]
     found = iter(studies.train_all(profile, wanted, jobs))
     client = mlflow.MlflowClient()
     runs: dict[tuple[str, Candidate], list[dict]] = {}
@@ -142,9 +144,11 @@ def procedure_lines(result: Sweep) -> list[str]:
         + (f" (every model of the rows of Tables {' and '.join(p.tables)})." if default
            else " (`--models`)."),
         f"- Seeds: {', '.join(map(str, result.seeds))}; every candidate trained at each.",
-        f"- Budget: the profile's own, the same for every candidate: {prof.epochs} epochs, "
-        f"patience {prof.patience} (min_delta {prof.min_delta}); the candidates differ in the "
-        "tuned settings alone.",
+        f"- Budget: the same for every candidate, {p.budget(result.profile)} epochs ("
+        + (f"the procedure's for this profile, whose own budget is {prof.epochs}"
+           if result.profile in p.epochs else "the profile's own")
+        + f"), patience {prof.patience} (min_delta {prof.min_delta}); the candidates differ "
+        "in the tuned settings alone.",
         f"- Score: the run's validation R2 at its best epoch (`{p.score}` logged at step "
         "`best_epoch`: the epoch of lowest validation MSE, whose weights the run keeps).",
         "- Rule: the candidate with the highest mean score over the seeds; a tie (means "
@@ -248,8 +252,9 @@ def check_tuning(*, profile: str = "quick", out: Path | str = "results", say=pri
     if not path.is_file():
         return False
     with path.open(newline="", encoding="utf-8") as handle:
-        chosen = {row["model"]: json.loads(row["sets"]) for row in csv.DictReader(handle)
-                  if row.get("chosen") == "yes"}  # fmt: skip
+        chosen = {row["model"]: {k: v for k, v in json.loads(row["sets"]).items()
+                                 if k in PROCEDURE.settings}
+                  for row in csv.DictReader(handle) if row.get("chosen") == "yes"}  # fmt: skip
     file = tuned_path() if tuned_file is None else Path(tuned_file)
     try:
         entries = load_tuned(file).get(profile, {})
