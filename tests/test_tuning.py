@@ -64,6 +64,38 @@ def test_a_candidate_without_a_finite_score_is_never_chosen():
         tuning.choose({LOW: [float("nan")], MID: [float("inf")]}, {"lr": 1e-3})
 
 
+def test_a_collapsed_candidate_is_never_chosen_while_another_learns():
+    paper = {"lr": 1e-3}
+    # VGG19 at quick: 1e-3 collapsed; suppose its constant scored 0.9, above 1e-4's 0.7257.
+    choice = tuning.choose({LOW: [0.7257], MID: [-0.3458], PAPER: [0.9]}, paper, [MID, PAPER])
+    assert choice.candidate == LOW and choice.mean == 0.7257
+    assert choice.collapsed == (MID, PAPER) and not choice.all_collapsed
+    assert choice.reason(paper) == ("highest mean validation score among the candidates that "
+                                    "learn (lr=0.0003, lr=0.001 collapsed)")  # fmt: skip
+    # Every candidate collapsed (VGG19 + LSTM at quick): the paper's value is kept, not the
+    # constant nearest R2 0 (1e-3's -0.00003 here, but 3e-4 at -0.0024 would lose as well).
+    every = tuning.choose({LOW: [-0.0119], MID: [0.0], PAPER: [-0.00003]}, paper,
+                          [LOW, MID, PAPER])  # fmt: skip
+    assert every.candidate == PAPER and every.all_collapsed and every.mean == -0.00003
+    assert every.reason(paper) == ("every candidate collapsed (constant validation "
+                                   "predictions): the one nearest the paper's lr=0.001 kept")  # fmt: skip
+    # Without the paper's value among them: the nearest, 3e-4 (0.52 decades against 1).
+    assert tuning.choose({LOW: [0.0], MID: [-0.5]}, paper, [LOW, MID]).candidate == MID
+    # A learning candidate without a finite score leaves nothing to choose by.
+    with pytest.raises(ValueError, match="no candidate has a finite validation score"):
+        tuning.choose({LOW: [float("nan")], MID: [0.5]}, paper, [MID])
+
+
+def test_a_run_collapsed_on_validation_by_its_spread_at_its_best_epoch():
+    # val_pred_spread per epoch: 0.5, then 0.004 (below COLLAPSE_SPREAD 0.01), then 0.2.
+    client = _Client({"r": {"val_pred_spread": [(0, 0.5), (1, 0.004), (2, 0.2)]}})
+    verdict = [tuning_study.collapsed_on_validation(client, {"store_id": "r", "best_epoch": b})
+               for b in (0.0, 1.0, 2.0, -1.0)]  # fmt: skip
+    assert verdict == [False, True, False, False]  # no improving epoch: no evidence
+    assert not tuning_study.collapsed_on_validation(_Client({"r": {}}),
+                                                    {"store_id": "r", "best_epoch": 1.0})  # fmt: skip
+
+
 def test_the_procedure_is_data_and_another_setting_is_added_by_data():
     assert tuning.PROCEDURE.settings == {"lr": (1e-4, 3e-4, 1e-3)}
     assert tuning.PROCEDURE.candidates() == [LOW, MID, PAPER]
@@ -126,7 +158,7 @@ class _Client:
         self.history = history
 
     def get_metric_history(self, run_id, key):
-        return [_Metric(s, v) for s, v in self.history[run_id][key]]
+        return [_Metric(s, v) for s, v in self.history[run_id].get(key, [])]
 
 
 def test_a_runs_score_is_its_validation_r2_at_its_best_epoch():
@@ -142,7 +174,8 @@ def test_a_runs_score_is_its_validation_r2_at_its_best_epoch():
 
 def test_the_sweep_chooses_on_validation_where_test_disagrees(monkeypatch):
     # Hand-made runs: by test R2, a would take 1e-4 (0.9) and b 1e-3 (0.8); by validation R2
-    # a takes 1e-3 (0.7) and b 3e-4 (0.6). The choice and the CSV follow validation.
+    # a's best is 1e-3 (0.7), but it collapsed on validation (spread 0.002), so a takes 3e-4
+    # (0.2); b takes 3e-4 (0.6). The choice and the CSV follow validation.
     val = {("a", 1e-4): 0.1, ("a", 3e-4): 0.2, ("a", 1e-3): 0.7,
            ("b", 1e-4): 0.3, ("b", 3e-4): 0.6, ("b", 1e-3): 0.5}  # fmt: skip
     test = {("a", 1e-4): 0.9, ("a", 3e-4): 0.3, ("a", 1e-3): 0.2,
@@ -159,16 +192,21 @@ def test_the_sweep_chooses_on_validation_where_test_disagrees(monkeypatch):
 
     monkeypatch.setattr(tuning_study.studies, "train_all", train_all)
     monkeypatch.setattr(mlflow, "MlflowClient", lambda: None)  # no store is read
-    monkeypatch.setattr(tuning_study, "validation_score",
-                        lambda client, run, metric: val[run["tags"]["bench.model"],
-                                                        run["sets"]["lr"]])  # fmt: skip
+
+    def logged(client, run, metric):
+        key = run["tags"]["bench.model"], run["sets"]["lr"]
+        if metric == "val_pred_spread":
+            return 0.002 if key == ("a", 1e-3) else 0.8
+        return val[key]
+
+    monkeypatch.setattr(tuning_study, "validation_score", logged)
     result = tuning_study.sweep("smoke", ("a", "b"), (0,), 1)
-    assert {m: c.values for m, c in result.choices.items()} == {"a": {"lr": 1e-3},
+    assert {m: c.values for m, c in result.choices.items()} == {"a": {"lr": 3e-4},
                                                                 "b": {"lr": 3e-4}}  # fmt: skip
     rows = tuning_study.csv_rows(result)
-    assert [(r["model"], r["lr"], r["chosen"]) for r in rows] == [
-        ("a", 1e-4, ""), ("a", 3e-4, ""), ("a", 1e-3, "yes"),
-        ("b", 1e-4, ""), ("b", 3e-4, "yes"), ("b", 1e-3, ""),
+    assert [(r["model"], r["lr"], r["collapsed"], r["chosen"]) for r in rows] == [
+        ("a", 1e-4, "", ""), ("a", 3e-4, "", "yes"), ("a", 1e-3, "yes", ""),
+        ("b", 1e-4, "", ""), ("b", 3e-4, "", "yes"), ("b", 1e-3, "", ""),
     ]  # fmt: skip
     assert [float(r["test_r2_not_used"]) for r in rows] == [0.9, 0.3, 0.2, 0.1, 0.2, 0.8]
     entries = tuning_study.tuned_entries(result)

@@ -12,7 +12,11 @@ chooses, and the paper's values of the tuned settings:
   keeps (the lowest validation MSE): the `val_r2` the harness logs at step `best_epoch`;
 - the choice is the candidate with the highest mean score over the declared seeds; a tie
   (means within `TIE`) goes to the candidate nearest the paper's values, then to the first
-  declared. The test fold never enters it.
+  declared. A candidate that collapsed on the validation fold (a run whose predictions at
+  its best epoch are constant: `val_pred_spread` below `COLLAPSE_SPREAD`) is never chosen
+  while another learns, whatever its score (a constant's R2 near 0 can beat a learning
+  run's negative one); where every candidate collapsed, the one nearest the paper's values
+  is kept, and the reason says so. The test fold never enters it.
 
 The choice becomes the model's default for that profile: `bench study tuning` writes it to
 the tuned file (`tuned.toml` beside this module, or the file `VISFORCE_TUNED` names),
@@ -31,7 +35,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -158,32 +162,56 @@ class Choice:
     mean: float
     means: dict[Candidate, float] = field(repr=False)
     tied: tuple[Candidate, ...] = ()  # the candidates tied at the best mean (more than one)
+    collapsed: tuple[Candidate, ...] = ()  # the candidates that collapsed (never chosen)
 
     @property
     def values(self) -> dict[str, Any]:
         return dict(self.candidate)
 
+    @property
+    def all_collapsed(self) -> bool:
+        return bool(self.collapsed) and set(self.collapsed) == set(self.means)
+
     def reason(self, paper: Mapping[str, Any]) -> str:
+        if self.all_collapsed:
+            return (f"every candidate collapsed (constant validation predictions): the one "
+                    f"nearest the paper's {describe(tuple(paper.items()))} kept")  # fmt: skip
+        if self.collapsed:
+            names = ", ".join(describe(c) for c in self.collapsed)
+            head = "highest mean validation score" if len(self.tied) < 2 else "a tie"
+            return f"{head} among the candidates that learn ({names} collapsed)"
         if len(self.tied) < 2:
             return "highest mean validation score"
         names = ", ".join(describe(c) for c in self.tied)
         return f"tie of {names}: nearest the paper's {describe(tuple(paper.items()))}"
 
 
-def choose(scores: Mapping[Candidate, Sequence[float]], paper: Mapping[str, Any]) -> Choice:
+def choose(scores: Mapping[Candidate, Sequence[float]], paper: Mapping[str, Any],
+           collapsed: Collection[Candidate] = ()) -> Choice:  # fmt: skip
     """The rule: the candidate with the highest mean score over the seeds; a tie (means
     within `TIE`) goes to the candidate nearest `paper` (`distance`), then to the first in
-    the order of `scores`. Validation scores only: nothing else is given to it. ValueError
-    when no candidate has a finite mean."""
+    the order of `scores`. `collapsed`: the candidates with a run whose validation
+    predictions collapsed, chosen only where every candidate is among them (then the one
+    nearest `paper`, whatever the scores). Validation evidence only: nothing else is given
+    to it. ValueError when no candidate that learns has a finite mean."""
     means = {c: mean_score(s) for c, s in scores.items()}
-    finite = [m for m in means.values() if math.isfinite(m)]
+    order = list(means)
+    down = tuple(c for c in order if c in set(collapsed))
+
+    def nearest(pool: list[Candidate]) -> Candidate:
+        return min(pool, key=lambda c: (distance(c, paper), order.index(c)))
+
+    if down and len(down) == len(order):
+        chosen = nearest(order)
+        return Choice(chosen, means[chosen], means, (), down)
+    finite = [means[c] for c in order if c not in down and math.isfinite(means[c])]
     if not finite:
         raise ValueError("no candidate has a finite validation score to choose by")
     best = max(finite)
-    order = list(means)
-    tied = [c for c in order if math.isfinite(means[c]) and best - means[c] <= TIE]
-    chosen = min(tied, key=lambda c: (distance(c, paper), order.index(c)))
-    return Choice(chosen, means[chosen], means, tuple(tied) if len(tied) > 1 else ())
+    tied = [c for c in order
+            if c not in down and math.isfinite(means[c]) and best - means[c] <= TIE]  # fmt: skip
+    chosen = nearest(tied)
+    return Choice(chosen, means[chosen], means, tuple(tied) if len(tied) > 1 else (), down)
 
 
 def describe(candidate: Candidate) -> str:

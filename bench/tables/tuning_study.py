@@ -30,6 +30,7 @@ from pathlib import Path
 
 from bench.lifecycle.resolve import same_value
 from bench.recipe.config import PROFILES
+from bench.recipe.diagnostics import COLLAPSE_SPREAD, is_collapsed
 from bench.recipe.tuning import (
     PROCEDURE,
     TIE,
@@ -48,7 +49,8 @@ from bench.tables.declarations import TABLES
 
 #: The columns of `tuning.csv` after the tuned settings' own: the run's score and choice
 #: first, then the columns every study's CSV has (`studies.RUN_COLUMNS`).
-SCORE_COLUMNS = ("seed", "val_r2", "best_epoch", "mean_val_r2", "chosen", "test_r2_not_used")
+SCORE_COLUMNS = ("seed", "val_r2", "best_epoch", "mean_val_r2", "collapsed", "chosen",
+                 "test_r2_not_used")  # fmt: skip
 
 
 def default_models(procedure: Procedure = PROCEDURE) -> tuple[str, ...]:
@@ -107,8 +109,20 @@ def sweep(profile: str, models: tuple[str, ...], seeds: tuple[int, ...], jobs: i
             runs[model, candidate] = [next(found) for _ in seeds]
             scores[model, candidate] = [validation_score(client, r, procedure.score)
                                         for r in runs[model, candidate]]  # fmt: skip
-    choices = {m: choose({c: scores[m, c] for c in candidates}, procedure.paper) for m in models}
+    collapsed = {key: any(collapsed_on_validation(client, r) for r in found_runs)
+                 for key, found_runs in runs.items()}  # fmt: skip
+    choices = {m: choose({c: scores[m, c] for c in candidates}, procedure.paper,
+                         [c for c in candidates if collapsed[m, c]])
+               for m in models}  # fmt: skip
     return Sweep(profile, procedure, models, seeds, runs, scores, choices)
+
+
+def collapsed_on_validation(client, run: dict) -> bool:
+    """Whether the run's validation predictions at its best epoch are constant
+    (`val_pred_spread` there below `COLLAPSE_SPREAD`): the validation fold's verdict, so
+    that the choice reads no test prediction. A run without the spread logged (or without
+    an improving epoch) is no evidence of a collapse."""
+    return is_collapsed(validation_score(client, run, "val_pred_spread"))
 
 
 def csv_rows(result: Sweep) -> list[dict]:
@@ -118,13 +132,15 @@ def csv_rows(result: Sweep) -> list[dict]:
     for (model, candidate), runs in result.runs.items():
         chosen = result.choices[model].candidate == candidate
         mean = result.choices[model].means[candidate]
+        down = "yes" if candidate in result.choices[model].collapsed else ""
         base = studies.run_rows(runs, lambda r, c=candidate: f"{r['tags'].get('bench.model')} "
                                 f"{describe(c)}")  # fmt: skip
         for row, run, score in zip(base, runs, result.scores[model, candidate]):
             test_r2 = row.pop("test_r2")
             rows.append({**row, **dict(candidate), "val_r2": repr(score),
                          "best_epoch": f"{run.get('best_epoch', float('nan')):.0f}",
-                         "mean_val_r2": repr(mean), "chosen": "yes" if chosen else "",
+                         "mean_val_r2": repr(mean), "collapsed": down,
+                         "chosen": "yes" if chosen else "",
                          "test_r2_not_used": repr(test_r2)})  # fmt: skip
     return rows
 
@@ -154,7 +170,10 @@ def procedure_lines(result: Sweep) -> list[str]:
         "- Rule: the candidate with the highest mean score over the seeds; a tie (means "
         f"within {TIE:g}) goes to the candidate nearest the paper's values (per setting "
         "|log10(value / paper's)|), then to the first declared. Chosen on the validation "
-        "fold: the test R2 below is for information only and is not used.",
+        "fold: the test R2 below is for information only and is not used. A candidate "
+        "that collapsed (a run's validation predictions at its best epoch constant: "
+        f"`val_pred_spread` below {COLLAPSE_SPREAD:g}) is not chosen while another learns; "
+        "where every candidate collapsed, the one nearest the paper's values is kept.",
         f"- The paper's values: {paper} for every model; `bench table N --setting paper` "
         "renders a table with every row at them.",
     ]  # fmt: skip
@@ -166,18 +185,20 @@ def candidate_lines(result: Sweep) -> list[str]:
     names = list(result.procedure.settings)
     lines = ["## Candidates", "",
              "| Model | " + " | ".join(names) + " | Seed | Validation R2 (best epoch) | Best "
-             "epoch | Mean over seeds | Chosen | Test R2 (information only, not used for the "
-             "choice) | MLflow run id |",
-             "|---|" + "---|" * len(names) + "---|---|---|---|---|---|---|"]  # fmt: skip
+             "epoch | Mean over seeds | Collapsed | Chosen | Test R2 (information only, not "
+             "used for the choice) | MLflow run id |",
+             "|---|" + "---|" * len(names) + "---|---|---|---|---|---|---|---|"]  # fmt: skip
     for (model, candidate), runs in result.runs.items():
         choice = result.choices[model]
         mean = choice.means[candidate]
         mark = "**yes**" if choice.candidate == candidate else ""
+        down = "yes" if candidate in choice.collapsed else ""
         for seed, run, score in zip(result.seeds, runs, result.scores[model, candidate]):
             values = " | ".join(f"{v:g}" if isinstance(v, float) else str(v)
                                 for _, v in candidate)  # fmt: skip
             lines.append(f"| {model} | {values} | {seed} | {score:.4f} | "
-                         f"{run.get('best_epoch', float('nan')):.0f} | {mean:.4f} | {mark} | "
+                         f"{run.get('best_epoch', float('nan')):.0f} | {mean:.4f} | {down} | "
+                         f"{mark} | "
                          f"{run['test_r2']:.4f} | {run['run_id']} |")  # fmt: skip
     return lines
 
