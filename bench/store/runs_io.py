@@ -7,8 +7,8 @@ writes each of them to `results/<profile>/runs/<run id>/`:
   machine's paths and process ids, `MACHINE_TAGS`), the list of exported artifacts, the
   dataset inputs (`bench.store.inputs`);
 - `metrics.csv`: every metric's whole history (`key,value,step,timestamp`);
-- `artifacts/`: `config.json`, `predictions.csv`, `trace.csv` and the split manifest (when
-  small); never weights, logged models or figures, which can be regenerated or retrained;
+- `artifacts/`: `config.json`, `predictions.csv`, `trace.csv`, the split manifest (when
+  small) and a reference run's predictions at each budget (`budgets/e<E>/`); never weights, logged models or figures, which can be regenerated or retrained;
 
 and an `index.csv` (run id, experiment, model, config hash, seed, status, threads).
 
@@ -211,9 +211,11 @@ def _export_run(client, original: str, run, folder: Path, keep_host: bool = Fals
 
 
 def _download_small_artifacts(run, into: Path) -> list[str]:
-    """SMALL_ARTIFACTS and the `split/` folder (if under MAX_SPLIT_BYTES) of `run`, copied
-    into `into`; returns their artifact paths. The run's artifact repository is opened once
-    and asked for each file (a download by run id looks the run up again for every file)."""
+    """SMALL_ARTIFACTS, the `split/` folder (if under MAX_SPLIT_BYTES) and each budget's
+    SMALL_ARTIFACTS (`budgets/e<E>/predictions.csv`, what a reference run read at budget E
+    is rendered from) of `run`, copied into `into`; returns their artifact paths. The run's
+    artifact repository is opened once and asked for each file (a download by run id looks
+    the run up again for every file)."""
     from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 
     repository = get_artifact_repository(run.info.artifact_uri)
@@ -223,6 +225,11 @@ def _download_small_artifacts(run, into: Path) -> list[str]:
         files = [a for a in repository.list_artifacts("split") if not a.is_dir]
         if sum(a.file_size or 0 for a in files) <= MAX_SPLIT_BYTES:
             wanted += [a.path for a in files]
+    if "budgets" in listed and listed["budgets"].is_dir:  # a reference run read at budgets
+        for budget in repository.list_artifacts("budgets"):
+            if budget.is_dir:
+                wanted += [a.path for a in repository.list_artifacts(budget.path)
+                           if not a.is_dir and Path(a.path).name in SMALL_ARTIFACTS]  # fmt: skip
     for path in wanted:  # to into/<artifact path>
         repository.download_artifacts(path, dst_path=str(into))
     return sorted(wanted)
