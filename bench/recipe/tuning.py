@@ -196,7 +196,8 @@ def choose(scores: Mapping[Candidate, Sequence[float]], paper: Mapping[str, Any]
     to it. ValueError when no candidate that learns has a finite mean."""
     means = {c: mean_score(s) for c, s in scores.items()}
     order = list(means)
-    down = tuple(c for c in order if c in set(collapsed))
+    collapsed = set(collapsed)
+    down = tuple(c for c in order if c in collapsed)
 
     def nearest(pool: list[Candidate]) -> Candidate:
         return min(pool, key=lambda c: (distance(c, paper), order.index(c)))
