@@ -32,8 +32,9 @@ from bench.report.build import table_section
 from bench.report.compare import pairs
 from bench.report.runs import StoredRun, read_tables
 from bench.tables.declarations import TABLES
+from bench.tables.ranking import order_agreement
 from bench.tables.render import render_markdown, table_frame
-from bench.tables.runbook import Attempt, RowResult, order_agreement
+from bench.tables.runbook import Attempt, RowResult
 
 matplotlib.use("Agg")  # the PNG fallback of the page's charts, as bench.report.charts draws it
 import matplotlib.pyplot  # noqa: E402, F401

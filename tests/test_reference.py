@@ -146,7 +146,7 @@ def test_bench_table_reference_certifies_rows_and_the_profiles_table_reads_them(
     (store / "toys.toml").write_text(TOYS)
     base = ["--model-file", str(store / "toy_for_reference.py"), "table", "--rows",
             str(store / "toys.toml"), "--profile", "smoke", "--out", "out", "--jobs", "1"]  # fmt: skip
-    assert main([*base, "--reference"]) == 0
+    assert main([*base, "--reference", "--doublings", "0"]) == 0
     folder = store / "out" / "smoke"
     frame = pd.read_csv(folder / "toys_reference.csv").set_index("key")
     assert set(frame["certificate"]) <= {"holds", "fails"}

@@ -22,6 +22,7 @@ from bench.tables.parallel import (
     default_jobs,
     describe_threads,
 )
+from bench.tables.reference import DOUBLINGS
 from bench.tables.regeneration import check, regenerate
 from bench.tables.render import output_suffix
 from bench.tables.runbook import RowResult
@@ -55,22 +56,31 @@ def _parallel_options(args: argparse.Namespace) -> ParallelOptions | None:
     )
 
 
+def _which_table(args: argparse.Namespace) -> None:
+    """Set `args.which` from `--rows FILE.toml` (declared for this command and rendered like
+    the rest) or check it is given; ValueError otherwise."""
+    if args.rows is not None:
+        if args.which is not None:
+            raise ValueError(f"--rows: give either a table ({args.which}) or --rows, not both")
+        custom = load_rows_table(args.rows)
+        TABLES[custom.number] = custom
+        args.which = custom.number
+    elif args.which is None:
+        raise ValueError("expected a table (1..5, all, holdout) or --rows FILE.toml")
+
+
 def _command(args: argparse.Namespace) -> int:
     failed: list[str] = []
     try:
-        if args.rows is not None:
-            if args.which is not None:
-                raise ValueError(f"--rows: give either a table ({args.which}) or --rows, not both")
-            custom = load_rows_table(args.rows)
-            TABLES[custom.number] = custom  # declared for this command, rendered like the rest
-            args.which = custom.number
-        elif args.which is None:
-            raise ValueError("expected a table (1..5, all, holdout) or --rows FILE.toml")
+        _which_table(args)
         if args.check:
             return _check_command(args)
         if args.from_dir is not None and args.threads is None:
             args.threads = export_threads(Path(args.from_dir))  # the exported runs' count
-        parallel = None if args.from_dir is not None else _parallel_options(args)
+        if args.no_train and args.jobs is not None:
+            raise ValueError("--jobs: nothing is trained with --no-train")
+        rendering_only = args.from_dir is not None or args.no_train  # --from trains nothing
+        parallel = None if rendering_only else _parallel_options(args)
         print(describe_threads(parallel, args.threads, args.profile), flush=True)
     except ValueError as err:
         print(f"bench table: error: {err}", file=sys.stderr)
@@ -93,8 +103,8 @@ def _command(args: argparse.Namespace) -> int:
         target = regenerate(args.which, profile=args.profile, data=args.data, seeds=args.seeds,
                             split=args.split, experiment=args.experiment, out_dir=Path(args.out),
                             on_table=show, threads=args.threads, parallel=parallel,
-                            train=args.from_dir is None, setting=args.setting,
-                            reference=args.reference)  # fmt: skip
+                            train=not (args.from_dir or args.no_train), setting=args.setting,
+                            reference=args.reference, doublings=args.doublings)  # fmt: skip
     except (SubmissionError, ValueError) as err:
         print(f"bench table: error: {err}", file=sys.stderr)
         return 2
@@ -169,6 +179,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "paper: every row at the paper's setting (lr 1e-3), written as "
         "<out>/<profile>/tableN_paper_setting.csv and .md (no figures)",
     )
+    _register_reference(parser)
+    _register_modes(parser)
+    _register_parallel(parser)
+    parser.set_defaults(func=_command)
+
+
+def _register_reference(parser: argparse.ArgumentParser) -> None:
+    """`--reference` and `--doublings N`: every row as its certified reference run."""
     parser.add_argument(
         "--reference",
         action="store_true",
@@ -179,9 +197,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(tableN_reference_budget_curve.csv). Without it, a row whose reference run is in "
         "the store is read from it at the profile's budget instead of being trained",
     )
-    _register_modes(parser)
-    _register_parallel(parser)
-    parser.set_defaults(func=_command)
+    parser.add_argument(
+        "--doublings",
+        type=at_least(0),
+        default=DOUBLINGS,
+        metavar="N",
+        help="with --reference: a row whose certificate fails is trained again to twice "
+        f"the budget (quick: 192 epochs, then 384), at most N times (default {DOUBLINGS}; "
+        "0: never); its budgets hold the shorter run's, which it reads as to the last digit",
+    )
 
 
 def _register_modes(parser: argparse.ArgumentParser) -> None:
@@ -202,6 +226,13 @@ def _register_modes(parser: argparse.ArgumentParser) -> None:
         help="render from a `bench runs export` folder (e.g. results/<profile>/runs), "
         "imported into a temporary store, training nothing: a row without a run is missing. "
         "Default --threads: the exported runs' count",
+    )
+    parser.add_argument(
+        "--no-train",
+        action="store_true",
+        help="render from the runs in the store only, training nothing: a row without a "
+        "FINISHED run is missing; at --reference, each row at its longest reference with "
+        "every seed",
     )
     parser.add_argument(
         "--threads",

@@ -5,7 +5,7 @@ the R2 of a constant, not a measurement.
 A row with any such seed reads `collapsed (k/n seeds)` in the Markdown instead of its R2
 (the CSV keeps the R2, with the per-seed `collapsed` and the row's `collapsed_seeds`), the
 header lists it with the evidence its runs logged at their best epoch, and it takes no place
-in the order lines (`bench.tables.runbook.order_agreement`). A run logged before the verdict
+in the order lines (`bench.tables.ranking.order_agreement`). A run logged before the verdict
 existed has no tag: its seed is neither, and the header says how many there are.
 """
 

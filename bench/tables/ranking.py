@@ -1,7 +1,8 @@
 """Rankings compared: Kendall's tau between two orders or two scorings of the same models
 (`scipy.stats.kendalltau`), and how a reference ranks models against a profile's ranking.
 The one place that ranks: the studies (`bench.tables.studies`) and the results page's
-comparison with the paper's order (`bench.report.compare`) both use it."""
+comparison with the paper's order (`bench.report.compare`) both use it; and how often a
+table's neighbouring rows keep their order seed by seed (`order_agreement`)."""
 
 from __future__ import annotations
 
@@ -65,3 +66,18 @@ def compare_rankings(quick: dict[str, list[float]], reference: dict[str, list[fl
     return {"per_seed": per_seed, "means": scores_tau(q_mean, r_mean),
             "gaps": {m: r_mean[m] - q_mean[m] for m in models}, "spread": spread,
             "flips": flips, "quick_mean": q_mean, "reference_mean": r_mean}  # fmt: skip
+
+
+def order_agreement(results: list, column: str = "r2") -> list[tuple[str, str, int, int]]:
+    """Neighbouring rows in descending mean `column` order, and in how many of their common
+    seeds the upper row's value is above the lower one's: (upper, lower, holds, seeds). A
+    collapsed row (`bench.tables.runbook.RowResult.collapsed_seeds`) scores a constant: it takes no place."""
+    ranked = [r for r in results if column in r.values and r.values[column] == r.values[column]
+              and not r.collapsed_seeds]  # fmt: skip
+    ranked.sort(key=lambda r: r.values[column], reverse=True)
+    pairs = []
+    for upper, lower in zip(ranked, ranked[1:]):
+        seeds = sorted(set(upper.per_seed) & set(lower.per_seed))
+        holds = sum(upper.per_seed[s][column] > lower.per_seed[s][column] for s in seeds)
+        pairs.append((upper.row.key, lower.row.key, holds, len(seeds)))
+    return pairs

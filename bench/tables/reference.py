@@ -10,7 +10,10 @@ reference run is the run trained for E epochs, to the last digit (tests/test_bud
 - the ranking's budget curve (Kendall's tau of each budget's ranking against the final
   one) comes from the same runs (`budget_curve`);
 - each row carries its certificate (`certificate`): the last doubling of the budget moved
-  the seed-mean test R2 by less than the row's seed spread at the final budget.
+  the seed-mean test R2 by less than the row's seed spread at the final budget. A row whose
+  certificate fails is trained again to twice the budget (`reference_doublings`, at most
+  `DOUBLINGS` times): the longer run's budgets hold every shorter one's, so at each of them
+  it reads as the shorter run, to the last digit, and only the certificate moves on.
 
 The data-efficiency row (Table 1 (f), a tenth of the targets) takes as many optimiser
 steps as a full row, its budgets scaled by 1 / train_fraction, so that it measures data,
@@ -27,6 +30,9 @@ from types import SimpleNamespace
 #: A profile's reference budgets are its setting `reference_budgets` (quick: 6 to 96 epochs,
 #: the last eight times its budget: resnet50 seed 0 still gained 0.030 test R2 from 48 to 96
 #: epochs on the early-stopped recipe).
+#: How many times a row whose certificate fails has its reference trained again, to twice
+#: the budget (quick: to 192, then 384 epochs); `bench table --reference --doublings N`.
+DOUBLINGS = 2
 #: With one seed there is no seed spread: the last doubling must then move the test R2 by
 #: less than this.
 ONE_SEED_TOLERANCE = 0.01
@@ -43,11 +49,13 @@ def base_budgets(profile: str) -> tuple[int, ...]:
     return tuple(PROFILES[profile].reference_budgets)
 
 
-def row_budgets(config) -> tuple[int, ...]:
+def row_budgets(config, doublings: int = 0) -> tuple[int, ...]:
     """The budgets of `config`'s reference run: its profile's, scaled by 1 / train_fraction
-    (`scale`), with its own budget among them so that its table can be read."""
+    (`scale`), with its own budget among them so that its table can be read, and the last
+    doubled `doublings` times (a reference trained on because its certificate failed)."""
     factor = scale(config)
-    return tuple(sorted({b * factor for b in base_budgets(config.profile)} | {config.epochs}))
+    budgets = sorted({b * factor for b in base_budgets(config.profile)} | {config.epochs})
+    return (*budgets, *(budgets[-1] * 2**k for k in range(1, doublings + 1)))
 
 
 def readable(config) -> str | None:
@@ -62,42 +70,78 @@ def readable(config) -> str | None:
     return None
 
 
-def reference_config(config):
+def reference_config(config, doublings: int = 0):
     """`config`'s reference run configuration (the same with the budget of `row_budgets`),
     or None where `readable` refuses or `config` is no `RunConfig` (a test's stand-in)."""
     if not hasattr(config, "budgets") or readable(config) is not None:
         return None
-    budgets = row_budgets(config)
+    budgets = row_budgets(config, doublings)
     return dataclasses.replace(config, epochs=budgets[-1], budgets=budgets)
 
 
-def as_reference(config):
+def as_reference(config, doublings: int = 0):
     """`reference_config` of `config`; ValueError, saying why, where it has none."""
-    found = reference_config(config)
+    found = reference_config(config, doublings)
     if found is None:
         raise ValueError(f"{config.model}: no reference run: {readable(config)}")
     return found
 
 
-def reference_sets(config) -> dict[str, object]:
+def reference_sets(config, doublings: int = 0) -> dict[str, object]:
     """The `--set` pairs that turn `config` into its reference run's configuration (what a
     job or a command line resolves it from): `{"epochs": 96, "budgets": "6,12,24,48,96"}`."""
-    found = as_reference(config)
+    found = as_reference(config, doublings)
     return {"epochs": found.epochs, "budgets": ",".join(str(b) for b in found.budgets)}
 
 
 def read_at_budget(config, experiment: str | None = None) -> BudgetRun | None:
     """`config`'s reference run read at `config.epochs` (`BudgetRun`), when the store holds
-    a FINISHED one that logged that budget; None otherwise (nothing is trained)."""
+    a FINISHED one that logged that budget, the shortest first (a doubled reference reads
+    the same at that budget); None otherwise (nothing is trained)."""
     from bench.lifecycle import identity
 
-    longer = reference_config(config)
-    if longer is None:
-        return None
-    run = identity.find_run(longer, experiment=experiment)
-    if run is None or not has_budget(run, config.epochs):
-        return None
-    return BudgetRun(run, config.epochs)
+    for doublings in range(DOUBLINGS + 1):
+        longer = reference_config(config, doublings)
+        if longer is None:
+            return None
+        run = identity.find_run(longer, experiment=experiment)
+        if run is not None and has_budget(run, config.epochs):
+            return BudgetRun(run, config.epochs)
+    return None
+
+
+def reference_doublings(configs: list, most: int, train: bool, experiment=None) -> int:
+    """How many times the reference of a row (`configs`: its configuration at each seed) is
+    doubled. Training (`train`): the first level whose runs are not all FINISHED (to train),
+    or whose certificate holds, or that has a collapsed run (more epochs do not mend it);
+    `most` at most. Reading only: the longest level with every seed FINISHED (0 without)."""
+    from bench.lifecycle import identity
+
+    levels = []
+    for doublings in range(most + 1):
+        longer = [as_reference(config, doublings) for config in configs]
+        runs = [identity.find_run(c, experiment=experiment) for c in longer]
+        levels.append(all(run is not None for run in runs))
+        if not train:
+            continue
+        if not levels[-1] or doublings == most or any(collapsed(run) for run in runs):
+            return doublings
+        found = certificate(runs, longer[0].budgets)
+        if found is None or found.holds:
+            return doublings
+    complete = [k for k, ok in enumerate(levels) if ok]
+    return complete[-1] if complete else 0
+
+
+def trained_lengths(runs: list) -> str:
+    """The epochs reference runs trained for, in words: `96 epochs`, `96 or 192 epochs`."""
+    found = sorted({int(run.data.params["epochs"]) for run in runs if "epochs" in run.data.params})
+    return " or ".join(str(e) for e in found) + " epochs" if found else "its reference budget"
+
+
+def collapsed(run) -> bool:
+    """Whether the FINISHED `run` was found collapsed (its predictions a constant)."""
+    return run.data.tags.get("bench.collapsed") == "true"
 
 
 def has_budget(run, epochs: int) -> bool:
@@ -255,7 +299,7 @@ def table_curve(book, results: list) -> list[dict]:
         finished = result.finished
         if not finished or len(finished) != len(result.attempts) or len(seeds) != 1:
             continue
-        if any(a.run.data.tags.get("bench.collapsed") == "true" for a in finished):
+        if any(collapsed(a.run) for a in finished):
             continue
         rows[result.row.key] = ([a.run for a in finished], scale(book.config(result.row, 0)))
     if len(rows) < 2:
@@ -269,7 +313,8 @@ def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
     lines = ["", "## Convergence certificate", "",
              "Certified when the last doubling of the budget moved the seed-mean test R2 by "
              f"less than the row's seed spread at the final budget (one seed: by less than "
-             f"{ONE_SEED_TOLERANCE}).", ""]  # fmt: skip
+             f"{ONE_SEED_TOLERANCE}); a row that fails is trained again to twice its budget, "
+             f"at most {book.doublings} times, and its row shows that longer run.", ""]  # fmt: skip
     for result in results:
         cert = row_certificate(book, result)
         lines.append(f"- {result.row.key} {result.row.label}: "

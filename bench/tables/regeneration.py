@@ -20,7 +20,12 @@ from bench.tables.parallel import (
     table_threads,
     train_missing,
 )
-from bench.tables.reference import certificate_columns, reference_lines, table_curve
+from bench.tables.reference import (
+    DOUBLINGS,
+    certificate_columns,
+    reference_lines,
+    table_curve,
+)
 from bench.tables.render import made_line, output_suffix, render_markdown, table_frame
 from bench.tables.runbook import RowResult, RunBook, check_rows, collect
 
@@ -98,6 +103,7 @@ def regenerate(
     train: bool = True,
     setting: str = "tuned",
     reference: bool = False,
+    doublings: int = DOUBLINGS,
 ) -> Path:
     """Train the missing rows of Table `table` ("1".."5" or "all") and write its files.
 
@@ -118,30 +124,52 @@ def regenerate(
     every row at the paper's (`at_setting`), written as `tableN_paper_setting{suffix}.*`
     and without the figures, which are the tuned Table 1 (h) run's. `reference`: every row
     is its reference run (`bench.tables.reference`), trained to the profile's last reference
-    budget, as `tableN_reference{suffix}.*` with its certificates and the budget curve.
-    """
+    budget, as `tableN_reference{suffix}.*` with its certificates and the budget curve,
+    doubled up to `doublings` times where a certificate fails (`reference_doublings`)."""
     started = time.monotonic()
     numbers, tables = _tables_at(table, profile, setting)
     seeds = _seeds(profile, seeds)
     if parallel is not None and not train:
         raise ValueError("--jobs: nothing is trained when rendering from stored runs only")
     threads = table_threads(parallel, threads, profile)
-    book = RunBook(profile=profile, data=data, split=split, experiment=experiment,
-                   progress=progress, threads=threads, train=train, reference=reference)  # fmt: skip
+    book = RunBook(profile=profile, data=data, split=split, experiment=experiment, progress=progress,
+                   threads=threads, train=train, reference=reference,
+                   doublings=doublings if reference else 0, seeds=seeds)  # fmt: skip
     check_rows(book, tables, seeds)  # before any job or training
-    if parallel is not None:
-        train_missing(book, tables, seeds, parallel, threads)
+    if train:
+        _train(book, tables, seeds, parallel, threads)
     folder = Path(out_dir) / profile
     suffix = output_suffix(split, seeds, PROFILES[profile].seeds) + ("_reference" * reference)
+    last = _write_tables(book, tables, seeds, folder, suffix, started, on_table)
+    if "1" in numbers and setting == "tuned" and not reference:
+        write_figures(book, folder, suffix)
+        write_budget_figure(book, folder, suffix)
+    return folder if table == "all" else last
+
+
+def _write_tables(book, tables, seeds, folder, suffix, started, on_table) -> Path:
+    """Write each table's files (`_regenerate_table`), calling `on_table` after each; the
+    last Markdown file (the folder where there is none)."""
     last = folder
     for table_at in tables:
         last, results = _regenerate_table(book, table_at, seeds, folder, suffix, started)
         if on_table is not None:
             on_table(last, results)
-    if "1" in numbers and setting == "tuned" and not reference:
-        write_figures(book, folder, suffix)
-        write_budget_figure(book, folder, suffix)
-    return folder if table == "all" else last
+    return last
+
+
+def _train(book: RunBook, tables: list[Table], seeds: int, parallel, threads) -> None:
+    """Train what the tables lack before they render: as jobs (`parallel`), or here where a
+    reference row may be doubled (the rendering trains the rest); then, at the reference,
+    once more for each row whose certificate failed, at twice its budget (`RunBook.deepen`)."""
+    while True:
+        if parallel is not None:
+            train_missing(book, tables, seeds, parallel, threads)
+        elif book.doublings:
+            for table in tables:
+                collect(book, table, seeds)
+        if not book.doublings or not book.deepen():
+            return
 
 
 def check(
@@ -248,7 +276,7 @@ def _check_row(
         count = int(counts[seed]) if counts[seed].isdigit() else threads
         try:
             budget = int(read[seed]) if read[seed].isdigit() else None
-            now, data_hash, code = book(count).current_hash(row, seed, budget)
+            now, data_hash, code = _current_hash(book(count), row, seed, budget, chash)
         except Exception as err:  # a row that no longer resolves is stale, not a crash
             problems.append(f"seed {seed}: its configuration does not resolve now "
                             f"({type(err).__name__}: {err})")  # fmt: skip
@@ -260,6 +288,15 @@ def _check_row(
         if other:
             problems.append(f"seed {seed}: {other}")
     return (False, f"stale ({'; '.join(problems)})") if problems else (True, "current")
+
+
+def _current_hash(book: RunBook, row, seed: int, budget: int | None, committed: str):
+    """`RunBook.current_hash` of a committed row's seed: of its reference run where it is read
+    from one or is one, at the level of doubling that matches `committed` (else the first)."""
+    if budget is None and not book.reference:
+        return book.current_hash(row, seed)
+    found = [book.current_hash(row, seed, budget, k) for k in range(DOUBLINGS + 1)]
+    return next((f for f in found if f[0] == committed), found[0])
 
 
 def other_kernels(recorded: str, cpu_isa: str) -> str | None:

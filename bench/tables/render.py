@@ -22,7 +22,9 @@ from bench.recipe.profiles_text import PROFILE_DESCRIPTIONS
 from bench.store.tracking import experiment_name, git_commit
 from bench.tables.collapse import collapse_columns, collapse_lines, collapsed_cell
 from bench.tables.declarations import PAPER_DIR, TABLES, Table
-from bench.tables.runbook import RowResult, RunBook, order_agreement
+from bench.tables.ranking import order_agreement
+from bench.tables.reference import trained_lengths
+from bench.tables.runbook import RowResult, RunBook
 from bench.tables.stops import format_stops, seed_stops, stops_to_columns
 
 _NAN = float("nan")
@@ -192,20 +194,20 @@ def _one_or_mixed(values: list[str]) -> str:
     return unique[0] if len(unique) == 1 else "mixed: " + ", ".join(unique)
 
 
-def _scale_warning(profile: Profile) -> list[str]:
-    """The header's warning for a profile other than the paper's scale."""
+def _scale_warning(profile: Profile, lengths: str | None = None) -> list[str]:
+    """The header's warning for a profile other than the paper's scale; `lengths`: at the
+    certified reference, the epochs its runs trained for (`trained_lengths`)."""
     if profile.name == "paper":
         return []
-    return [
-        f"> **NOT the paper's scale.** Our columns come from the reduced `{profile.name}` "
-        f"profile ({PROFILE_DESCRIPTIONS[profile.name]}: {profile.image_size}x"
-        f"{profile.image_size} images, "
-        f"width {profile.width}, {profile.epochs} epochs, batch {profile.batch_size}). The "
-        "paper's columns are the paper's own numbers, at its scale (112x112, full width, "
-        "200 epochs, 400,000 real images, an RTX 2080 Ti) and on its data. Compare trends, "
-        "not digits.",
-        "",
-    ]
+    described = (PROFILE_DESCRIPTIONS[profile.name] if lengths is None else
+                 f"at its certified reference: every seed of a row trained with no stopping "
+                 f"rule to {lengths} and tested at each budget on the way")  # fmt: skip
+    return [f"> **NOT the paper's scale.** Our columns come from the reduced `{profile.name}` "
+            f"profile ({described}: {profile.image_size}x{profile.image_size} images, width "
+            f"{profile.width}, {lengths or f'{profile.epochs} epochs'}, batch "
+            f"{profile.batch_size}). The paper's columns are the paper's own numbers, at its "
+            "scale (112x112, full width, 200 epochs, 400,000 real images, an RTX 2080 Ti) and "
+            "on its data. Compare trends, not digits.", ""]  # fmt: skip
 
 
 def _split_hashes(results: list[RowResult]) -> str:
@@ -225,7 +227,8 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         return _one_or_mixed([run.data.tags.get(name, "") for run in runs])
 
     lines = [f"# Table {table.number} ({profile.name} profile): {table.caption}", ""]
-    lines += _scale_warning(profile)
+    lengths = trained_lengths(runs) if getattr(book, "reference", False) else None
+    lines += _scale_warning(profile, lengths)
     lines += [
         f"- Profile: `{profile.name}` (image {profile.image_size}, width {profile.width}, "
         f"batch {profile.batch_size}, lr {profile.lr}, schedule {profile.schedule}, target "
@@ -233,8 +236,9 @@ def _header(table: Table, results: list[RowResult], book: RunBook, seeds: int) -
         + (
             f"validation MSE has not improved by more than {profile.min_delta} for "
             f"{profile.patience} epochs (the rule) or after {profile.epochs} epochs (the budget)"
-            if profile.patience
-            else f"its budget of {profile.epochs} epochs is spent (no stopping rule)"
+            if profile.patience and lengths is None
+            else f"its budget of {lengths or f'{profile.epochs} epochs'} is spent (no stopping "
+            "rule)"
         ),
         f"- Dataset: {tag('bench.data_name')} (hash {tag('bench.data_hash')})",
         f"- Split: {_split_line(book.split, results)} (protocol tag {tag('bench.split')}; "

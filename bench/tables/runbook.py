@@ -19,7 +19,7 @@ import pandas as pd
 from bench.recipe.config import PROFILES
 from bench.store.runs_io import original_id
 from bench.tables.declarations import Row, Table
-from bench.tables.reference import read_at_budget, reference_sets
+from bench.tables.reference import read_at_budget, reference_doublings, reference_sets
 
 # `bench.lifecycle.harness` and `bench.lifecycle.identity` are imported in the functions
 # that call them: they load torch and the recipe, which importing the tables (for every
@@ -135,6 +135,8 @@ class RunBook:
         threads: int | None = None,
         train: bool = True,
         reference: bool = False,
+        doublings: int = 0,
+        seeds: int = 1,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"--profile: unknown profile {profile!r}; known: {list(PROFILES)}")
@@ -151,6 +153,10 @@ class RunBook:
         # reference's budget; False: a row is read from its reference run at the profile's
         # budget where that run is in the store, and trained itself where not.
         self.reference = reference
+        # At the reference: how many times a row whose certificate fails is trained again to
+        # twice the budget (`bench.tables.reference.reference_doublings`), over `seeds` seeds.
+        self.doublings, self.seeds = doublings, seeds
+        self._levels: dict[str, tuple[dict, int]] = {}  # by a row's arguments
         # When this regeneration began (ms since the epoch, as MLflow's start times): a run
         # that started later was trained by it, in this process or as one of its jobs.
         self.started_ms = time.time() * 1000
@@ -185,20 +191,51 @@ class RunBook:
         return self._config(row, row.run_sets(self.profile), seed, row.split or self.split)
 
     def _arguments(
-        self, row: Row, sets: dict[str, Any], seed: int, split: str, reference: bool = False
-    ) -> dict:
+        self, row: Row, sets: dict[str, Any], seed: int, split: str, reference: bool = False,
+        doublings: int | None = None,
+    ) -> dict:  # fmt: skip
         """The keyword arguments of `resolve_config` for `row` at `seed`, the book's
         `threads` (when given) among its `sets`; for a book at the reference (or with
-        `reference`), those of the row's reference run (ValueError where it has none)."""
+        `reference`), those of the row's reference run (ValueError where it has none),
+        doubled `doublings` times (None: as often as `level` says)."""
         from bench.lifecycle import harness
 
         sets = dict(sets) if self.threads is None else {**sets, "threads": self.threads}
         arguments = dict(model=row.model, profile=self.profile.name, data=self.data,
                          window=row.window, split=split, seed=seed, sets=sets)  # fmt: skip
         if self.reference or reference:
-            longer = reference_sets(harness.resolve_config(**arguments))
+            if doublings is None:
+                doublings = self.level(arguments)
+            longer = reference_sets(harness.resolve_config(**arguments), doublings)
             arguments["sets"] = {**sets, **longer}
         return arguments
+
+    def level(self, arguments: dict) -> int:
+        """How many times the reference of the row of `arguments` is doubled now, from the
+        runs in the store (`reference_doublings`); 0 where the book doubles none."""
+        from bench.lifecycle import harness
+
+        if not self.doublings:
+            return 0
+        key = repr(sorted((k, v) for k, v in arguments.items() if k != "seed"))
+        if key not in self._levels:
+            configs = [harness.resolve_config(**{**arguments, "seed": seed})
+                       for seed in range(self.seeds)]  # fmt: skip
+            self._levels[key] = (dict(arguments), reference_doublings(
+                configs, self.doublings, self.train, self.experiment))  # fmt: skip
+        return self._levels[key][1]
+
+    def deepen(self) -> bool:
+        """Look the rows' levels (`level`) up again after training: True when a row's rose
+        (its certificate failed), whose attempts are then asked for again."""
+        before = dict(self._levels)
+        self._levels.clear()
+        for arguments, _ in before.values():
+            self.level(arguments)
+        if self._levels == before:
+            return False
+        self._attempts.clear()
+        return True
 
     def key(self, row: Row, seed: int) -> tuple:
         """What `attempt` files `row` at `seed` under: rows with one key share one run."""
@@ -271,15 +308,19 @@ class RunBook:
         attempt.run_id, attempt.reused, attempt.run = run.info.run_id, True, run
         return attempt
 
-    def current_hash(self, row: Row, seed: int, budget: int | None = None) -> tuple[str, str, str]:
+    def current_hash(
+        self, row: Row, seed: int, budget: int | None = None, doublings: int | None = None
+    ) -> tuple[str, str, str]:
         """`run_hash` of `row` at `seed` as this book would resolve it now (no training); with
-        `budget`, of the reference run it is read from at that budget."""
+        `budget`, of the reference run it is read from at that budget; a reference run
+        doubled `doublings` times (None: `level`'s)."""
         from bench.lifecycle import harness
 
-        key = (*self.key(row, seed), self.threads, budget)
+        key = (*self.key(row, seed), self.threads, budget, doublings)
         if key not in self._hashes:
             arguments = self._arguments(row, row.run_sets(self.profile), seed,
-                                        row.split or self.split, reference=budget is not None)  # fmt: skip
+                                        row.split or self.split, reference=budget is not None,
+                                        doublings=doublings)  # fmt: skip
             config = harness.resolve_config(**arguments)
             self._hashes[key] = run_hash(config, self._prepared_data(config))
         return self._hashes[key]
@@ -452,20 +493,3 @@ def collect(book: RunBook, table: Table, seeds: int) -> list[RowResult]:
             result.stds = frame.std(ddof=1).to_dict() if len(frame) > 1 else {}
         results.append(result)
     return results
-
-
-def order_agreement(
-    results: list[RowResult], column: str = "r2"
-) -> list[tuple[str, str, int, int]]:
-    """Neighbouring rows in descending mean `column` order, and in how many of their common
-    seeds the upper row's value is above the lower one's: (upper, lower, holds, seeds). A
-    collapsed row (`RowResult.collapsed_seeds`) scores a constant: it takes no place."""
-    ranked = [r for r in results if column in r.values and r.values[column] == r.values[column]
-              and not r.collapsed_seeds]  # fmt: skip
-    ranked.sort(key=lambda r: r.values[column], reverse=True)
-    pairs = []
-    for upper, lower in zip(ranked, ranked[1:]):
-        seeds = sorted(set(upper.per_seed) & set(lower.per_seed))
-        holds = sum(upper.per_seed[s][column] > lower.per_seed[s][column] for s in seeds)
-        pairs.append((upper.row.key, lower.row.key, holds, len(seeds)))
-    return pairs
