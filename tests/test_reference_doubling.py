@@ -142,7 +142,7 @@ def test_a_failing_row_is_trained_to_twice_its_budget_and_reads_the_same_on_the_
     assert long["certificate"] == "fails" and long["certificate_budgets"] == "8->16"
     assert long["run_ids"] != short["run_ids"]
     text = (folder / "toy_reference.md").read_text()
-    assert "trained with no stopping rule to 16 epochs" in text and "at most 1 times" in text
+    assert "trained with no stopping rule to 16 epochs" in text and "(at most 1 doubling)" in text
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()

@@ -313,8 +313,9 @@ def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
     lines = ["", "## Convergence certificate", "",
              "Certified when the last doubling of the budget moved the seed-mean test R2 by "
              f"less than the row's seed spread at the final budget (one seed: by less than "
-             f"{ONE_SEED_TOLERANCE}); a row that fails is trained again to twice its budget, "
-             f"at most {book.doublings} times, and its row shows that longer run.", ""]  # fmt: skip
+             f"{ONE_SEED_TOLERANCE}); a row that fails is trained again to twice its budget "
+             f"(at most {book.doublings} doubling{'s' * (book.doublings != 1)}), and its row "
+             "shows that longer run.", ""]  # fmt: skip
     for result in results:
         cert = row_certificate(book, result)
         lines.append(f"- {result.row.key} {result.row.label}: "
