@@ -32,6 +32,21 @@ def test_a_doubled_reference_keeps_every_shorter_budget():
     assert (cert.half, cert.final) == (96, 192) and cert.moved == pytest.approx(0.01)
 
 
+def test_the_budget_curve_ranks_against_each_rows_own_last_budget():
+    def run(r2: dict[int, float]):
+        metrics = {f"budget_{e}/test_r2": v for e, v in r2.items()}
+        return SimpleNamespace(data=SimpleNamespace(metrics=metrics))
+
+    # At 96 epochs b leads a; a, doubled, passes b at 192: its reference is 192.
+    rows = {"a": ([run({12: 0.6, 96: 0.80, 192: 0.95})], 1, 192),
+            "b": ([run({12: 0.7, 96: 0.90})], 1)}  # fmt: skip
+    curve = reference.budget_curve(rows, (12, 96))
+    assert [c["tau_means"] for c in curve] == [pytest.approx(-1.0), pytest.approx(-1.0)]
+    # Ranked against 96 for both, the 96 point would be +1 by construction.
+    rows["a"] = rows["a"][:2]
+    assert reference.budget_curve(rows, (12, 96))[1]["tau_means"] == pytest.approx(1.0)
+
+
 def _store(monkeypatch, r2: dict[int, list[float]], collapsed_at: int | None = None):
     """A stand-in store: at each reference length (epochs) in `r2`, a FINISHED run per seed
     whose test R2 is `r2[epochs][seed]` at its last budget and, at the one before, 0.1

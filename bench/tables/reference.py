@@ -7,8 +7,8 @@ reference run is the run trained for E epochs, to the last digit (tests/test_bud
 
 - the profile's own table is read from the reference runs at the profile's budget where
   they exist (`BudgetRun`), without a second training, and is the same table as if trained;
-- the ranking's budget curve (Kendall's tau of each budget's ranking against the final
-  one) comes from the same runs (`budget_curve`);
+- the ranking's budget curve (Kendall's tau of each budget's ranking against the
+  reference's, each row at its last budget) comes from the same runs (`budget_curve`);
 - each row carries its certificate (`certificate`): the last doubling of the budget moved
   the seed-mean test R2 by less than the row's seed spread at the final budget. A row whose
   certificate fails is trained again to twice the budget (`reference_doublings`, at most
@@ -240,17 +240,19 @@ def certificate(runs: list, budgets: tuple[int, ...]) -> Certificate | None:
                        spread, len(runs))  # fmt: skip
 
 
-def budget_curve(rows: dict[str, tuple[list, int]], budgets: tuple[int, ...]) -> list[dict]:
-    """Kendall's tau of each budget's ranking of `rows` against the final budget's, per seed
+def budget_curve(rows: dict[str, tuple], budgets: tuple[int, ...]) -> list[dict]:
+    """Kendall's tau of each budget's ranking of `rows` against the reference's, per seed
     and on the seeds' means (`bench.tables.ranking.compare_rankings`), one record per budget
     of `budgets` (a profile's `base_budgets`). `rows`: label -> (its reference runs, one per
-    seed and the same seeds for every row; its budgets' factor, `scale`)."""
+    seed and the same seeds for every row; its budgets' factor, `scale`; and, for a doubled
+    reference, its last budget, else the last of `budgets` times `scale`)."""
     from bench.tables.ranking import compare_rankings
 
-    final = {label: budget_r2(runs, budgets[-1] * scale) for label, (runs, scale) in rows.items()}
+    final = {label: budget_r2(spec[0], spec[2] if len(spec) > 2 else budgets[-1] * spec[1])
+             for label, spec in rows.items()}  # fmt: skip
     curve = []
     for epochs in budgets:
-        at = {label: budget_r2(runs, epochs * scale) for label, (runs, scale) in rows.items()}
+        at = {label: budget_r2(spec[0], epochs * spec[1]) for label, spec in rows.items()}
         compared = compare_rankings(at, final)
         curve.append({"epochs": epochs, "tau_means": compared["means"],
                       "tau_per_seed": compared["per_seed"]})  # fmt: skip
@@ -292,7 +294,7 @@ def certificate_columns(book, results: list) -> list[dict]:
 def table_curve(book, results: list) -> list[dict]:
     """The budget curve of a table at its reference: its rows with a run at every seed (and
     no collapsed seed, whose R2 is no measurement), ranked at each of the profile's
-    reference budgets against the last."""
+    reference budgets against each row's last (192 epochs for a row doubled once)."""
     seeds = {len(r.attempts) for r in results}
     rows = {}
     for result in results:
@@ -301,7 +303,8 @@ def table_curve(book, results: list) -> list[dict]:
             continue
         if any(collapsed(a.run) for a in finished):
             continue
-        rows[result.row.key] = ([a.run for a in finished], scale(book.config(result.row, 0)))
+        config = book.config(result.row, 0)  # at the row's reference: its last budget
+        rows[result.row.key] = ([a.run for a in finished], scale(config), config.budgets[-1])
     if len(rows) < 2:
         return []
     return budget_curve(rows, base_budgets(book.profile.name))
@@ -322,8 +325,9 @@ def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
                      + ("no run" if cert is None else cert.text()))  # fmt: skip
     if curve:
         lines += ["", "## Budget curve of the ranking", "",
-                  "Kendall's tau of each budget's ranking of the rows against the final "
-                  "budget's (rows with every seed and none collapsed).", "",
+                  "Kendall's tau of each budget's ranking of the rows against the certified "
+                  "reference's, each row at its last budget (rows with every seed and none "
+                  "collapsed).", "",
                   "| epochs | tau on the means | tau per seed |", "|---|---|---|"]  # fmt: skip
         for point in curve:
             per_seed = ", ".join(f"{t:+.3f}" for t in point["tau_per_seed"])
