@@ -74,9 +74,9 @@ def test_the_certificate_holds_when_the_last_doubling_moves_less_than_the_seed_s
 def test_the_budget_curve_ranks_every_budget_against_the_last():
     # Three rows, one seed: at 6 epochs the order is reversed, at 12 one pair is swapped.
     rows = {
-        "a": ([_run({6: 0.1, 12: 0.5, 96: 0.9})], 1),
-        "b": ([_run({6: 0.2, 12: 0.7, 96: 0.8})], 1),
-        "c": ([_run({6: 0.3, 12: 0.1, 96: 0.7})], 1),
+        "a": ([_run({6: 0.1, 12: 0.5, 96: 0.9})], 1, 96),
+        "b": ([_run({6: 0.2, 12: 0.7, 96: 0.8})], 1, 96),
+        "c": ([_run({6: 0.3, 12: 0.1, 96: 0.7})], 1, 96),
     }
     curve = reference.budget_curve(rows, (6, 12, 96))
     assert [c["epochs"] for c in curve] == [6, 12, 96]

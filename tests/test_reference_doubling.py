@@ -39,11 +39,11 @@ def test_the_budget_curve_ranks_against_each_rows_own_last_budget():
 
     # At 96 epochs b leads a; a, doubled, passes b at 192: its reference is 192.
     rows = {"a": ([run({12: 0.6, 96: 0.80, 192: 0.95})], 1, 192),
-            "b": ([run({12: 0.7, 96: 0.90})], 1)}  # fmt: skip
+            "b": ([run({12: 0.7, 96: 0.90})], 1, 96)}  # fmt: skip
     curve = reference.budget_curve(rows, (12, 96))
     assert [c["tau_means"] for c in curve] == [pytest.approx(-1.0), pytest.approx(-1.0)]
     # Ranked against 96 for both, the 96 point would be +1 by construction.
-    rows["a"] = rows["a"][:2]
+    rows["a"] = (*rows["a"][:2], 96)
     assert reference.budget_curve(rows, (12, 96))[1]["tau_means"] == pytest.approx(1.0)
 
 

@@ -240,19 +240,18 @@ def certificate(runs: list, budgets: tuple[int, ...]) -> Certificate | None:
                        spread, len(runs))  # fmt: skip
 
 
-def budget_curve(rows: dict[str, tuple], budgets: tuple[int, ...]) -> list[dict]:
+def budget_curve(rows: dict[str, tuple[list, int, int]], budgets: tuple[int, ...]) -> list[dict]:
     """Kendall's tau of each budget's ranking of `rows` against the reference's, per seed
     and on the seeds' means (`bench.tables.ranking.compare_rankings`), one record per budget
     of `budgets` (a profile's `base_budgets`). `rows`: label -> (its reference runs, one per
-    seed and the same seeds for every row; its budgets' factor, `scale`; and, for a doubled
-    reference, its last budget, else the last of `budgets` times `scale`)."""
+    seed and the same seeds for every row; its budgets' factor, `scale`; its last budget,
+    the reference it is ranked against: 192 for a row doubled once at quick)."""
     from bench.tables.ranking import compare_rankings
 
-    final = {label: budget_r2(spec[0], spec[2] if len(spec) > 2 else budgets[-1] * spec[1])
-             for label, spec in rows.items()}  # fmt: skip
+    final = {label: budget_r2(runs, last) for label, (runs, _, last) in rows.items()}
     curve = []
     for epochs in budgets:
-        at = {label: budget_r2(spec[0], epochs * spec[1]) for label, spec in rows.items()}
+        at = {label: budget_r2(runs, epochs * factor) for label, (runs, factor, _) in rows.items()}
         compared = compare_rankings(at, final)
         curve.append({"epochs": epochs, "tau_means": compared["means"],
                       "tau_per_seed": compared["per_seed"]})  # fmt: skip

@@ -295,8 +295,14 @@ def _current_hash(book: RunBook, row, seed: int, budget: int | None, committed: 
     from one or is one, at the level of doubling that matches `committed` (else the first)."""
     if budget is None and not book.reference:
         return book.current_hash(row, seed)
-    found = [book.current_hash(row, seed, budget, k) for k in range(DOUBLINGS + 1)]
-    return next((f for f in found if f[0] == committed), found[0])
+    first = book.current_hash(row, seed, budget, 0)
+    for doublings in range(1, DOUBLINGS + 1):
+        if first[0] == committed:
+            break
+        found = book.current_hash(row, seed, budget, doublings)
+        if found[0] == committed:
+            return found
+    return first
 
 
 def other_kernels(recorded: str, cpu_isa: str) -> str | None:
