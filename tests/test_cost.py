@@ -50,6 +50,17 @@ def test_a_reference_plan_predicts_each_rows_reference_run(monkeypatch):
     assert (full.epochs, full.budget_tests) == (96, 4)
     assert (tenth.epochs, tenth.budget_tests) == (960, 5)
     assert (full.train_batches, full.eval_batches, full.test_batches) == (10, 2, 3 + 4)
+    # Doubled once (a failed certificate): 192 epochs, tested at 6-96 on the way; (f) 1920
+    # after 6 budgets. 192 x 1.35 + 6 tests of 7 batches x 0.05 + start-up.
+    twice = cost.plan_tables(["1"], profile="quick", seeds=3, jobs=2, models=["resnet50", "tdl_full"],
+                             reference=True, doublings=1, say=lambda m: None)  # fmt: skip
+    full, tenth = twice.runs["resnet50"], twice.runs["tdl_full train 0.1"]
+    assert (full.epochs, full.budget_tests) == (192, 5)
+    assert (tenth.epochs, tenth.budget_tests) == (1920, 6)
+    assert full.seconds == pytest.approx(192 * 1.35 + 6 * 7 * 0.05 + cost.RUN_OVERHEAD_S)
+    with pytest.raises(ValueError, match="--doublings.*--reference"):
+        cost.plan_tables(["1"], profile="quick", seeds=3, jobs=2, models=["resnet50"],
+                         doublings=1, say=lambda m: None)  # fmt: skip
 
 
 def test_the_timing_loop_alternates_its_calls(monkeypatch):

@@ -59,14 +59,14 @@ def run_command(args: argparse.Namespace) -> int:
         plan = plan_tables(tables, profile=args.profile, seeds=seeds, jobs=jobs, sets=sets,
                            data=args.data, models=models, expected_epochs=args.expected_epochs,
                            repeats=args.repeats, say=lambda m: print(m, file=sys.stderr, flush=True),
-                           reference=args.reference)  # fmt: skip
+                           reference=args.reference, doublings=args.doublings)  # fmt: skip
         after = load_average()
     except ValueError as err:
         print(f"bench perf train: error: {err}", file=sys.stderr)
         return 2
     settings = _settings(args.profile, sets, data=args.data)
     settings["expected_epochs"] = args.expected_epochs
-    settings["reference"] = args.reference
+    settings["reference"], settings["doublings"] = args.reference, args.doublings
     text = render(plan, settings=settings, load=(before, after),
                   observed=observed_rates(plan, plan.configs))  # fmt: skip
     print(text)
@@ -123,6 +123,11 @@ def register(perf_subparsers: argparse._SubParsersAction) -> None:
         "--reference", action="store_true",
         help="predict each row's certified reference run instead (bench table N --reference: "
         "the profile's last reference budget, each budget tested on the way)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--doublings", type=at_least(0), default=0, metavar="K",
+        help="with --reference: each reference run trained to twice its budget K times, as "
+        "bench table --reference does where a certificate fails (default 0)",
     )  # fmt: skip
     parser.add_argument("--write", action="store_true", help="write <out>/<profile>/cost.md")
     parser.add_argument("--write-name", default=None, help="file name instead of cost.md")

@@ -229,16 +229,21 @@ def plan_tables(
     repeats: int = 3,
     say=print,
     reference: bool = False,
+    doublings: int = 0,
 ) -> TablePlan:
     """Measure every distinct configuration of `tables` (one seed; seeds cost the same) and
     predict each run's wall time; with `reference`, of each row's reference run (its longer
-    budget, and the test at each budget on the way: `bench.tables.reference`)."""
+    budget, and the test at each budget on the way: `bench.tables.reference`), trained to
+    twice its budget `doublings` times (the run a failed certificate asks for)."""
     from bench.lifecycle.harness import resolve_config
     from bench.tables.declarations import TABLES
+    from bench.tables.reference import as_reference
     from bench.tables.runbook import RunBook
 
-    book = RunBook(profile=profile, data=data, split="random", experiment=None, progress=False,
-                   reference=reference)  # fmt: skip
+    if doublings and not reference:
+        raise ValueError("--doublings: a reference run's; give --reference with it")
+
+    book = RunBook(profile=profile, data=data, split="random", experiment=None, progress=False)
     plan = TablePlan(profile, list(tables), seeds, jobs)
     steps: dict[tuple, StepCost] = {}
     sizes: dict[tuple, tuple[int, int, int]] = {}
@@ -250,27 +255,35 @@ def plan_tables(
             arguments = book.arguments(row, 0)
             arguments["sets"] = {**(sets or {}), **arguments["sets"]}
             config = resolve_config(**arguments)
+            config = as_reference(config, doublings) if reference else config
             plan.configs.setdefault(_label(config), config)
             label = _label(config)
             if label not in plan.runs:
-                shape = (config.model, tuple(sorted(config.model_args.items())), config.window,
-                         config.augment)  # fmt: skip
-                if shape not in steps:
-                    say(f"measuring {label} ...")
-                    steps[shape] = measure_step(config, label=label, repeats=repeats)
-                where = (config.split, config.target_stride, config.train_fraction, config.seed)
-                if where not in sizes:
-                    sizes[where] = _split_sizes(config)
-                n_train, n_val, n_test = sizes[where]
-                batch = config.batch_size
-                epochs = min(expected_epochs or config.epochs, config.epochs)
-                plan.runs[label] = RunCost(label, steps[shape], math.ceil(n_train / batch),
-                                           math.ceil(n_val / batch),
-                                           math.ceil(n_test / batch) + math.ceil(100 / batch),
-                                           epochs, sum(b < epochs for b in config.budgets))  # fmt: skip
+                plan.runs[label] = _run_cost(config, label, steps, sizes, expected_epochs,
+                                             repeats, say)  # fmt: skip
             if label not in plan.members[number]:
                 plan.members[number].append(label)
     return plan
+
+
+def _run_cost(config, label: str, steps: dict, sizes: dict, expected_epochs: int | None,
+              repeats: int, say) -> RunCost:  # fmt: skip
+    """`config`'s predicted run: its step measured once per shape (`steps`), its folds'
+    sizes once per split (`sizes`), over its epochs and each budget tested on the way."""
+    shape = (config.model, tuple(sorted(config.model_args.items())), config.window,
+             config.augment)  # fmt: skip
+    if shape not in steps:
+        say(f"measuring {label} ...")
+        steps[shape] = measure_step(config, label=label, repeats=repeats)
+    where = (config.split, config.target_stride, config.train_fraction, config.seed)
+    if where not in sizes:
+        sizes[where] = _split_sizes(config)
+    n_train, n_val, n_test = sizes[where]
+    batch = config.batch_size
+    epochs = min(expected_epochs or config.epochs, config.epochs)
+    return RunCost(label, steps[shape], math.ceil(n_train / batch), math.ceil(n_val / batch),
+                   math.ceil(n_test / batch) + math.ceil(100 / batch), epochs,
+                   sum(b < epochs for b in config.budgets))  # fmt: skip
 
 
 def _label(config) -> str:
@@ -307,6 +320,9 @@ def _render_header(plan: TablePlan, settings: dict, load: tuple[float, float]) -
     if settings.get("reference"):
         epochs += (" **Each row's certified reference run** (`--reference`): the profile's last "
                    "reference budget, the test fold and trace again at each budget on the way.")  # fmt: skip
+        if settings.get("doublings"):
+            epochs += (f" Trained to twice that budget {settings['doublings']} time(s) "
+                       "(`--doublings`: the run a failed certificate asks for).")  # fmt: skip
     return [
         f"# Training cost, {plan.profile} profile",
         "",
