@@ -83,6 +83,28 @@ def test_the_budget_curve_ranks_every_budget_against_the_last():
     assert curve[0]["tau_means"] == pytest.approx(-1.0)
     assert curve[1]["tau_means"] == pytest.approx(1 / 3)  # 2 concordant pairs, 1 discordant
     assert curve[2]["tau_means"] == pytest.approx(1.0) and curve[2]["tau_per_seed"] == [1.0]
+    assert [c["rows"] for c in curve] == [3, 3, 3]
+
+
+def _curve(*taus: float) -> list[dict]:
+    return [{"epochs": 6 * 2**k, "tau_means": t, "tau_per_seed": [t], "rows": 4}
+            for k, t in enumerate(taus)]  # fmt: skip
+
+
+def test_the_budget_chosen_from_the_curve_is_the_smallest_that_keeps_the_goal():
+    # 6, 12, 24, 48, 96 epochs. Reached at 24 and kept: 24.
+    assert reference.chosen_budget(_curve(0.0, 1 / 3, 1.0, 2 / 3 + 0.01, 1.0)) == 24
+    # Reached at 6 but lost at 12 (the committed four rows' shape, with a goal of 0.6):
+    # 6 is chance; chosen where it is kept to the end, at 96.
+    assert reference.chosen_budget(_curve(2 / 3, 1 / 3, 1 / 3, 1 / 3, 2 / 3), goal=0.6) == 96
+    # At the goal of 0.67, four rows' 2/3 (5 of 6 pairs) does not reach it: none chosen.
+    assert reference.chosen_budget(_curve(2 / 3, 1 / 3, 1 / 3, 1 / 3, 2 / 3)) is None
+    assert reference.chosen_budget(_curve(1.0, 1.0, 1.0, 1.0, 0.0)) is None  # lost at the end
+    assert reference.chosen_budget(_curve(1.0, float("nan"), 1.0)) == 24  # NaN never reaches
+    assert reference.chosen_budget(_curve(1.0, 1.0)) == 6
+    line = reference._chosen_line(_curve(0.0, 1.0, 1.0))
+    assert "**12 epochs**" in line and "4 rows (6 pairs" in line and "by 0.333" in line
+    assert "**none**" in reference._chosen_line(_curve(1.0, 0.0))
 
 
 def test_a_run_read_at_a_budget_has_the_budgets_metrics():
@@ -154,6 +176,7 @@ def test_bench_table_reference_certifies_rows_and_the_profiles_table_reads_them(
     assert (frame["budgets_read"].isna()).all()  # runs of their own
     curve = pd.read_csv(folder / "toys_reference_budget_curve.csv")
     assert list(curve["epochs"]) == [1, 2, 4, 8] and curve["tau_means"].iloc[-1] == 1.0
+    assert curve["chosen"].sum() == 1 and 2 <= curve["rows"].iloc[0] <= len(frame)
     text = (folder / "toys_reference.md").read_text()
     assert "## Convergence certificate" in text and "## Budget curve of the ranking" in text
     assert main([*base, "--reference", "--check"]) == 0

@@ -9,6 +9,10 @@ from __future__ import annotations
 import itertools
 import statistics
 
+#: The agreement asked of a profile's ranking with a reference's (Kendall's tau): the studies'
+#: goal, and the budget curve's for choosing a profile's budget (`reference.chosen_budget`).
+TAU_GOAL = 0.67
+
 
 def kendall_tau(first: list[str], second: list[str]) -> float:
     """Kendall's tau between two rankings of the same items (1: same order, -1: reversed),

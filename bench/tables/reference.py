@@ -254,8 +254,24 @@ def budget_curve(rows: dict[str, tuple[list, int, int]], budgets: tuple[int, ...
         at = {label: budget_r2(runs, epochs * factor) for label, (runs, factor, _) in rows.items()}
         compared = compare_rankings(at, final)
         curve.append({"epochs": epochs, "tau_means": compared["means"],
-                      "tau_per_seed": compared["per_seed"]})  # fmt: skip
+                      "tau_per_seed": compared["per_seed"], "rows": len(rows)})  # fmt: skip
     return curve
+
+
+def chosen_budget(curve: list[dict], goal: float | None = None) -> int | None:
+    """The budget a profile's ranking is chosen at from its budget curve: the smallest
+    whose tau on the seeds' means reaches `goal` (`ranking.TAU_GOAL`) there and at every
+    longer budget of the curve (a budget that reaches it only to fall below at the next is
+    chance, not agreement); None where the curve's last budget does not reach it."""
+    from bench.tables.ranking import TAU_GOAL
+
+    goal = TAU_GOAL if goal is None else goal
+    chosen = None
+    for point in sorted(curve, key=lambda p: p["epochs"], reverse=True):
+        if not point["tau_means"] >= goal:  # NaN (fewer than two rows) never reaches it
+            break
+        chosen = point["epochs"]
+    return chosen
 
 
 def scale(config) -> int:
@@ -331,4 +347,27 @@ def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
         for point in curve:
             per_seed = ", ".join(f"{t:+.3f}" for t in point["tau_per_seed"])
             lines.append(f"| {point['epochs']} | {point['tau_means']:+.3f} | {per_seed} |")
+        lines += ["", _chosen_line(curve)]
     return lines
+
+
+def _chosen_line(curve: list[dict]) -> str:
+    """The sentence under the budget curve: the budget it chooses (`chosen_budget`), or
+    that none is chosen, with what the curve's rows allow it to say."""
+    from bench.tables.ranking import TAU_GOAL
+
+    count = curve[0]["rows"]
+    pairs = count * (count - 1) // 2
+    chosen = chosen_budget(curve)
+    where = (f"{count} rows ({pairs} pairs: one pair ordered the other way moves tau by "
+             f"{2 / pairs:.3f})")  # fmt: skip
+    if chosen is None:
+        return (f"Budget chosen from the curve: **none**. No budget's tau on the means reaches "
+                f"{TAU_GOAL} and keeps it at every longer budget, over {where}: no budget "
+                "of the profile orders these rows as their reference does, so a table at one "
+                "is read row by row (each row's score at that budget), not as the "
+                "reference's ranking.")  # fmt: skip
+    return (
+        f"Budget chosen from the curve: **{chosen} epochs**, the smallest whose tau on "
+        f"the means reaches {TAU_GOAL} and keeps it at every longer budget, over {where}."
+    )

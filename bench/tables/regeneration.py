@@ -23,6 +23,7 @@ from bench.tables.parallel import (
 from bench.tables.reference import (
     DOUBLINGS,
     certificate_columns,
+    chosen_budget,
     reference_lines,
     table_curve,
 )
@@ -54,9 +55,11 @@ def _regenerate_table(
         curve = table_curve(book, results)
         extra = reference_lines(book, results, curve)
         if curve:
+            chosen = chosen_budget(curve)
             pd.DataFrame.from_records([
                 {"epochs": c["epochs"], "tau_means": c["tau_means"],
-                 "tau_per_seed": ";".join(f"{t:.6g}" for t in c["tau_per_seed"])} for c in curve
+                 "tau_per_seed": ";".join(f"{t:.6g}" for t in c["tau_per_seed"]),
+                 "rows": c["rows"], "chosen": c["epochs"] == chosen} for c in curve
             ]).to_csv(folder / f"{stem}{suffix}_budget_curve.csv", index=False)  # fmt: skip
     frame.to_csv(csv_path, index=False)
     made = made_line(results, book, _command_text(), time.monotonic() - started)

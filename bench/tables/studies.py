@@ -51,7 +51,7 @@ from bench.recipe.config import PROFILES
 from bench.store.runs_io import original_id
 from bench.store.tracking import git_commit
 from bench.tables import parallel
-from bench.tables.ranking import compare_rankings, kendall_tau
+from bench.tables.ranking import TAU_GOAL, compare_rankings, kendall_tau
 
 PRECISION_MODELS = ("tdl_simplified", "resnet50", "c3d_attention_lstm")
 FIDELITY_MODELS = ("resnet50", "c3d_densenet3d", "tdl_full", "tdl_simplified")
@@ -66,10 +66,6 @@ def references(profile: str) -> dict[str, dict]:
     budgets = sorted({*base_budgets(profile), PROFILES[profile].epochs})
     return {"converged": {"epochs": budgets[-1], "budgets": ",".join(map(str, budgets))},
             "width 0.25": {"width": 0.25}}  # fmt: skip
-
-
-#: The agreement asked of the profile's ranking with each reference.
-TAU_GOAL = 0.67
 
 
 def train_all(profile: str, wanted: list[tuple[str, int, dict]], jobs: int | None) -> list[dict]:
