@@ -105,6 +105,9 @@ def test_the_budget_chosen_from_the_curve_is_the_smallest_that_keeps_the_goal():
     line = reference._chosen_line(_curve(0.0, 1.0, 1.0))
     assert "**12 epochs**" in line and "4 rows (6 pairs" in line and "by 0.333" in line
     assert "**none**" in reference._chosen_line(_curve(1.0, 0.0))
+    assert "Provisional" not in line
+    failing = [{**point, "uncertified": ["b", "c"]} for point in _curve(0.0, 1.0, 1.0)]
+    assert "Provisional: 2 of its rows (b, c) fail" in reference._chosen_line(failing)
 
 
 def test_a_run_read_at_a_budget_has_the_budgets_metrics():

@@ -309,9 +309,11 @@ def certificate_columns(book, results: list) -> list[dict]:
 def table_curve(book, results: list) -> list[dict]:
     """The budget curve of a table at its reference: its rows with a run at every seed (and
     no collapsed seed, whose R2 is no measurement), ranked at each of the profile's
-    reference budgets against each row's last (192 epochs for a row doubled once)."""
+    reference budgets against each row's last (192 epochs for a row doubled once); each
+    point names the rows whose certificate fails (`uncertified`), whose last budget is
+    not yet a converged value."""
     seeds = {len(r.attempts) for r in results}
-    rows = {}
+    rows, failing = {}, []
     for result in results:
         finished = result.finished
         if not finished or len(finished) != len(result.attempts) or len(seeds) != 1:
@@ -320,9 +322,12 @@ def table_curve(book, results: list) -> list[dict]:
             continue
         config = book.config(result.row, 0)  # at the row's reference: its last budget
         rows[result.row.key] = ([a.run for a in finished], scale(config), config.budgets[-1])
+        if not row_certificate(book, result).holds:
+            failing.append(result.row.key)
     if len(rows) < 2:
         return []
-    return budget_curve(rows, base_budgets(book.profile.name))
+    curve = budget_curve(rows, base_budgets(book.profile.name))
+    return [{**point, "uncertified": failing} for point in curve]
 
 
 def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
@@ -361,13 +366,19 @@ def _chosen_line(curve: list[dict]) -> str:
     chosen = chosen_budget(curve)
     where = (f"{count} rows ({pairs} pairs: one pair ordered the other way moves tau by "
              f"{2 / pairs:.3f})")  # fmt: skip
+    failing = curve[0].get("uncertified") or []
+    provisional = (f" Provisional: {len(failing)} of its rows ({', '.join(failing)}) fail "
+                   "their certificate, so their last budget is not yet their converged value "
+                   "and the curve may move when they train on."
+                   if failing else "")  # fmt: skip
     if chosen is None:
         return (f"Budget chosen from the curve: **none**. No budget's tau on the means reaches "
                 f"{TAU_GOAL} and keeps it at every longer budget, over {where}: no budget "
                 "of the profile orders these rows as their reference does, so a table at one "
                 "is read row by row (each row's score at that budget), not as the "
-                "reference's ranking.")  # fmt: skip
+                "reference's ranking." + provisional)  # fmt: skip
     return (
         f"Budget chosen from the curve: **{chosen} epochs**, the smallest whose tau on "
         f"the means reaches {TAU_GOAL} and keeps it at every longer budget, over {where}."
+        + provisional
     )

@@ -59,7 +59,8 @@ def _regenerate_table(
             pd.DataFrame.from_records([
                 {"epochs": c["epochs"], "tau_means": c["tau_means"],
                  "tau_per_seed": ";".join(f"{t:.6g}" for t in c["tau_per_seed"]),
-                 "rows": c["rows"], "chosen": c["epochs"] == chosen} for c in curve
+                 "rows": c["rows"], "chosen": c["epochs"] == chosen,
+                 "uncertified": ";".join(c.get("uncertified", []))} for c in curve
             ]).to_csv(folder / f"{stem}{suffix}_budget_curve.csv", index=False)  # fmt: skip
     frame.to_csv(csv_path, index=False)
     made = made_line(results, book, _command_text(), time.monotonic() - started)
