@@ -27,6 +27,8 @@ import math
 import statistics
 from types import SimpleNamespace
 
+from bench.tables.ranking import TAU_GOAL, compare_rankings
+
 #: A profile's reference budgets are its setting `reference_budgets` (quick: 6 to 96 epochs,
 #: the last eight times its budget: resnet50 seed 0 still gained 0.030 test R2 from 48 to 96
 #: epochs on the early-stopped recipe).
@@ -246,8 +248,6 @@ def budget_curve(rows: dict[str, tuple[list, int, int]], budgets: tuple[int, ...
     of `budgets` (a profile's `base_budgets`). `rows`: label -> (its reference runs, one per
     seed and the same seeds for every row; its budgets' factor, `scale`; its last budget,
     the reference it is ranked against: 192 for a row doubled once at quick)."""
-    from bench.tables.ranking import compare_rankings
-
     final = {label: budget_r2(runs, last) for label, (runs, _, last) in rows.items()}
     curve = []
     for epochs in budgets:
@@ -258,14 +258,11 @@ def budget_curve(rows: dict[str, tuple[list, int, int]], budgets: tuple[int, ...
     return curve
 
 
-def chosen_budget(curve: list[dict], goal: float | None = None) -> int | None:
+def chosen_budget(curve: list[dict], goal: float = TAU_GOAL) -> int | None:
     """The budget a profile's ranking is chosen at from its budget curve: the smallest
     whose tau on the seeds' means reaches `goal` (`ranking.TAU_GOAL`) there and at every
     longer budget of the curve (a budget that reaches it only to fall below at the next is
     chance, not agreement); None where the curve's last budget does not reach it."""
-    from bench.tables.ranking import TAU_GOAL
-
-    goal = TAU_GOAL if goal is None else goal
     chosen = None
     for point in sorted(curve, key=lambda p: p["epochs"], reverse=True):
         if not point["tau_means"] >= goal:  # NaN (fewer than two rows) never reaches it
@@ -359,8 +356,6 @@ def reference_lines(book, results: list, curve: list[dict]) -> list[str]:
 def _chosen_line(curve: list[dict]) -> str:
     """The sentence under the budget curve: the budget it chooses (`chosen_budget`), or
     that none is chosen, with what the curve's rows allow it to say."""
-    from bench.tables.ranking import TAU_GOAL
-
     count = curve[0]["rows"]
     pairs = count * (count - 1) // 2
     chosen = chosen_budget(curve)

@@ -300,9 +300,9 @@ def _current_hash(book: RunBook, row, seed: int, budget: int | None, committed: 
     if budget is None and not book.reference:
         return book.current_hash(row, seed)
     first = book.current_hash(row, seed, budget, 0)
+    if first[0] == committed:
+        return first
     for doublings in range(1, DOUBLINGS + 1):
-        if first[0] == committed:
-            break
         found = book.current_hash(row, seed, budget, doublings)
         if found[0] == committed:
             return found
